@@ -1,0 +1,21 @@
+"""Shared fixtures.  Every test seeds its own numpy.random.default_rng."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from device.kinematics import OmniKinematics
+
+
+@pytest.fixture
+def kin() -> OmniKinematics:
+    return OmniKinematics()
+
+
+def random_states(rng: np.random.Generator, kin: OmniKinematics, n: int):
+    """n random (q, q̇, q̈) inside the joint limits (0.1 rad margin)."""
+    lo = np.asarray(kin.limits.lower) + 0.1
+    hi = np.asarray(kin.limits.upper) - 0.1
+    for _ in range(n):
+        yield rng.uniform(lo, hi), rng.normal(0.0, 2.0, 3), rng.normal(0.0, 20.0, 3)
