@@ -12,7 +12,21 @@ from .model import RobotModel
 MODEL_NAMES = ("rigid", "paper")
 
 
-def make_model(name: str = "rigid", *, params_file: str | Path | None = None, urdf: str | Path | None = None) -> RobotModel:
+def sim_params_file() -> Path:
+    """π of the paper's model calibrated on the simulated Omni (``palpate calibrate
+    --model paper --duration 60 --seed 0``), shipped in device/data."""
+    from importlib import resources
+
+    return Path(str(resources.files("device") / "data" / "paper_pi_sim.json"))
+
+
+def make_model(
+    name: str = "rigid",
+    *,
+    params_file: str | Path | None = None,
+    urdf: str | Path | None = None,
+    for_simulator: bool = False,
+) -> RobotModel:
     """Build the ``rigid`` (Pinocchio, URDF) or ``paper`` (Appendix A) model.
 
     Parameters
@@ -23,6 +37,10 @@ def make_model(name: str = "rigid", *, params_file: str | Path | None = None, ur
         parameter names must match the model's, in order.
     urdf : path, optional
         URDF for the rigid model (default: the shipped one).
+    for_simulator : bool
+        For the paper model without ``params_file``: use π calibrated on the
+        simulated Omni instead of the paper's Table A1 (which describes the
+        authors' physical device, not the simulated plant).
     """
     if name == "rigid":
         from .rigid_model import RigidOmniModel
@@ -32,6 +50,8 @@ def make_model(name: str = "rigid", *, params_file: str | Path | None = None, ur
         from .paper_model import PaperOmniModel
 
         model = PaperOmniModel()
+        if params_file is None and for_simulator:
+            params_file = sim_params_file()
     else:
         raise ConfigError(f"unknown robot model {name!r}; choose one of {', '.join(MODEL_NAMES)}")
     if params_file is not None:

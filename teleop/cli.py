@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("palpate: interrupted", file=sys.stderr)
         return 130
-    except (PalpateError, OSError) as exc:
+    except (PalpateError, OSError, ValueError) as exc:
         if args.debug:
             raise
         print(f"palpate {args.command}: error: {exc}", file=sys.stderr)

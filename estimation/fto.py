@@ -1,0 +1,166 @@
+"""The finite-time observer (FTO) of eqs 8–11 and its linear special case, the ESO.
+
+With ⌈z⌋^a = |z|^a sign(z) element-wise, q̃1 = q1 − q̂1 and exponents
+α1 = α, α2 = 2α − 1, α3 = 3α − 2 (α = 3/4 gives 3/4, 1/2, 1/4)::
+
+    q̂̇1 = q̂2 + K1 ⌈q̃1⌋^α1                                             (8)
+    q̂̇2 = H(q1)⁻¹ [τ − C(q̂1, q̂2) q̂2 − τ_f(q̂2) − g(q̂1)] + ζ̂ + K2 ⌈q̃1⌋^α2   (9)
+    ζ̂̇  = K3 ⌈q̃1⌋^α3                                                   (10)
+    τ̂_e = −H(q1) ζ̂                                                    (11)
+
+ζ̂ converges to −H⁻¹ τ_e, so (11) carries the sign METHOD.md restores.
+α = 1 is the linear extended-state observer (ESO) the authors tune with;
+the default gains K1 = 60, K2 = 1200, K3 = 8000 are the coefficients of
+(s + 20)³, a triple pole at −20 rad/s in the linear case.
+
+Discretisation: forward Euler at the loop period, every right-hand side
+evaluated at the previous state and the newest measurement (docs/observers.md);
+``substeps`` > 1 integrates the same equations with a smaller step over the
+period (τ and q held).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from device.model import RobotModel
+
+from .observer import Flags, Observer
+
+
+def spow(z: np.ndarray, a: float) -> np.ndarray:
+    """⌈z⌋^a = |z|^a sign(z), element-wise (a = 1: z itself)."""
+    if a == 1.0:
+        return z
+    return np.copysign(np.abs(z) ** a, z)
+
+
+@dataclass(frozen=True)
+class FTOGains:
+    """Per-joint gains (shape (3,)) and the exponent parameter α ∈ (0, 1]."""
+
+    K1: tuple = (60.0, 60.0, 60.0)
+    K2: tuple = (1200.0, 1200.0, 1200.0)
+    K3: tuple = (8000.0, 8000.0, 8000.0)
+    alpha: float = 0.75
+
+    def __post_init__(self):
+        for name in ("K1", "K2", "K3"):
+            k = np.asarray(getattr(self, name), dtype=float)
+            if k.shape == ():
+                k = np.full(3, float(k))
+                object.__setattr__(self, name, tuple(k))
+            if k.shape not in ((3,), ()) or not np.all(np.isfinite(k)) or np.any(k <= 0):
+                raise ValueError(f"FTO gain {name} must be 3 positive values, got {getattr(self, name)!r}")
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"FTO exponent parameter alpha must be in (0, 1], got {self.alpha!r}")
+        if self.alpha <= 2.0 / 3.0:
+            raise ValueError(f"alpha = {self.alpha} gives a non-positive third exponent 3α − 2; use α > 2/3")
+
+    @classmethod
+    def from_pole(cls, lam: float, alpha: float = 0.75) -> "FTOGains":
+        """Gains of (s + λ)³: K1 = 3λ, K2 = 3λ², K3 = λ³ (λ in rad/s)."""
+        return cls((3 * lam,) * 3, (3 * lam * lam,) * 3, (lam**3,) * 3, alpha)
+
+    @cached_property
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """K1, K2, K3 as float arrays (cached: the hot path needs them every sample)."""
+        return tuple(np.asarray(k, dtype=float) for k in (self.K1, self.K2, self.K3))
+
+    @property
+    def exponents(self) -> tuple[float, float, float]:
+        a = self.alpha
+        return a, 2 * a - 1, 3 * a - 2
+
+
+@dataclass(frozen=True)
+class FTOState:
+    """q̂1 (rad), q̂2 (rad/s), ζ̂ (rad/s²), each (3,)."""
+
+    q1: np.ndarray
+    q2: np.ndarray
+    zeta: np.ndarray
+
+
+def fto_step(
+    x: FTOState, q: np.ndarray, tau: np.ndarray, model: RobotModel, gains: FTOGains, dt: float
+) -> tuple[FTOState, np.ndarray, bool]:
+    """One forward-Euler step of eqs 8–11 (pure function).
+
+    Returns the new state, τ̂_e (from the new ζ̂) and whether H(q) was
+    positive definite.
+    """
+    a1, a2, a3 = gains.exponents
+    K1, K2, K3 = gains.arrays
+    e = q - x.q1                                                      # q̃1 = q1 − q̂1
+    H, Hinv, pd = model.H_and_inv(q)
+    acc = Hinv @ (tau - model.nle(x.q1, x.q2) - model.tau_f(x.q2))   # H⁻¹[τ − C q̂2 − τ_f − g]
+    q1 = x.q1 + dt * (x.q2 + K1 * spow(e, a1))                        # (8)
+    q2 = x.q2 + dt * (acc + x.zeta + K2 * spow(e, a2))                # (9)
+    zeta = x.zeta + dt * (K3 * spow(e, a3))                           # (10)
+    tau_e = -(H @ zeta)                                               # (11)
+    return FTOState(q1, q2, zeta), tau_e, pd
+
+
+class FiniteTimeObserver(Observer):
+    """Stateful wrapper of :func:`fto_step` behind the :class:`Observer` interface.
+
+    Parameters
+    ----------
+    model : RobotModel
+    dt : float
+        Sample period, s.
+    gains : FTOGains, optional
+        Default: the paper's K1 = 60, K2 = 1200, K3 = 8000, α = 3/4.
+    substeps : int
+        Euler steps per sample (1 = the paper's loop-rate Euler).
+    """
+
+    name = "fto"
+
+    def __init__(self, model: RobotModel, dt: float, gains: FTOGains | None = None, substeps: int = 1, **kw) -> None:
+        super().__init__(model, dt)
+        if kw:
+            gains = self._gains_from_kwargs(gains, **kw)
+        self.gains = gains or FTOGains()
+        if not (isinstance(substeps, int) and substeps >= 1):
+            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        self.substeps = substeps
+        self.state: FTOState | None = None
+
+    @staticmethod
+    def _gains_from_kwargs(gains, *, pole: float | None = None, alpha: float | None = None, K1=None, K2=None, K3=None):
+        base = gains or FTOGains()
+        a = base.alpha if alpha is None else alpha
+        if pole is not None:
+            return FTOGains.from_pole(pole, a)
+        return FTOGains(K1 or base.K1, K2 or base.K2, K3 or base.K3, a)
+
+    def _init_state(self, q):
+        z = np.zeros(3)
+        self.state = FTOState(q.copy(), z, z)
+
+    def _step(self, q, tau):
+        h = self.dt / self.substeps
+        pd_all = True
+        for _ in range(self.substeps):
+            self.state, tau_e, pd = fto_step(self.state, q, tau, self.model, self.gains, h)
+            pd_all = pd_all and pd
+        return self.state.q1, self.state.q2, tau_e, Flags.OK if pd_all else Flags.H_NOT_PD
+
+    def params(self) -> dict:
+        g = self.gains
+        return {"K1": list(g.K1), "K2": list(g.K2), "K3": list(g.K3), "alpha": g.alpha, "substeps": self.substeps}
+
+
+class ExtendedStateObserver(FiniteTimeObserver):
+    """The linear ESO: the FTO with α = 1 (all exponents one)."""
+
+    name = "eso"
+
+    def __init__(self, model: RobotModel, dt: float, gains: FTOGains | None = None, substeps: int = 1, **kw) -> None:
+        kw["alpha"] = 1.0
+        super().__init__(model, dt, gains, substeps, **kw)
