@@ -3,8 +3,8 @@
 * The paper's silicones (Ecoflex Gel, Ecoflex 00-50, Dragon Skin 10, Dragon
   Skin 30) are analytic laws whose parameters are calibrated so that the
   paper's identification protocol, run on the simulated Omni, returns the
-  means and spreads of the paper's Tables 1–2 (``palpate experiment
-  --calibrate``; the values and the reasoning are in docs/tissue.md).
+  means of the paper's Table 1 (``palpate experiment --calibrate`` writes
+  device/data/silicones.json; the reasoning is in docs/experiment.md).
 * The 19 phantoms ``EF<family>_<thinner>T`` are data-driven: each trial draws
   one of the recipe's 10 measured specimens (real specimen-to-specimen
   variability), scaled to probe indentation (:mod:`device.phantom_data`).
@@ -16,11 +16,14 @@ with spaces or underscores for hyphens (``"Dragon Skin 30"`` works).
 
 from __future__ import annotations
 
+import json
 from functools import lru_cache
+from importlib import resources
+from pathlib import Path
 
 from .errors import ConfigError
 from .phantom_data import DEFAULT_PROBE_RADIUS, describe_recipe, list_phantom_materials, load_phantom, probe_table
-from .tissue import LinearCubicLaw, Material, TabulatedLaw
+from .tissue import Material, TabulatedLaw, law_from_dict
 
 #: The paper's Table 1 (means) and Table 2 (standard deviations) in its
 #: printed per-millimetre units: k_l N/mm, b_l N·s/mm, k_nl N/mm³, b_nl N·s/mm.
@@ -47,14 +50,35 @@ PAPER_LABELS = {
     "dragon-skin-30": "Dragon Skin 30",
 }
 
-#: Calibrated simulator laws of the paper's silicones (SI): F = k δ + k3 δ³ + b δ̇,
-#: with log-normal per-trial variability of k and k3.  See docs/tissue.md.
-SILICONE_LAWS = {
-    "ecoflex-gel": dict(k=227.4, k3=0.0, b=4.7, var_k=0.084, var_k3=0.0),
-    "ecoflex-00-50": dict(k=489.9, k3=0.0, b=0.281, var_k=0.064, var_k3=0.0),
-    "dragon-skin-10": dict(k=515.8, k3=0.0, b=0.0582, var_k=0.071, var_k3=0.0),
-    "dragon-skin-30": dict(k=737.7, k3=0.0, b=0.6, var_k=0.069, var_k3=0.0),
-}
+def silicone_laws_path() -> Path:
+    """The calibrated laws of the paper's silicones (``palpate experiment --calibrate``)."""
+    return Path(str(resources.files("device") / "data" / "silicones.json"))
+
+
+@lru_cache(maxsize=1)
+def silicone_laws() -> dict:
+    """name → {"law": law dict, "variability": {param: relative sd}, "notes": str}.
+
+    Read from device/data/silicones.json, written by the calibration; if the
+    file is missing, the uncalibrated starting point: a cubic law with
+    k3 = Table 1's k_nl, b = Table 1's b_l, variability from Table 2's k_nl.
+    """
+    path = silicone_laws_path()
+    if path.is_file():
+        try:
+            doc = json.loads(path.read_text())
+            return {name: doc["materials"][name] for name in PAPER_SILICONES}
+        except (KeyError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{path} is malformed ({exc}); regenerate it with 'palpate experiment --calibrate'") from None
+    return {
+        name: {
+            "law": {"kind": "cubic", "k3": PAPER_TABLE1[name]["k_nl"] * 1e9, "b": PAPER_TABLE1[name]["b_l"] * 1e3},
+            "variability": {"k3": PAPER_TABLE2[name]["k_nl"] / PAPER_TABLE1[name]["k_nl"]},
+            "notes": "uncalibrated starting point",
+        }
+        for name in PAPER_SILICONES
+    }
+
 
 _COLORS = {
     "ecoflex-gel": (0.95, 0.85, 0.35),
@@ -74,18 +98,12 @@ def canonical_name(name: str) -> str:
 
 def silicone_material(name: str, laws: dict | None = None) -> Material:
     """One of the paper's four silicones as a simulator material."""
-    laws = laws or SILICONE_LAWS
-    p = laws[name]
-    variability = {}
-    if p.get("var_k", 0.0) > 0:
-        variability["k"] = p["var_k"]
-    if p.get("var_k3", 0.0) > 0:
-        variability["k3"] = p["var_k3"]
+    entry = (laws or silicone_laws())[name]
     return Material(
         name=name,
-        law=LinearCubicLaw(k=p["k"], k3=p["k3"], b=p["b"]),
-        variability=variability,
-        provenance=f"{PAPER_LABELS[name]}: law calibrated to Tables 1-2 of Gutierrez-Giles et al. (2022)",
+        law=law_from_dict(entry["law"]),
+        variability=dict(entry.get("variability", {})),
+        provenance=f"{PAPER_LABELS[name]}: law calibrated to Tables 1-2 of Gutierrez-Giles et al. (2022); {entry.get('notes', '')}",
         color=_COLORS[name],
     )
 
@@ -126,7 +144,7 @@ def get_material(name: str) -> Material:
     Raises :class:`ConfigError` listing the available names for an unknown one.
     """
     key = canonical_name(name)
-    if key in SILICONE_LAWS:
+    if key in PAPER_SILICONES:
         return silicone_material(key)
     if key in list_phantom_materials():
         return phantom_material(key)

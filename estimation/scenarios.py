@@ -28,16 +28,12 @@ from device.tissue import TissueSurface, Zone
 
 from .differentiator import FilteredDifferentiator
 from .observer import Observer
+from .profiles import paper_profile
 
 SURFACE_POINT = (0.18, 0.0, 0.03)
 #: reference controller: lateral stiffness N/m, lateral damping N·s/m, normal damping N·s/m,
 #: bandwidth of its velocity differentiator rad/s (stable with quantised encoders on every case)
 REFERENCE_GAINS = (150.0, 2.0, 1.0, 150.0)
-
-
-def paper_profile(t: float) -> float:
-    """Desired normal force of eq 22, N: 0.9 − 0.3 cos(π t) + 0.2 sin(0.3 π t)."""
-    return 0.9 - 0.3 * math.cos(math.pi * t) + 0.2 * math.sin(0.3 * math.pi * t)
 
 
 @dataclass(frozen=True)

@@ -91,9 +91,10 @@ def test_surface_rejects_bad_geometry():
 
 def test_per_trial_variability_is_seeded_and_has_the_stated_spread():
     m = get_material("ecoflex-00-50")
-    draws = np.array([m.sample(np.random.default_rng(s)).k for s in range(2000)])
-    assert draws.std() / draws.mean() == pytest.approx(m.variability["k"], rel=0.1)
-    assert draws.mean() == pytest.approx(m.law.k, rel=0.01)
+    draws = np.array([m.sample(np.random.default_rng(s)).k3 for s in range(2000)])
+    rel = m.variability["k3"]
+    assert draws.std() / draws.mean() == pytest.approx(rel, rel=0.1)   # 2000 draws: sd of the sd ≈ 1.6 %
+    assert draws.mean() == pytest.approx(m.law.k3, rel=3 * rel / np.sqrt(2000))
     assert m.sample(np.random.default_rng(7)) == m.sample(np.random.default_rng(7))
 
 
