@@ -69,13 +69,21 @@ class ForceControlConfig:
 
 def clamp_force(f: np.ndarray, n: np.ndarray, normal_limit: float, absolute_limit: float) -> np.ndarray:
     """Clip the normal component to ±normal_limit and the norm to absolute_limit (N)."""
+    return clamp_force_flag(f, n, normal_limit, absolute_limit)[0]
+
+
+def clamp_force_flag(f: np.ndarray, n: np.ndarray, normal_limit: float, absolute_limit: float) -> tuple[np.ndarray, bool]:
+    """:func:`clamp_force` and whether it changed anything."""
     fn = float(n @ f)
+    clamped = False
     if abs(fn) > normal_limit:
         f = f + n * (math.copysign(normal_limit, fn) - fn)
-    norm = float(np.linalg.norm(f))
+        clamped = True
+    norm = math.sqrt(float(f @ f))
     if norm > absolute_limit:
         f = f * (absolute_limit / norm)
-    return f
+        clamped = True
+    return f, clamped
 
 
 class ForceController:

@@ -8,6 +8,7 @@ only use the Device interface, so a new backend is covered by adding it to
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -15,14 +16,38 @@ import pytest
 from device.base import Device
 from device.errors import DeviceNotConnectedError, InvalidCommandError, UnknownBackendError
 from device.registry import open_device
-from device.sim import SimConfig
+from device.sim import SimConfig, SimulatedOmni
 
 
 def _sim():
     return open_device("sim", SimConfig(seed=3))
 
 
-BACKENDS = {"sim": _sim}
+def _can():
+    """A CanOmni on a fresh python-can virtual bus, three emulated drives (threaded) behind it.
+
+    The drives' torque range is set to ±1 N·m (as on drives with a
+    configurable torque range) so that one 12-bit count, 0.49 mN·m, resolves
+    the Omni's sub-N·m torques; the emulator's thread and both bus ends
+    close when the device disconnects.
+    """
+    from uuid import uuid4
+
+    from device.can import CanConfig, MitLimits
+    from device.can.emulator import MotorEmulator
+
+    cfg = CanConfig(
+        interface="virtual",
+        channel=f"palpate-test-{uuid4().hex}",
+        models=("omni-test",) * 3,
+        limits=(MitLimits(t_min=-1.0, t_max=1.0),) * 3,
+        reply_timeout_ms=200.0,  # generous: a loaded CI machine must not turn scheduling into faults
+    )
+    emulator = MotorEmulator(cfg, SimulatedOmni(SimConfig(seed=3, dac_bits=None, encoder_resolution=(0.0, 0.0, 0.0))))
+    return open_device("can", cfg, bus_factory=emulator.open_host_bus)
+
+
+BACKENDS = {"sim": _sim, "can": _can}
 
 
 @pytest.fixture(params=sorted(BACKENDS))
@@ -31,6 +56,7 @@ def device(request):
     with dev:
         yield dev
     assert not dev.is_connected
+    assert not [t for t in threading.enumerate() if t.name == "palpate-can-emulator"], "emulator thread leaked"
 
 
 def test_read_returns_finite_positions_inside_limits(device):

@@ -1,0 +1,589 @@
+"""The slave process: track the master, estimate the contact force, palpate on demand.
+
+Every control period (1 kHz by default, absolute deadlines)::
+
+    q, t   = device.read()
+    est    = observer.update(q, τ_applied(previous cycle))       FTO on positions and torques only
+    master = newest accepted MASTER_STATE (watchdog on age and gaps)
+    τ      = mode law (below), clamped; device.write(τ) → τ_applied
+    publish SLAVE_STATE (q, τ_applied, F_d), ESTIMATE (F̂_e, v̂, τ̂_e, q̂̇, echo of the master sample used)
+
+Modes (published in STATUS):
+
+* TELEOP — Cartesian (or joint) tracking of the mapped master position,
+  τ = g(q) + Jᵀ [K (p_d − p) − D v̂], with the commanded force clamped to
+  the palpation limit along the tissue normal and to 3.3 N in total.
+* PALPATING — the identify query's palpation routine at the current place
+  (teleop.palpation); the master is not followed.
+* RESYNC — the setpoint ramps from where the slave is to the mapped master
+  position at ``resync_speed``, then TELEOP: no jump after a palpation or a
+  re-arm.
+* SAFE_HOLD — latched when the watchdog trips (master silent for
+  ``watchdog_timeout``: killed, frozen or cut off; or too many samples lost):
+  hold the position where it tripped, same clamps.  Leaves only on an
+  explicit ``rearm`` query, and only through RESYNC with a live master.
+
+The clamps act on the command the slave computes; they do not depend on
+the network.  A non-finite torque is replaced by gravity compensation and
+reported (fault BAD_COMMAND).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import queue
+import signal
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import zenoh
+
+from device.base import OMNI_FORCE_LIMIT, Device
+from device.errors import DeviceError, IdentificationError, PalpateError
+from device.models import make_model
+from estimation.observer import Flags, make_observer
+
+from . import protocol as P
+from .force_control import clamp_force_flag
+from .palpation import Palpation, PalpationConfig, identify_palpation
+from .session import ZenohOptions, add_zenoh_arguments, options_from_args
+from .timing import RateLoop, Samples, prepare_realtime_process
+from .watchdog import Watchdog
+
+log = logging.getLogger("palpate.slave")
+
+#: the simulator's truth is published (and scored) every this many cycles (100 Hz at 1 kHz)
+TRUTH_DECIMATION = 10
+
+
+@dataclass(frozen=True)
+class SlaveConfig:
+    """Slave parameters (SI)."""
+
+    dt: float = 1e-3
+    model: str = "rigid"
+    observer: str = "fto"
+    mapping: str = "cartesian"          # or "joint"
+    scale: float = 1.0                  # p_slave = offset + scale · p_master
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    stiffness: float = 300.0            # N/m, tracking
+    damping: float = 5.0                # N·s/m
+    normal: tuple[float, float, float] = (0.0, 0.0, -1.0)   # tissue normal, into the tissue
+    force_limit: float = 1.5            # N along the normal
+    resync_speed: float = 0.02          # m/s
+    watchdog_timeout: float = 0.015     # s (trip acted on within timeout + one period, inside 20 ms)
+    max_gap: int = 20                   # samples
+    status_period: float = 0.05         # s
+    library: str | None = None          # tissue library JSON (default: the shipped one)
+    palpation: PalpationConfig = field(default_factory=PalpationConfig)
+
+
+class ZoneRegistry:
+    """The zones explored so far: identification results, classes and comparisons."""
+
+    def __init__(self, library_path: str | None = None) -> None:
+        from importlib import resources
+
+        from classification.library import TissueLibrary
+
+        path = library_path or str(resources.files("classification") / "data" / "tissue_library.json")
+        self.library = TissueLibrary.load(path)
+        self.library_path = path
+        self.features = [f for f in ("k_l", "k_nl") if f in self.library.feature_names]
+        self.classifier = self.library.to_classifier(kind="naive", features=self.features, unknown_threshold=1e-3)
+        self.zones: list[dict] = []
+        self._results: dict[str, tuple] = {}
+        self._lock = threading.Lock()
+
+    def add(self, ident: dict, label: str | None, position, palpation_summary: dict, t: float) -> dict:
+        """Register an identification (dict of IdentificationResult) and build the reply."""
+        from classification.zones import compare_zones
+
+        lin, cub = ident["linear"], ident["cubic"]
+        x = np.array([[lin.theta[0] if f == "k_l" else cub.theta[0] for f in self.features]])
+        proba = self.classifier.predict_proba(x)[0]
+        cls = str(self.classifier.predict(x)[0])
+        with self._lock:
+            zid = f"zone-{len(self.zones) + 1}"
+            label = label or zid
+            trial = [(lin, cub)]   # one trial whose two models are merged by parameter name
+            previous = self.zones[-1] if self.zones else None
+            differs_prev = None
+            if previous is not None:
+                cmp = compare_zones(trial, self._results[previous["id"]], library=self.library, parameters=self.features)
+                differs_prev = {"zone": previous["id"], "label": previous["label"], **cmp.to_dict()}
+            named = {}  # every earlier zone the operator gave a label to
+            for z in self.zones:
+                if z["label"] != z["id"]:
+                    cmp = compare_zones(trial, self._results[z["id"]], library=self.library, parameters=self.features)
+                    named.setdefault(z["label"], []).append({"zone": z["id"], **cmp.to_dict()})
+            entry = {
+                "id": zid,
+                "label": label,
+                "t": t,
+                "position": [float(v) for v in position],
+                "class": cls,
+                "probabilities": {str(c): float(p) for c, p in zip(self.classifier.classes_, proba)},
+                "linear": _fit_dict(lin),
+                "cubic": _fit_dict(cub),
+                "differs_from_previous": differs_prev,
+                "compared_with_named": named,
+                "palpation": palpation_summary,
+            }
+            self.zones.append(entry)
+            self._results[zid] = trial
+            return entry
+
+    def listing(self) -> dict:
+        with self._lock:
+            return {"schema_version": 1, "library": self.library_path, "zones": list(self.zones)}
+
+    def compare(self, a: str, b: str) -> dict:
+        from classification.zones import compare_zones
+
+        with self._lock:
+            ids = {z["id"]: z for z in self.zones} | {z["label"]: z for z in self.zones}
+            if a not in ids or b not in ids:
+                raise KeyError(f"unknown zone {a if a not in ids else b!r}; known: {sorted(ids)}")
+            za, zb = ids[a], ids[b]
+            cmp = compare_zones(self._results[za["id"]], self._results[zb["id"]], library=self.library, parameters=self.features)
+            stat = compare_zones(self._results[za["id"]], self._results[zb["id"]], parameters=self.features)
+        return {"schema_version": 1, "a": za["id"], "b": zb["id"], "library": cmp.to_dict(), "statistical": stat.to_dict()}
+
+
+def _fit_dict(r) -> dict:
+    return {
+        "params": {n: float(v) for n, v in zip(r.parameter_names, r.theta)},
+        "stderr": {n: float(v) for n, v in zip(r.parameter_names, r.stderr)},
+        "table_units": {k: float(v) for k, v in r.as_table_units().items()},
+        "r2": float(r.r2),
+        "residual_rms_N": float(r.residual_rms),
+        "x0_m": None if r.x0 is None else float(r.x0),
+    }
+
+
+class Slave:
+    """The slave's loop and its Zenoh interface (see module docstring)."""
+
+    def __init__(self, session: zenoh.Session, keys: P.Keys, device: Device, config: SlaveConfig,
+                 sim=None, scene: dict | None = None, realtime: bool = True) -> None:
+        self.session, self.keys, self.device, self.config = session, keys, device, config
+        self.realtime = realtime
+        self.sim = sim                      # the simulator, for TRUTH only (scoring); never read by the control law
+        self.scene = scene
+        self.model = make_model(config.model, for_simulator=sim is not None)
+        self.observer = make_observer(config.observer, self.model, config.dt)
+        n = np.asarray(config.normal, dtype=float)
+        self.n = n / np.linalg.norm(n)
+        self.pal_config = replace(config.palpation, normal=tuple(self.n), force_limit=config.force_limit)
+        self.zones = ZoneRegistry(config.library)
+        self.master_in = P.Inbox(P.MsgType.MASTER_STATE, "master state")
+        self.watchdog = Watchdog(config.watchdog_timeout, config.max_gap)
+        self.mode = P.Mode.STARTING
+        self.faults = P.Fault.NONE
+        self.requests: queue.Queue = queue.Queue()
+        self.results: queue.Queue = queue.Queue()
+        self.routine: Palpation | None = None
+        self.pending_query = None
+        self.pending_label = None
+        self.setpoint = None
+        self.hold_point = None
+        self.resync_from = None
+        self.f_desired = 0.0
+        self.stats = {"cycles": 0, "watchdog_trips": 0, "safe_hold_reasons": [], "bad_commands": 0,
+                      "force_clamped_cycles": 0, "identifications": 0, "aborted_palpations": 0, "mode_changes": []}
+        self.compute = Samples()
+        self.truth_err = []  # (F̂_e − F_true)·n, scoring only
+        self._stop = threading.Event()
+
+    # ---------------------------------------------------------------- zenoh interface
+    def declare(self):
+        s, k = self.session, self.keys
+        self._subs = [s.declare_subscriber(k.master_state, self.master_in.on_sample)]
+        self.pub_state = P.Outbox(s.declare_publisher(k.slave_state, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.SLAVE_STATE)
+        self.pub_est = P.Outbox(s.declare_publisher(k.estimate, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.ESTIMATE)
+        self.pub_status = P.Outbox(s.declare_publisher(k.status), P.MsgType.STATUS)
+        self.pub_events = s.declare_publisher(k.events)
+        self.pub_truth = P.Outbox(s.declare_publisher(k.truth, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.TRUTH) if self.sim else None
+        self._qs = [
+            s.declare_queryable(k.identify, self._on_identify),
+            s.declare_queryable(k.zones, self._on_zones),
+            s.declare_queryable(k.rearm, self._on_rearm),
+        ]
+        if self.scene is not None:
+            self._qs.append(s.declare_queryable(k.scene, self._on_scene))
+        self._token = s.liveliness().declare_token(k.alive("slave"))
+
+    def undeclare(self):
+        for x in getattr(self, "_subs", []) + getattr(self, "_qs", []):
+            try:
+                x.undeclare()
+            except Exception:
+                pass
+        if getattr(self, "_token", None) is not None:
+            self._token.undeclare()
+
+    def _on_identify(self, query) -> None:
+        params = dict(query.parameters) if query.parameters else {}
+        self.requests.put(("identify", query, params))
+
+    def _on_rearm(self, query) -> None:
+        self.requests.put(("rearm", query, {}))
+
+    def _on_zones(self, query) -> None:
+        params = dict(query.parameters) if query.parameters else {}
+        try:
+            if "a" in params and "b" in params:
+                doc = self.zones.compare(params["a"], params["b"])
+            else:
+                doc = self.zones.listing()
+            query.reply(query.key_expr, json.dumps(doc).encode())
+        except (KeyError, PalpateError, ValueError) as exc:
+            query.reply_err(json.dumps({"schema_version": 1, "error": str(exc)}).encode())
+        query.drop()
+
+    def _on_scene(self, query) -> None:
+        query.reply(query.key_expr, json.dumps(self.scene).encode())
+        query.drop()
+
+    def event(self, kind: str, **payload) -> None:
+        doc = {"schema_version": 1, "type": kind, "t": P.now(), **payload}
+        try:
+            self.pub_events.put(json.dumps(doc).encode())
+        except Exception as exc:  # events are for observers; never break the loop
+            log.warning("could not publish an event: %s", exc)
+
+    # ---------------------------------------------------------------- modes
+    def set_mode(self, mode: P.Mode, why: str = "") -> None:
+        if mode != self.mode:
+            log.info("mode %s -> %s %s", self.mode.name, mode.name, f"({why})" if why else "")
+            self.stats["mode_changes"].append({"t": P.now(), "from": self.mode.name, "to": mode.name, "why": why})
+            self.mode = mode
+            self.event("mode", mode=mode.name, why=why)
+
+    def mapped_master(self, msg: P.Message) -> np.ndarray:
+        c = self.config
+        qm = msg.field("q")
+        if c.mapping == "joint":
+            return self.model.fk(qm)
+        return np.asarray(c.offset) + c.scale * self.model.fk(qm)
+
+    def track(self, q, est, p_d) -> np.ndarray:
+        """Cartesian PD + gravity with the network-independent clamps."""
+        c = self.config
+        p, J = self.model.kinematics.fk_and_J(q)
+        f = c.stiffness * (p_d - p) - c.damping * est.v
+        f, clamped = clamp_force_flag(f, self.n, c.force_limit, OMNI_FORCE_LIMIT)
+        if clamped:
+            self.stats["force_clamped_cycles"] += 1
+        return self.model.g(q) + J.T @ f
+
+    # ---------------------------------------------------------------- loop
+    def handle_requests(self, t: float, q: np.ndarray) -> None:
+        while True:
+            try:
+                kind, query, params = self.requests.get_nowait()
+            except queue.Empty:
+                return
+            if kind == "rearm":
+                msg, rx = self.master_in.latest()
+                if self.mode != P.Mode.SAFE_HOLD:
+                    reply = {"schema_version": 1, "ok": True, "message": f"not in safe-hold (mode {self.mode.name})"}
+                elif msg is None or time.monotonic() - rx > self.config.watchdog_timeout:
+                    reply = {"schema_version": 1, "ok": False, "message": "the master is not publishing: cannot re-sync"}
+                else:
+                    self.watchdog.rearm(time.monotonic(), self.master_in.stats.gaps)
+                    self.faults &= ~(P.Fault.MASTER_SILENT | P.Fault.SEQUENCE_GAP)
+                    self.start_resync(q)
+                    reply = {"schema_version": 1, "ok": True, "message": "re-armed: re-syncing to the master"}
+                query.reply(query.key_expr, json.dumps(reply).encode())
+                query.drop()
+            elif kind == "identify":
+                if self.mode != P.Mode.TELEOP or self.pending_query is not None:
+                    err = {"schema_version": 1, "ok": False,
+                           "error": f"cannot identify now: mode {self.mode.name}" + (" (an identification is running)" if self.pending_query else "")}
+                    query.reply(query.key_expr, json.dumps(err).encode())
+                    query.drop()
+                    continue
+                self.pending_query = query
+                self.pending_label = params.get("label")
+                self.routine = Palpation(self.model, self.config.dt, self.pal_config)
+                self.routine.start(t, q)
+                self.set_mode(P.Mode.PALPATING, f"identify {self.pending_label or ''}".strip())
+
+    def start_resync(self, q) -> None:
+        self.resync_from = (time.monotonic(), self.model.fk(q))
+        self.set_mode(P.Mode.RESYNC, "towards the master")
+
+    def trip(self, reason: str, fault: P.Fault) -> None:
+        self.faults |= fault
+        self.stats["watchdog_trips"] += 1
+        self.stats["safe_hold_reasons"].append(reason)
+        if self.routine is not None:  # the palpation stops where it is; safe-hold holds there
+            self.routine = None
+            if self.pending_query is not None:
+                self.results.put((self.pending_query, {"schema_version": 1, "ok": False, "error": f"safe-hold: {reason}"}))
+                self.stats["aborted_palpations"] += 1
+        self.set_mode(P.Mode.SAFE_HOLD, reason)
+
+    def cycle(self, st, est) -> np.ndarray:
+        """The control law of the current mode; returns τ (not yet applied)."""
+        t, q = st.t, st.q
+        now = time.monotonic()
+        msg, rx = self.master_in.latest()
+        healthy = self.watchdog.check(now, rx, self.master_in.stats.gaps)
+        if not healthy and self.mode not in (P.Mode.SAFE_HOLD, P.Mode.STOPPED):
+            fault = P.Fault.SEQUENCE_GAP if "lost" in self.watchdog.reason else P.Fault.MASTER_SILENT
+            self.hold_point = self.model.fk(q)
+            self.trip(self.watchdog.reason, fault)
+        if self.mode == P.Mode.STARTING:
+            if msg is not None and self.watchdog.armed:
+                self.start_resync(q)
+            else:
+                self.f_desired = 0.0
+                return self.track(q, est, self.model.fk(q) if self.setpoint is None else self.setpoint)
+        self.f_desired = 0.0
+        if self.mode == P.Mode.SAFE_HOLD:
+            if self.hold_point is None:
+                self.hold_point = self.model.fk(q)
+            return self.track(q, est, self.hold_point)
+        if self.mode == P.Mode.PALPATING:
+            tau = self.routine.step(t, q, est)
+            if self.routine.phase.value == "press" and self.routine.record.f_desired:
+                self.f_desired = self.routine.record.f_desired[-1]
+            if self.routine.finished:
+                self.finish_palpation(t, q)
+                self.start_resync(q)
+            return tau
+        target = self.mapped_master(msg) if msg is not None else self.model.fk(q)
+        if self.mode == P.Mode.RESYNC:
+            t0, p0 = self.resync_from
+            dist = float(np.linalg.norm(target - p0))
+            s = min(1.0, self.config.resync_speed * (now - t0) / dist) if dist > 1e-9 else 1.0
+            if s >= 1.0:
+                self.set_mode(P.Mode.TELEOP, "re-synced")
+            return self.track(q, est, p0 + (target - p0) * s)
+        return self.track(q, est, target)  # TELEOP
+
+    def finish_palpation(self, t: float, q: np.ndarray) -> None:
+        """Hand the record to a worker thread (identification is off the control loop)."""
+        result = self.routine.result()
+        query, label = self.pending_query, self.pending_label
+        position = result.contact_point if result.contact_point is not None else self.model.fk(q)
+        self.routine = None
+
+        def work():
+            try:
+                if not result.ok:
+                    raise IdentificationError(f"palpation aborted: {result.abort_reason}")
+                ident = identify_palpation(result)
+                entry = self.zones.add(ident, label, position, result.summary(), t)
+                reply = {"schema_version": 1, "ok": True, "zone": entry}
+                self.event("identification", zone=entry, normal=self.n.tolist(), x0=result.x0,
+                           record={k: v.tolist() for k, v in result.record.items()})
+                self.stats["identifications"] += 1
+            except (PalpateError, ValueError) as exc:
+                reply = {"schema_version": 1, "ok": False, "error": str(exc), "palpation": result.summary()}
+                self.stats["aborted_palpations"] += 1
+                self.event("fault", error=str(exc))
+            self.results.put((query, reply))
+
+        threading.Thread(target=work, name="identify", daemon=True).start()
+
+    def deliver_results(self) -> None:
+        while True:
+            try:
+                query, reply = self.results.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                query.reply(query.key_expr, json.dumps(reply).encode())
+            except Exception as exc:  # the asker may have gone
+                log.warning("could not reply to identify: %s", exc)
+            finally:
+                query.drop()
+            self.pending_query = None
+
+    def run(self, duration: float | None = None) -> None:
+        import gc
+
+        c = self.config
+        # warm up the cycle's code paths (lazy imports, first calls) before the first deadline
+        st = self.device.read()
+        est = self.observer.update(st.q, np.zeros(3), st.t)
+        self.track(st.q, est, self.model.fk(st.q))
+        self.observer.reset()
+        gc.collect()
+        gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
+        loop = RateLoop(c.dt)
+        tau_prev = np.zeros(3)
+        next_status = 0.0
+        t_end = None if duration is None else time.monotonic() + duration
+        last_echo = (0, 0.0)
+        while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            loop.wait()
+            try:
+                st = self.device.read()
+            except DeviceError as exc:
+                self.faults |= P.Fault.DEVICE
+                self.event("fault", error=str(exc))
+                log.error("device fault: %s", exc)
+                break
+            c0 = time.perf_counter()
+            est = self.observer.update(st.q, tau_prev, st.t)
+            if est.flags & (Flags.DIVERGED | Flags.NONFINITE_INPUT):
+                self.faults |= P.Fault.ESTIMATE
+            self.handle_requests(st.t, st.q)
+            tau = self.cycle(st, est)
+            if not np.all(np.isfinite(tau)):
+                self.faults |= P.Fault.BAD_COMMAND
+                self.stats["bad_commands"] += 1
+                tau = self.model.g(st.q)
+            msg, _ = self.master_in.latest()
+            if msg is not None:
+                last_echo = (msg.seq, msg.t)
+            compute = time.perf_counter() - c0
+            try:
+                tau_prev = self.device.write(tau)
+            except DeviceError as exc:
+                self.faults |= P.Fault.DEVICE
+                log.error("device fault: %s", exc)
+                break
+            c1 = time.perf_counter()
+            self.pub_state.send([*st.q.tolist(), *tau_prev.tolist(), self.f_desired])
+            self.pub_est.send([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), last_echo[0], last_echo[1]],
+                              flags=int(est.flags) & 0xFFFF)
+            if self.sim is not None and self.stats["cycles"] % TRUTH_DECIMATION == 0:
+                truth = self.sim.ground_truth()   # scoring and viewers only; never reaches the control law
+                self.pub_truth.send([*truth.force_on_env.tolist(), *truth.p.tolist()])
+                if truth.contact is not None and truth.contact.in_contact:
+                    self.truth_err.append(float(self.n @ (est.f - truth.force_on_env)))
+            self.compute.add(compute + (time.perf_counter() - c1))
+            self.deliver_results()
+            now = time.monotonic()
+            if now >= next_status:
+                next_status = now + c.status_period
+                self.pub_status.send([float(self.mode), float(self.faults), self.stats["watchdog_trips"],
+                                      self.master_in.stats.rejected, loop.overruns, len(self.zones.zones)], flags=int(self.mode))
+            self.stats["cycles"] += 1
+        self.stats["overruns"] = loop.overruns
+        self.stats["rebases"] = loop.rebases
+        self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
+        self.set_mode(P.Mode.STOPPED, "loop ended")
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def report(self) -> dict:
+        te = np.asarray(self.truth_err)
+        return {
+            "role": "slave",
+            **self.stats,
+            "final_mode": self.mode.name,
+            "faults": P.Fault(self.faults).name if self.faults else "NONE",
+            "master_inbox": asdict(self.master_in.stats),
+            "sent": {"state": self.pub_state.sent, "estimate": self.pub_est.sent, "status": self.pub_status.sent},
+            "cycle_compute_us": self.compute.summary(),
+            "estimate_vs_truth_in_contact_N": None if te.size == 0 else {"rms": float(np.sqrt(np.mean(te**2))), "n": int(te.size)},
+            "zones": self.zones.listing()["zones"],
+        }
+
+
+# ---------------------------------------------------------------- process entry
+def main(options: ZenohOptions, session_name: str, config: SlaveConfig, device_name: str = "sim", phantom: str = "three-zones",
+         seed: int = 0, duration: float | None = None, stats_path: str | None = None, device_config: str | None = None,
+         realtime: bool = True) -> int:
+    """Run the slave until SIGINT/SIGTERM or ``duration`` (s); returns an exit status."""
+    from device.registry import open_device
+    from device.sim import SimConfig
+
+    from .scenarios import get_phantom
+
+    keys = P.Keys(session_name)
+    sim = None
+    scene = None
+    if device_name in ("sim", "can-emulated"):
+        ph = get_phantom(phantom)
+        surface = ph.surface(seed)
+        q0 = tuple(make_model(config.model).kinematics.ik(surface.point_at(0.0, 0.0, -0.02)))
+        if device_name == "sim":
+            device = open_device("sim", SimConfig(dt=config.dt, mode="realtime", seed=seed, q0=q0), environments=[surface])
+            sim = device
+        else:
+            # the CAN backend against emulated MIT-mode drives on a python-can virtual bus; the drives'
+            # physics is the simulated Omni, advanced one period per command cycle (docs/can.md)
+            from device.can.emulator import emulated_omni
+            from device.sim import SimulatedOmni
+
+            sim = SimulatedOmni(SimConfig(dt=config.dt, seed=seed, q0=q0, dac_bits=None, encoder_resolution=(0.0, 0.0, 0.0)),
+                                environments=[surface])
+            device, _emulator = emulated_omni(sim=sim, threaded=False)
+        scene = ph.scene(surface, config.offset, config.scale)
+        config = replace(config, normal=tuple(surface.n))
+    else:
+        device = open_device(device_name, device_config) if device_config else open_device(device_name)
+    stop = threading.Event()
+    scheduling = prepare_realtime_process() if realtime else "default"
+    with zenoh.open(options.config()) as session:
+        slave = Slave(session, keys, device, config, sim=sim, scene=scene, realtime=realtime)
+        slave.stats["scheduling"] = scheduling
+
+        def on_signal(signum, frame):
+            slave.stop()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        slave.declare()
+        try:
+            with device:
+                slave.run(duration)
+        finally:
+            slave.undeclare()
+            stop.set()
+            if stats_path:
+                with open(stats_path, "w") as fh:
+                    json.dump(slave.report(), fh, indent=2)
+    return 0 if not (slave.faults & P.Fault.DEVICE) else 1
+
+
+def add_slave_arguments(p: argparse.ArgumentParser) -> None:
+    add_zenoh_arguments(p)
+    p.add_argument("--device", default="sim",
+                   help="sim, can (real drives: give --device-config) or can-emulated (CAN backend on emulated drives)")
+    p.add_argument("--device-config", help="backend configuration file (CAN: docs/can.md)")
+    p.add_argument("--phantom", default="three-zones", help="simulated phantom (sim device only)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated tissue and noise")
+    p.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default 1000)")
+    p.add_argument("--model", default="rigid", choices=["rigid", "paper"])
+    p.add_argument("--observer", default="fto", choices=["fto", "eso", "kalman", "ekf", "momentum"])
+    p.add_argument("--mapping", default="cartesian", choices=["cartesian", "joint"])
+    p.add_argument("--scale", type=float, default=1.0, help="motion scaling master -> slave (cartesian)")
+    p.add_argument("--offset", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"), help="m")
+    p.add_argument("--force-limit", type=float, default=1.5, help="N along the tissue normal (≤ 3.3)")
+    p.add_argument("--watchdog-ms", type=float, default=15.0, help="master silence that triggers safe-hold, ms (≤ 19)")
+    p.add_argument("--library", help="tissue library JSON (default: the one shipped with palpate)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--stats", help="write the slave's statistics (JSON) here on exit")
+    p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO priority for the control loop")
+    p.add_argument("--log-level", default="INFO")
+
+
+def run_slave(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not 100.0 <= args.rate <= 5000.0:
+        raise ValueError(f"--rate must be within 100-5000 Hz, got {args.rate}")
+    if not 1.0 <= args.watchdog_ms <= 19.0:
+        raise ValueError("--watchdog-ms must be within 1-19 ms (safe-hold within 20 ms of master silence)")
+    if not 0 < args.force_limit <= OMNI_FORCE_LIMIT:
+        raise ValueError(f"--force-limit must be in (0, {OMNI_FORCE_LIMIT}] N")
+    config = SlaveConfig(
+        dt=1.0 / args.rate, model=args.model, observer=args.observer, mapping=args.mapping, scale=args.scale,
+        offset=tuple(args.offset), force_limit=args.force_limit, watchdog_timeout=args.watchdog_ms / 1e3, library=args.library,
+    )
+    return main(options_from_args(args), args.session, config, args.device, args.phantom, args.seed, args.duration, args.stats,
+                args.device_config, not args.no_realtime)

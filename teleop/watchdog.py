@@ -1,0 +1,84 @@
+"""Watchdog on a peer's stream: sample age and sequence gaps.
+
+The receiving loop calls ``check(now, rx_time, gaps)`` every cycle with the
+receive time of the newest accepted sample and the inbox's running count of
+lost samples.  It trips (latched) when the newest sample is older than
+``timeout`` — which covers a killed peer, a frozen one (SIGSTOP) and a cut
+network alike, since all three look like silence — or when more than
+``max_gap`` samples were lost since the previous check.  Only ``rearm()``
+clears a trip.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass
+class Watchdog:
+    """Latched watchdog (times in s, monotonic clock).
+
+    Attributes
+    ----------
+    timeout : a sample older than this trips the watchdog (default 15 ms: at
+        1 kHz fifteen missing samples; with a 1 ms loop the trip is acted on
+        within timeout + 1 ms, inside the 20 ms requirement, with margin for
+        the scheduling jitter of a loaded 2-core machine)
+    max_gap : lost samples between two checks that trip it
+    arm_after : the link counts as established, and the watchdog arms, once
+        samples have kept arriving (each younger than ``timeout``) for this
+        long — so a peer's start-up hiccups do not trip it
+    """
+
+    timeout: float = 0.015
+    max_gap: int = 20
+    arm_after: float = 0.5
+
+    def __post_init__(self):
+        self.tripped = False
+        self.reason = ""
+        self.trips = 0
+        self._last_gaps = 0
+        self._started = None
+        self._first_seen = None
+        self.armed = False
+
+    def arm(self, now: float, gaps: int = 0) -> None:
+        """Start watching (first sample seen, or explicit re-arm)."""
+        self.armed = True
+        self.tripped = False
+        self.reason = ""
+        self._last_gaps = gaps
+        self._started = now
+
+    def rearm(self, now: float, gaps: int = 0) -> None:
+        self.arm(now, gaps)
+
+    def check(self, now: float, rx_time: float, gaps: int) -> bool:
+        """True while healthy; False (and latched) once tripped."""
+        if self.tripped:
+            return False
+        if not self.armed:
+            if not math.isfinite(rx_time) or now - rx_time > self.timeout:
+                self._first_seen = None          # not (or no longer) streaming: start over
+            elif self._first_seen is None:
+                self._first_seen = now
+            elif now - self._first_seen >= self.arm_after:
+                self.arm(now, gaps)
+            return True
+        age = now - rx_time
+        if age > self.timeout:
+            self._trip(f"no sample for {age * 1e3:.1f} ms (timeout {self.timeout * 1e3:.0f} ms)")
+            return False
+        lost = gaps - self._last_gaps
+        self._last_gaps = gaps
+        if lost > self.max_gap:
+            self._trip(f"{lost} samples lost at once (limit {self.max_gap})")
+            return False
+        return True
+
+    def _trip(self, reason: str) -> None:
+        self.tripped = True
+        self.reason = reason
+        self.trips += 1

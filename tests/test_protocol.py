@@ -1,0 +1,111 @@
+"""The wire protocol: exact layout, round trips, and hostile input (hypothesis)."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from device.errors import ProtocolError
+from teleop.protocol import COUNTS, HEADER_SIZE, LAYOUT, Inbox, Keys, MsgType, decode, encode
+
+
+def _values(msg_type):
+    """Valid values for a type: each block within its range."""
+    blocks = [st.lists(st.floats(-0.99 * lim, 0.99 * lim, allow_nan=False), min_size=n, max_size=n)
+              for _, n, lim in LAYOUT[msg_type]]
+    return st.tuples(*blocks).map(lambda bs: [x for b in bs for x in b])
+
+
+@st.composite
+def messages(draw):
+    t = draw(st.sampled_from(list(MsgType)))
+    return t, draw(st.integers(0, 2**32 - 1)), draw(st.floats(-1e9, 1e9, allow_nan=False)), draw(_values(t)), draw(st.integers(0, 2**16 - 1))
+
+
+@given(messages())
+@settings(max_examples=300, deadline=None)
+def test_encode_decode_round_trip(m):
+    t, seq, ts, vals, flags = m
+    data = encode(t, seq, ts, vals, flags)
+    assert len(data) == HEADER_SIZE + 8 * COUNTS[t]
+    msg = decode(data, t)
+    assert (msg.type, msg.seq, msg.t, msg.flags) == (t, seq, ts, flags)
+    assert np.array_equal(msg.values, np.array(vals, dtype=float))
+
+
+def test_exact_byte_layout():
+    data = encode(MsgType.SLAVE_STATE, 7, 1.5, [0.1, 0.2, -0.3, 0.01, 0.02, 0.03, 0.9], flags=3)
+    assert data[:2] == b"PL" and data[2] == 1 and data[3] == 2
+    assert struct.unpack_from("<IdHH", data, 4) == (7, 1.5, 7, 3)
+    assert struct.unpack_from("<7d", data, 20) == (0.1, 0.2, -0.3, 0.01, 0.02, 0.03, 0.9)
+    assert decode(data).field("f_desired")[0] == 0.9
+
+
+@given(st.binary(max_size=200))
+@settings(max_examples=500, deadline=None)
+def test_arbitrary_bytes_never_raise_anything_but_protocol_errors(data):
+    try:
+        decode(data)
+    except ProtocolError:
+        pass
+
+
+@given(messages(), st.data())
+@settings(max_examples=300, deadline=None)
+def test_corrupted_messages_are_rejected_with_a_reason(m, data):
+    t, seq, ts, vals, flags = m
+    raw = bytearray(encode(t, seq, ts, vals, flags))
+    how = data.draw(st.sampled_from(["truncate", "extend", "magic", "version", "type", "count", "nan", "range"]))
+    if how == "truncate":
+        raw = raw[: data.draw(st.integers(0, len(raw) - 1))]
+    elif how == "extend":
+        raw += b"\x00" * data.draw(st.integers(1, 16))
+    elif how == "magic":
+        raw[0] ^= 0xFF
+    elif how == "version":
+        raw[2] = data.draw(st.integers(2, 255))
+    elif how == "type":
+        raw[3] = data.draw(st.integers(7, 255))
+    elif how == "count":
+        struct.pack_into("<H", raw, 16, COUNTS[t] + data.draw(st.integers(1, 5)))
+    elif how == "nan":
+        struct.pack_into("<d", raw, HEADER_SIZE + 8 * data.draw(st.integers(0, COUNTS[t] - 1)), float("nan"))
+    elif how == "range":
+        struct.pack_into("<d", raw, HEADER_SIZE, 1e300)
+    with pytest.raises(ProtocolError):
+        decode(bytes(raw), t)
+
+
+def test_inbox_counts_rejections_and_drops_stale_samples():
+    box = Inbox(MsgType.MASTER_STATE)
+    ok = lambda seq: encode(MsgType.MASTER_STATE, seq, 1.0, np.zeros(9))
+    box.on_bytes(ok(10))
+    box.on_bytes(ok(9))           # reordered: dropped
+    box.on_bytes(ok(10))          # duplicate: dropped
+    box.on_bytes(b"garbage")      # rejected
+    box.on_bytes(encode(MsgType.ESTIMATE, 11, 1.0, np.zeros(14)))  # wrong type for this key
+    box.on_bytes(ok(13))          # accepted, two lost
+    msg, _ = box.latest()
+    s = box.stats
+    assert msg.seq == 13 and s.accepted == 2 and s.stale == 2 and s.rejected == 2 and s.gaps == 2
+    assert set(s.reasons) and all(isinstance(k, str) for k in s.reasons)
+
+
+@given(st.lists(st.binary(max_size=120), max_size=30))
+@settings(max_examples=100, deadline=None)
+def test_inbox_never_raises_on_hostile_streams(chunks):
+    box = Inbox(MsgType.ESTIMATE)
+    for c in chunks:
+        box.on_bytes(c)
+    assert box.stats.received == len(chunks)
+
+
+def test_session_names_are_validated():
+    assert Keys("lab-1").estimate == "palpate/lab-1/slave/estimate"
+    for bad in ("", "a/b", "x*", "has space"):
+        with pytest.raises(ProtocolError):
+            Keys(bad).estimate
