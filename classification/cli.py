@@ -89,18 +89,50 @@ def _x0_arg(text: str | None):
 
 def add_identify_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Arguments of ``palpate identify``."""
-    parser.add_argument("csv", help="phantom compression file (.csv/.csv.gz) or t,x,v,f recording")
+    parser.add_argument("csv", help="phantom compression file (.csv/.csv.gz), t,x,v,f recording, or an MCAP"
+                                    " session recording (.mcap: the palpations of its identification events)")
+    parser.add_argument("--palpation", type=int, metavar="K",
+                        help=".mcap input: only the K-th palpation (0-based; default all)")
     parser.add_argument("--model", default="both",
                         help="linear, cubic, both (default), linear+cubic, linear-elastic, cubic-elastic,"
                              " hunt-crossley:N")
     parser.add_argument("--window", metavar="LO,HI", help="indentation window after contact, mm")
     parser.add_argument("--time-window", metavar="T0,T1", help="time window, s")
-    parser.add_argument("--discard", type=float, default=0.0, help="seconds of transient removed (default 0)")
-    parser.add_argument("--x0", help="contact point: auto (default: fit, else detect), fit, detect, or mm")
+    parser.add_argument("--discard", type=float, default=None,
+                        help="seconds of transient removed (default 0; .mcap: the recorded palpation's transient)")
+    parser.add_argument("--x0", help="contact point: auto (default: fit, else detect), fit, detect, or mm"
+                                     " (.mcap default: the contact point the palpation detected)")
     parser.add_argument("--contact-threshold", type=float, default=0.05,
                         help="force above which a sample is in contact, N (default 0.05)")
     parser.add_argument("--json", metavar="OUT", help="write the results as JSON")
     return parser
+
+
+def _identify_inputs(args: argparse.Namespace, load_recording) -> list:
+    """(record, contact point or None, transient or None) per input of ``identify``.
+
+    A ``.mcap`` session recording gives one record per palpation
+    (:func:`teleop.recording.palpation_records_from_recording`) with the
+    contact point and transient of the palpation; other files one record.
+    """
+    if not str(args.csv).lower().endswith(".mcap"):
+        if args.palpation is not None:
+            raise ConfigError("--palpation applies to .mcap session recordings only")
+        return [(load_recording(args.csv), None, None)]
+    from teleop.recording import palpation_records_from_recording
+
+    from .phantoms import Recording
+
+    pals = palpation_records_from_recording(args.csv)
+    if not pals:
+        raise DataFormatError(f"{args.csv}: the recording has no identification event (no palpation record)")
+    if args.palpation is not None:
+        if not 0 <= args.palpation < len(pals):
+            raise ConfigError(f"--palpation {args.palpation}: {args.csv} holds palpations 0..{len(pals) - 1}")
+        pals = [pals[args.palpation]]
+    return [(Recording(p.record["t"], p.record["x"], p.record["v"], p.record["f"], f"{Path(args.csv).stem}#{p.index} ({p.name})",
+                       {"format": "mcap identification event", "zone": str(p.zone.get("id", ""))}), p.x0, p.transient)
+            for p in pals]
 
 
 def run_identify(args: argparse.Namespace) -> int:
@@ -110,28 +142,36 @@ def run_identify(args: argparse.Namespace) -> int:
     from .phantoms import load_recording
 
     try:
-        rec = load_recording(args.csv)
+        inputs = _identify_inputs(args, load_recording)
         models = ["linear", "cubic"] if args.model == "both" else [args.model]
         window = tuple(v * 1e-3 for v in _pair_mm(args.window, "--window")) if args.window else None
         tw = _pair_mm(args.time_window, "--time-window") if args.time_window else None
-        x0 = _x0_arg(args.x0)
-        results = [identify(rec.x, rec.v, rec.f, m, x0=x0, t=rec.t, discard=args.discard, window=window,
-                            time_window=tw, contact_threshold=args.contact_threshold) for m in models]
+        x0_arg = _x0_arg(args.x0)
+        runs = []
+        for rec, x0_rec, discard_rec in inputs:
+            x0 = x0_arg if args.x0 is not None or x0_rec is None else x0_rec
+            discard = args.discard if args.discard is not None else (discard_rec or 0.0)
+            runs.append((rec, [identify(rec.x, rec.v, rec.f, m, x0=x0, t=rec.t, discard=discard, window=window,
+                                        time_window=tw, contact_threshold=args.contact_threshold) for m in models]))
     except (PalpateError, OSError) as exc:
         return _fail("identify", exc)
-    print(f"{rec.name}: {rec.t.size} samples ({rec.metadata.get('format', '?')} format)")
-    for r in results:
-        table = r.as_table_units()
-        print(f"model {r.model}: N = {r.n_samples}, R² = {r.r2:.5f}, residual rms = {r.residual_rms:.4g} N,"
-              f" cond = {r.condition_number:.3g}, x0 = {r.x0 * 1e3:.4f} mm ({r.x0_method})")
-        for j, name in enumerate(r.parameter_names):
-            tu = get_model(r.model).table_units[j]
-            print(f"  {name:>7} = {r.theta[j]:.6g} ± {r.stderr[j]:.3g} {r.units[j]}"
-                  f"   ({table[name]:.6g} {tu})")
-        for w in r.warnings:
-            print(f"  warning: {w}")
+    for rec, results in runs:
+        print(f"{rec.name}: {rec.t.size} samples ({rec.metadata.get('format', '?')} format)")
+        for r in results:
+            table = r.as_table_units()
+            print(f"model {r.model}: N = {r.n_samples}, R² = {r.r2:.5f}, residual rms = {r.residual_rms:.4g} N,"
+                  f" cond = {r.condition_number:.3g}, x0 = {r.x0 * 1e3:.4f} mm ({r.x0_method})")
+            for j, name in enumerate(r.parameter_names):
+                tu = get_model(r.model).table_units[j]
+                print(f"  {name:>7} = {r.theta[j]:.6g} ± {r.stderr[j]:.3g} {r.units[j]}"
+                      f"   ({table[name]:.6g} {tu})")
+            for w in r.warnings:
+                print(f"  warning: {w}")
     if args.json:
-        out = {"source": str(args.csv), "name": rec.name, "results": [r.to_dict() for r in results]}
+        docs = [{"source": str(args.csv), "name": rec.name, "results": [r.to_dict() for r in results]}
+                for rec, results in runs]
+        # one trial keeps the format `palpate classify` reads; several palpations of a recording are listed
+        out = docs[0] if len(docs) == 1 else {"source": str(args.csv), "palpations": docs}
         try:
             Path(args.json).write_text(json.dumps(out, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
         except OSError as exc:

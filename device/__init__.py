@@ -1,5 +1,5 @@
 """palpate's device layer: the Omni's kinematics and dynamics, the device
-interface and its backends (the simulated Omni now, CAN motors later), and
+interface and its backends (the simulated Omni, and MIT-mode CAN drives in device/can/, docs/can.md), and
 the tissue phantoms the simulator presses on."""
 
 from .base import OMNI_FORCE_LIMIT, Device, JointState

@@ -21,7 +21,7 @@ period (τ and q held).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -150,6 +150,21 @@ class FiniteTimeObserver(Observer):
             self.state, tau_e, pd = fto_step(self.state, q, tau, self.model, self.gains, h)
             pd_all = pd_all and pd
         return self.state.q1, self.state.q2, tau_e, Flags.OK if pd_all else Flags.H_NOT_PD
+
+    def update(self, q, tau, t: float | None = None):
+        est = super().update(q, tau, t)
+        if self.state is not None:
+            est = replace(est, zeta=self.state.zeta)
+            self._last = est
+        return est
+
+    def resume(self, q_hat, qd_hat, zeta, t: float | None = None) -> None:
+        """Continue from a published state (q̂, q̂̇, ζ̂): the next :meth:`update` computes
+        bit for bit what the observer that published it computed (tests/test_recording.py)."""
+        self.state = FTOState(np.asarray(q_hat, float).copy(), np.asarray(qd_hat, float).copy(), np.asarray(zeta, float).copy())
+        self.initialised = True
+        if t is not None:
+            self.t = float(t)
 
     def params(self) -> dict:
         g = self.gains

@@ -63,6 +63,7 @@ class Estimate:
     v: np.ndarray       # v̂ = J q̂̇, m/s, base frame
     f: np.ndarray       # F̂_e = J⁻ᵀ τ̂_e, N, force the tip exerts on the environment
     flags: Flags = Flags.OK
+    zeta: np.ndarray | None = None   # FTO/ESO disturbance state ζ̂ (rad/s²), for resuming; None for other observers
 
     @property
     def ok(self) -> bool:

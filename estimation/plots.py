@@ -125,3 +125,93 @@ def tuning_curves(tuning: dict, path):
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def session_force_figure(t, path, *, f_desired=None, f_true=None, estimates: dict | None = None,
+                         reflected: dict | None = None, title: str = "", true_label: str = "true (simulator)"):
+    """Normal forces of a teleoperation session vs time (top) and errors (bottom).
+
+    Like :func:`force_figure`, plus the force reflected to the operator's hand.
+
+    Parameters
+    ----------
+    t : (N,) s
+    path : output PNG
+    f_desired : (N,) N or None       NaN where no force is commanded
+    f_true : (N,) N or None          true normal force (simulation) or a sensor's
+    estimates : {label: (N,) N}      estimated normal forces
+    reflected : {label: (N,) N}      reflected forces, as the normal force they stand for
+    """
+    plt = _plt()
+    estimates = estimates or {}
+    reflected = reflected or {}
+    fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    if f_desired is not None:
+        ax.plot(t, f_desired, "k--", lw=1.2, label="desired $F_d$")
+    if f_true is not None:
+        ax.plot(t, f_true, "k", lw=1.6, label=true_label)
+    for label, f in estimates.items():
+        ax.plot(t, f, lw=1.0, label=f"estimated ({label})")
+    for label, f in reflected.items():
+        ax.plot(t, f, lw=0.9, alpha=0.8, label=label)
+    ax.set_ylabel("normal force (N)")
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=10)
+    if f_true is not None:
+        if f_desired is not None:
+            ax_e.plot(t, f_desired - f_true, "k--", lw=1.0, label="tracking error $F_d - F$")
+        for label, f in estimates.items():
+            ax_e.plot(t, f - f_true, lw=0.9, label=f"estimation error ({label})")
+        ax_e.legend(loc="upper right", fontsize=7, ncol=2)
+    elif f_desired is not None and estimates:
+        for label, f in estimates.items():
+            ax_e.plot(t, f_desired - f, lw=0.9, label=f"tracking error $F_d - \\hat F$ ({label})")
+        ax_e.legend(loc="upper right", fontsize=7, ncol=2)
+    ax_e.set_ylabel("error (N)")
+    ax_e.set_xlabel("time (s)")
+    ax_e.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def identification_fit_figure(t, delta, f, fits: dict, path, title: str = "", excluded=None):
+    """A palpation's data and fitted force laws: f vs indentation (left) and vs time (right).
+
+    Parameters
+    ----------
+    t : (N,) s                      time since contact
+    delta : (N,) m                  indentation x − x0
+    f : (N,) N                      measured (estimated) normal force
+    fits : {label: (N,) N}          each model's force at the data's (δ, v)
+    excluded : (N,) bool, optional  samples not used by the fit (transient), drawn in grey
+    """
+    plt = _plt()
+    t, d_mm, f = np.asarray(t, float), np.asarray(delta, float) * 1e3, np.asarray(f, float)
+    used = np.ones(t.size, bool) if excluded is None else ~np.asarray(excluded, bool)
+    fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(10, 4))
+    if np.any(~used):
+        ax.plot(d_mm[~used], f[~used], ".", ms=2, color="0.7", label="data (not fitted)")
+        ax_t.plot(t[~used], f[~used], ".", ms=2, color="0.7")
+    ax.plot(d_mm[used], f[used], ".", ms=2, color="k", label="data")
+    ax_t.plot(t[used], f[used], ".", ms=2, color="k", label="data")
+    for label, fh in fits.items():
+        fh = np.asarray(fh, float)
+        ax.plot(d_mm[used], fh[used], lw=1.4, label=label)
+        ax_t.plot(t[used], fh[used], lw=1.4, label=label)
+    ax.set_xlabel("indentation δ (mm)")
+    ax.set_ylabel("normal force (N)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax_t.set_xlabel("time since contact (s)")
+    ax_t.set_ylabel("normal force (N)")
+    ax_t.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

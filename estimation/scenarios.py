@@ -14,7 +14,6 @@ and light normal damping on a model-free velocity estimate.  The tip starts
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 

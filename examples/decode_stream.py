@@ -21,7 +21,7 @@ HEADER = struct.Struct("<2sBBIdHH")   # magic, version, type, seq, t, n, flags: 
 TYPES = {
     1: ("MASTER_STATE", [("q", 3), ("qd", 3), ("f_reflected", 3)]),
     2: ("SLAVE_STATE", [("q", 3), ("tau", 3), ("f_desired", 1)]),
-    3: ("ESTIMATE", [("f", 3), ("v", 3), ("tau_e", 3), ("qd", 3), ("echo_seq", 1), ("echo_t", 1)]),
+    3: ("ESTIMATE", [("f", 3), ("v", 3), ("tau_e", 3), ("qd", 3), ("echo_seq", 1), ("echo_t", 1), ("q_hat", 3), ("zeta", 3)]),
     4: ("STATUS", [("mode", 1), ("faults", 1), ("watchdog_trips", 1), ("rejected", 1), ("overruns", 1), ("zones", 1)]),
     5: ("TRUTH", [("f_true", 3), ("p_tip", 3)]),
     6: ("HAND", [("p_goal", 3), ("stiffness", 1), ("damping", 1), ("grip", 1)]),

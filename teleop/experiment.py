@@ -442,8 +442,6 @@ def calibrate_silicones(out_path, trials: int = 8, iterations: int = 3, seed: in
 
     Writes the JSON that :func:`device.materials.silicone_laws` reads.
     """
-    from dataclasses import replace
-
     from device.materials import silicone_laws
     from device.tissue import CubicLaw, Material
 

@@ -45,6 +45,7 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
         reply = v.get("reply", {})
         z = reply.get("zone") if reply.get("ok") else None
         d = (z or {}).get("differs_from_previous")
+        named = ((z or {}).get("compared_with_named") or {}).get(v["label"]) or []
         zones.append({
             "label": v["label"],
             "material_truth": v["material_truth"],
@@ -59,6 +60,8 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
             "b_nl_Ns_per_mm": z["cubic"]["table_units"]["b_nl"] if z else None,
             "stderr": {"linear": z["linear"]["stderr"], "cubic": z["cubic"]["stderr"]} if z else None,
             "differs_from_previous": None if not d else {"previous": d["label"], "differs": d["differs"], "probability": d.get("probability")},
+            "differs_from_earlier_visit": None if not named else {"zone": named[-1]["zone"], "differs": named[-1]["differs"],
+                                                                  "probability": named[-1].get("probability")},
             "felt_peak_reflected_N": v.get("felt_peak_reflected_N"),
             "identify_seconds": v.get("identify_seconds"),
         })
@@ -102,6 +105,9 @@ def print_summary(report: dict, stream=sys.stdout) -> None:
         d = z["differs_from_previous"]
         dtxt = "–" if d is None else f"{'yes' if d['differs'] else 'no'} vs {d['previous']} (P={d['probability']:.2f})"
         mark = "" if z["correct"] else "  (wrong)"
+        e = z.get("differs_from_earlier_visit")
+        if e is not None:
+            mark += f"; same zone as {e['zone']}: {'differs' if e['differs'] else 'same tissue'} (P={e['probability']:.2f})"
         w(f"{z['label']:5s} {z['material_truth']:15s} {z['class']:15s} {z['probability']:6.3f} {z['k_l_N_per_mm']:9.4f} "
           f"{z['k_nl_N_per_mm3']:11.4f} {dtxt:>22s}{mark}\n")
     t = report["teleop"]

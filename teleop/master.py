@@ -26,9 +26,7 @@ With the simulated device, the operator's hand is a spring–damper
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import signal
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -43,7 +41,8 @@ from estimation.differentiator import FilteredDifferentiator
 
 from . import protocol as P
 from .session import ZenohOptions, add_zenoh_arguments, options_from_args
-from .timing import RateLoop, Samples, prepare_realtime_process
+from .process import serve
+from .timing import RateLoop, Samples
 
 log = logging.getLogger("palpate.master")
 
@@ -75,10 +74,8 @@ def fade_factor(age: float, start: float, end: float) -> float:
 
 
 class Master:
-    def __init__(self, session: zenoh.Session, keys: P.Keys, device: Device, config: MasterConfig, hand=None,
-                 realtime: bool = True) -> None:
+    def __init__(self, session: zenoh.Session, keys: P.Keys, device: Device, config: MasterConfig, hand=None) -> None:
         self.session, self.keys, self.device, self.config = session, keys, device, config
-        self.realtime = realtime
         self.hand = hand
         self.model = make_model(config.model, for_simulator=True)
         self.est_in = P.Inbox(P.MsgType.ESTIMATE, "slave estimate")
@@ -229,25 +226,8 @@ def main(options: ZenohOptions, session_name: str, config: MasterConfig, device_
         device = open_device("sim", SimConfig(dt=config.dt, mode="realtime", seed=seed + 1, q0=tuple(q0)), environments=[hand])
     else:
         device = open_device(device_name, device_config) if device_config else open_device(device_name)
-    scheduling = prepare_realtime_process() if realtime else "default"
-    with zenoh.open(options.config()) as session:
-        master = Master(session, keys, device, config, hand=hand, realtime=realtime)
-        master.stats["scheduling"] = scheduling
-
-        def on_signal(signum, frame):
-            master.stop()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-        master.declare()
-        try:
-            with device:
-                master.run(duration)
-        finally:
-            master.undeclare()
-            if stats_path:
-                with open(stats_path, "w") as fh:
-                    json.dump(master.report(), fh, indent=2)
+    serve(options, lambda session: Master(session, keys, device, config, hand=hand), device, duration,
+          stats_path, realtime)
     return 0
 
 

@@ -51,7 +51,7 @@ log = logging.getLogger("palpate.protocol")
 class MsgType(enum.IntEnum):
     MASTER_STATE = 1   # q(3) rad, qd(3) rad/s, f_reflected(3) N (force the master applies to the hand)
     SLAVE_STATE = 2    # q(3) rad, tau(3) N·m applied this cycle, f_desired N (palpation; 0 otherwise)
-    ESTIMATE = 3       # f(3) N, v(3) m/s, tau_e(3) N·m, qd(3) rad/s, echo_seq, echo_t  (flags: estimation Flags)
+    ESTIMATE = 3       # f(3) N, v(3) m/s, tau_e(3) N·m, qd(3) rad/s, echo_seq, echo_t, q_hat(3) rad, zeta(3) rad/s²  (flags: Flags)
     STATUS = 4         # mode, faults, watchdog_trips, rejected, overruns, zone_count  (flags: mode)
     TRUTH = 5          # simulation only: f_true(3) N, p_tip(3) m
     HAND = 6           # operator: p_goal(3) m (master frame), stiffness N/m, damping N·s/m, grip (0/1)
@@ -61,7 +61,8 @@ class MsgType(enum.IntEnum):
 LAYOUT: dict[MsgType, tuple[tuple[str, int, float], ...]] = {
     MsgType.MASTER_STATE: (("q", 3, 10.0), ("qd", 3, 200.0), ("f_reflected", 3, 50.0)),
     MsgType.SLAVE_STATE: (("q", 3, 10.0), ("tau", 3, 50.0), ("f_desired", 1, 50.0)),
-    MsgType.ESTIMATE: (("f", 3, 1e3), ("v", 3, 100.0), ("tau_e", 3, 1e3), ("qd", 3, 200.0), ("echo_seq", 1, 2.0**32), ("echo_t", 1, 1e12)),
+    MsgType.ESTIMATE: (("f", 3, 1e3), ("v", 3, 100.0), ("tau_e", 3, 1e3), ("qd", 3, 200.0), ("echo_seq", 1, 2.0**32), ("echo_t", 1, 1e12),
+                       ("q_hat", 3, 10.0), ("zeta", 3, 1e7)),
     MsgType.STATUS: (("mode", 1, 16.0), ("faults", 1, 2.0**32), ("watchdog_trips", 1, 1e12), ("rejected", 1, 1e12),
                      ("overruns", 1, 1e12), ("zones", 1, 1e9)),
     MsgType.TRUTH: (("f_true", 3, 1e4), ("p_tip", 3, 10.0)),
@@ -227,16 +228,19 @@ def decode(data: bytes | bytearray | memoryview, expect: MsgType | None = None) 
         raise ProtocolError(f"{mtype.name} with {n} values must be {HEADER_SIZE + 8 * n} bytes, got {len(data)}")
     if not math.isfinite(t):
         raise ProtocolError(f"sender timestamp {t} is not finite")
-    values = np.frombuffer(data, dtype="<f8", count=n, offset=HEADER_SIZE).astype(float)
-    if not np.all(np.isfinite(values)):
-        bad = [i for i, v in enumerate(values) if not math.isfinite(v)]
-        raise ProtocolError(f"{mtype.name} has non-finite values at positions {bad}")
+    vals = _PACKERS[mtype].unpack_from(data, HEADER_SIZE)
+    isfinite = math.isfinite
     i = 0
     for name, size, limit in LAYOUT[mtype]:
-        block = values[i : i + size]
-        if np.any(np.abs(block) > limit):
-            raise ProtocolError(f"{mtype.name}.{name} = {block.tolist()} is out of range (|x| ≤ {limit:g})")
+        for j in range(i, i + size):
+            v = vals[j]
+            if not isfinite(v):
+                bad = [k for k, x in enumerate(vals) if not isfinite(x)]
+                raise ProtocolError(f"{mtype.name} has non-finite values at positions {bad}")
+            if v > limit or v < -limit:
+                raise ProtocolError(f"{mtype.name}.{name} = {list(vals[i:i + size])} is out of range (|x| ≤ {limit:g})")
         i += size
+    values = np.array(vals)
     return Message(mtype, seq, t, values, flags)
 
 

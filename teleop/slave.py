@@ -33,9 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import queue
-import signal
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -52,7 +50,8 @@ from . import protocol as P
 from .force_control import clamp_force_flag
 from .palpation import Palpation, PalpationConfig, identify_palpation
 from .session import ZenohOptions, add_zenoh_arguments, options_from_args
-from .timing import RateLoop, Samples, prepare_realtime_process
+from .process import serve
+from .timing import RateLoop, Samples
 from .watchdog import Watchdog
 
 log = logging.getLogger("palpate.slave")
@@ -171,9 +170,8 @@ class Slave:
     """The slave's loop and its Zenoh interface (see module docstring)."""
 
     def __init__(self, session: zenoh.Session, keys: P.Keys, device: Device, config: SlaveConfig,
-                 sim=None, scene: dict | None = None, realtime: bool = True) -> None:
+                 sim=None, scene: dict | None = None) -> None:
         self.session, self.keys, self.device, self.config = session, keys, device, config
-        self.realtime = realtime
         self.sim = sim                      # the simulator, for TRUTH only (scoring); never read by the control law
         self.scene = scene
         self.model = make_model(config.model, for_simulator=sim is not None)
@@ -218,6 +216,12 @@ class Slave:
         if self.scene is not None:
             self._qs.append(s.declare_queryable(k.scene, self._on_scene))
         self._token = s.liveliness().declare_token(k.alive("slave"))
+
+    def announce(self) -> None:
+        """A config event: what an offline re-run needs to reproduce this slave's estimates."""
+        self.event("config", dt=self.config.dt, model=self.model.name, model_params=self.model.params.tolist(),
+                   observer=self.observer.name, observer_params=self.observer.params(), normal=self.n.tolist(),
+                   force_limit=self.config.force_limit, library=self.zones.library_path)
 
     def undeclare(self):
         for x in getattr(self, "_subs", []) + getattr(self, "_qs", []):
@@ -384,7 +388,8 @@ class Slave:
                 ident = identify_palpation(result)
                 entry = self.zones.add(ident, label, position, result.summary(), t)
                 reply = {"schema_version": 1, "ok": True, "zone": entry}
-                self.event("identification", zone=entry, normal=self.n.tolist(), x0=result.x0,
+                self.event("identification", zone=entry, normal=self.n.tolist(), x0=result.x0, transient=result.transient,
+                           t_contact=result.t_contact, t_contact_clock="slave device time (s)",
                            record={k: v.tolist() for k, v in result.record.items()})
                 self.stats["identifications"] += 1
             except (PalpateError, ValueError) as exc:
@@ -418,6 +423,7 @@ class Slave:
         est = self.observer.update(st.q, np.zeros(3), st.t)
         self.track(st.q, est, self.model.fk(st.q))
         self.observer.reset()
+        self.announce()
         gc.collect()
         gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
         loop = RateLoop(c.dt)
@@ -456,8 +462,9 @@ class Slave:
                 break
             c1 = time.perf_counter()
             self.pub_state.send([*st.q.tolist(), *tau_prev.tolist(), self.f_desired])
-            self.pub_est.send([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), last_echo[0], last_echo[1]],
-                              flags=int(est.flags) & 0xFFFF)
+            zeta = est.zeta.tolist() if est.zeta is not None else [0.0, 0.0, 0.0]
+            self.pub_est.send([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), last_echo[0], last_echo[1],
+                               *est.q.tolist(), *zeta], flags=int(est.flags) & 0xFFFF)
             if self.sim is not None and self.stats["cycles"] % TRUTH_DECIMATION == 0:
                 truth = self.sim.ground_truth()   # scoring and viewers only; never reaches the control law
                 self.pub_truth.send([*truth.force_on_env.tolist(), *truth.p.tolist()])
@@ -527,27 +534,8 @@ def main(options: ZenohOptions, session_name: str, config: SlaveConfig, device_n
         config = replace(config, normal=tuple(surface.n))
     else:
         device = open_device(device_name, device_config) if device_config else open_device(device_name)
-    stop = threading.Event()
-    scheduling = prepare_realtime_process() if realtime else "default"
-    with zenoh.open(options.config()) as session:
-        slave = Slave(session, keys, device, config, sim=sim, scene=scene, realtime=realtime)
-        slave.stats["scheduling"] = scheduling
-
-        def on_signal(signum, frame):
-            slave.stop()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-        slave.declare()
-        try:
-            with device:
-                slave.run(duration)
-        finally:
-            slave.undeclare()
-            stop.set()
-            if stats_path:
-                with open(stats_path, "w") as fh:
-                    json.dump(slave.report(), fh, indent=2)
+    slave = serve(options, lambda session: Slave(session, keys, device, config, sim=sim, scene=scene),
+                  device, duration, stats_path, realtime)
     return 0 if not (slave.faults & P.Fault.DEVICE) else 1
 
 

@@ -87,7 +87,7 @@ def test_inbox_counts_rejections_and_drops_stale_samples():
     box.on_bytes(ok(9))           # reordered: dropped
     box.on_bytes(ok(10))          # duplicate: dropped
     box.on_bytes(b"garbage")      # rejected
-    box.on_bytes(encode(MsgType.ESTIMATE, 11, 1.0, np.zeros(14)))  # wrong type for this key
+    box.on_bytes(encode(MsgType.ESTIMATE, 11, 1.0, np.zeros(20)))  # wrong type for this key
     box.on_bytes(ok(13))          # accepted, two lost
     msg, _ = box.latest()
     s = box.stats

@@ -233,13 +233,13 @@ def test_hostile_messages_are_rejected_and_the_decoder_example_reads_the_stream(
     with Harness(tmp_path, f"hostile-{os.getpid()}") as h:
         h.ensure_teleop()
         rng = np.random.default_rng(7)
-        bad = h.z.declare_publisher(h.keys.master_state)
+        bad = h.z.declare_publisher(h.keys.master_state, congestion_control=zenoh.CongestionControl.BLOCK)
         for i in range(200):
             kind = i % 4
             if kind == 0:
                 payload = rng.bytes(int(rng.integers(0, 120)))
             elif kind == 1:
-                payload = P.encode(P.MsgType.ESTIMATE, i, 0.0, np.zeros(14))      # wrong type for the key
+                payload = P.encode(P.MsgType.ESTIMATE, i, 0.0, np.zeros(20))      # wrong type for the key
             elif kind == 2:
                 raw = bytearray(P.encode(P.MsgType.MASTER_STATE, 2**31, 0.0, np.zeros(9)))
                 raw[20:28] = b"\x00\x00\x00\x00\x00\x00\xf8\x7f"                   # NaN
@@ -250,7 +250,7 @@ def test_hostile_messages_are_rejected_and_the_decoder_example_reads_the_stream(
             time.sleep(0.002)
         time.sleep(0.5)
         status, _ = h.status.latest()
-        assert status.field("rejected")[0] >= 150                  # counted (the rest are stale or lost)
+        assert status.field("rejected")[0] == 150                  # every malformed sample counted; the 50 stale ones dropped
         assert h.mode() == P.Mode.TELEOP                           # the control loop did not notice
         n0 = len(h.estimates)
         time.sleep(0.3)
