@@ -46,6 +46,7 @@ def main() -> None:
     slave.pub_est = P.Outbox(null, P.MsgType.ESTIMATE)
     slave.pub_events = null
     compute = Samples()
+    paced = Samples()
     tau_prev = np.zeros(3)
     with sim:
         for k in range(args.cycles):
@@ -62,9 +63,26 @@ def main() -> None:
                                 *est.q.tolist(), *est.zeta.tolist()])
             if k >= 500:
                 compute.add((c1 - c0) + (time.perf_counter() - c2))
-    s = compute.summary()
-    print(f"slave cycle compute, hot loop (mode {slave.mode.name}): p50 {s['p50']:.1f} µs  p90 {s['p90']:.1f}  "
-          f"p99 {s['p99']:.1f}  max {s['max']:.1f}  (n {s['n']})")
+        # the same cycles paced at 1 kHz by sleeping (no other process, no Zenoh)
+        t0 = time.monotonic()
+        for k in range(args.cycles, args.cycles + 3000):
+            deadline = t0 + (k - args.cycles + 1) * 1e-3
+            now = time.monotonic()
+            if deadline > now:
+                time.sleep(deadline - now)
+            slave.master_in.on_bytes(P.encode(P.MsgType.MASTER_STATE, k, P.now(), [*q0, 0, 0, 0, 0, 0, 0]))
+            st = sim.read()
+            c0 = time.perf_counter()
+            est = slave.observer.update(st.q, tau_prev, st.t)
+            tau = slave.cycle(st, est)
+            slave.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), 0.0, 0.0,
+                                   *est.q.tolist(), *est.zeta.tolist()])
+            paced.add(time.perf_counter() - c0)
+            tau_prev = sim.write(tau)
+    for name, smp in (("hot loop", compute), ("paced at 1 kHz by sleep", paced)):
+        s = smp.summary()
+        print(f"slave cycle compute, {name} (mode {slave.mode.name}): p50 {s['p50']:.1f} µs  p90 {s['p90']:.1f}  "
+              f"p99 {s['p99']:.1f}  max {s['max']:.1f}  (n {s['n']})")
 
 
 if __name__ == "__main__":

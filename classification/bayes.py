@@ -48,6 +48,7 @@ Unknown tissue
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 import math
 from typing import Any, Mapping, Sequence
 
@@ -102,7 +103,7 @@ def check_features(X, *, n_features: int | None = None, what: str = "X") -> np.n
     return A
 
 
-class _GaussianClassifierBase:
+class _GaussianClassifierBase(ABC):
     """Shared machinery: statistics → log-likelihood → posterior → label."""
 
     _kind = "base"
@@ -248,11 +249,13 @@ class _GaussianClassifierBase:
         return p / p.sum()
 
     # -- densities (per variant) ------------------------------------------------
-    def _fit_densities(self, covs):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _fit_densities(self, covs):
+        """Store the per-class density parameters from the class covariances."""
 
-    def _mahalanobis_and_logdet(self, X):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _mahalanobis_and_logdet(self, X):
+        """Squared Mahalanobis distances (n, k) and per-class log-determinants (k,)."""
 
     # -- inference ----------------------------------------------------------------
     def _check_fitted(self):

@@ -22,25 +22,30 @@ def _plt():
     return plt
 
 
-def force_figure(t, f_true=None, estimates: dict | None = None, f_desired=None, path=None, title: str = "", true_label="true (simulator)"):
+def force_figure(t, f_true=None, estimates: dict | None = None, f_desired=None, path=None, title: str = "",
+                 true_label="true (simulator)", reflected: dict | None = None, width: float = 8.0):
     """Normal force vs time (top) and errors (bottom); returns the path written.
 
     Parameters
     ----------
     t : (N,) s
-    f_true : (N,) N or None      true normal force (simulation) or a sensor's
-    estimates : {label: (N,) N}  estimated normal forces
-    f_desired : (N,) N or None
+    f_true : (N,) N or None          true normal force (simulation) or a sensor's
+    estimates : {label: (N,) N}      estimated normal forces
+    f_desired : (N,) N or None       NaN where no force is commanded
+    reflected : {label: (N,) N}      forces reflected to an operator, as the normal force they stand for
     """
     plt = _plt()
     estimates = estimates or {}
-    fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    reflected = reflected or {}
+    fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(width, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     if f_desired is not None:
         ax.plot(t, f_desired, "k--", lw=1.2, label="desired $F_d$")
     if f_true is not None:
         ax.plot(t, f_true, "k", lw=1.6, label=true_label)
     for label, f in estimates.items():
         ax.plot(t, f, lw=1.0, label=f"estimated ({label})")
+    for label, f in reflected.items():
+        ax.plot(t, f, lw=0.9, alpha=0.8, label=label)
     ax.set_ylabel("normal force (N)")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
     ax.grid(alpha=0.3)
@@ -51,6 +56,10 @@ def force_figure(t, f_true=None, estimates: dict | None = None, f_desired=None, 
             ax_e.plot(t, f_desired - f_true, "k--", lw=1.0, label="tracking error $F_d - F$")
         for label, f in estimates.items():
             ax_e.plot(t, f - f_true, lw=0.9, label=f"estimation error ({label})")
+        ax_e.legend(loc="upper right", fontsize=7, ncol=2)
+    elif f_desired is not None and estimates:   # no truth: the tracking error on the estimate
+        for label, f in estimates.items():
+            ax_e.plot(t, f_desired - f, lw=0.9, label=f"tracking error $F_d - \\hat F$ ({label})")
         ax_e.legend(loc="upper right", fontsize=7, ncol=2)
     ax_e.set_ylabel("error (N)")
     ax_e.set_xlabel("time (s)")
@@ -129,53 +138,8 @@ def tuning_curves(tuning: dict, path):
 
 def session_force_figure(t, path, *, f_desired=None, f_true=None, estimates: dict | None = None,
                          reflected: dict | None = None, title: str = "", true_label: str = "true (simulator)"):
-    """Normal forces of a teleoperation session vs time (top) and errors (bottom).
-
-    Like :func:`force_figure`, plus the force reflected to the operator's hand.
-
-    Parameters
-    ----------
-    t : (N,) s
-    path : output PNG
-    f_desired : (N,) N or None       NaN where no force is commanded
-    f_true : (N,) N or None          true normal force (simulation) or a sensor's
-    estimates : {label: (N,) N}      estimated normal forces
-    reflected : {label: (N,) N}      reflected forces, as the normal force they stand for
-    """
-    plt = _plt()
-    estimates = estimates or {}
-    reflected = reflected or {}
-    fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    if f_desired is not None:
-        ax.plot(t, f_desired, "k--", lw=1.2, label="desired $F_d$")
-    if f_true is not None:
-        ax.plot(t, f_true, "k", lw=1.6, label=true_label)
-    for label, f in estimates.items():
-        ax.plot(t, f, lw=1.0, label=f"estimated ({label})")
-    for label, f in reflected.items():
-        ax.plot(t, f, lw=0.9, alpha=0.8, label=label)
-    ax.set_ylabel("normal force (N)")
-    ax.legend(loc="upper right", fontsize=8, ncol=2)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title, fontsize=10)
-    if f_true is not None:
-        if f_desired is not None:
-            ax_e.plot(t, f_desired - f_true, "k--", lw=1.0, label="tracking error $F_d - F$")
-        for label, f in estimates.items():
-            ax_e.plot(t, f - f_true, lw=0.9, label=f"estimation error ({label})")
-        ax_e.legend(loc="upper right", fontsize=7, ncol=2)
-    elif f_desired is not None and estimates:
-        for label, f in estimates.items():
-            ax_e.plot(t, f_desired - f, lw=0.9, label=f"tracking error $F_d - \\hat F$ ({label})")
-        ax_e.legend(loc="upper right", fontsize=7, ncol=2)
-    ax_e.set_ylabel("error (N)")
-    ax_e.set_xlabel("time (s)")
-    ax_e.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    """Normal forces of a teleoperation session: :func:`force_figure` with the reflected force, wider."""
+    return force_figure(t, f_true, estimates, f_desired, path, title, true_label, reflected=reflected, width=9.0)
 
 
 def identification_fit_figure(t, delta, f, fits: dict, path, title: str = "", excluded=None):

@@ -259,12 +259,22 @@ class Outbox:
         self.sent = 0
 
     def send(self, values, flags: int = 0, t: float | None = None) -> tuple[int, float]:
+        """Encode the next message and publish it; returns (seq, t)."""
+        data, seq, t = self.prepare(values, flags, t)
+        self.put(data)
+        return seq, t
+
+    def prepare(self, values, flags: int = 0, t: float | None = None) -> tuple[bytes, int, float]:
+        """Encode the next message without publishing it (so a loop can time encoding apart)."""
         t = now() if t is None else t
         seq = self.seq
-        self.publisher.put(encode(self.type, seq, t, values, flags))
+        data = encode(self.type, seq, t, values, flags)
         self.seq = (seq + 1) % 2**32
+        return data, seq, t
+
+    def put(self, data: bytes) -> None:
+        self.publisher.put(data)
         self.sent += 1
-        return seq, t
 
 
 @dataclass
@@ -297,6 +307,7 @@ class Inbox:
         self._rx_time = -math.inf
         self._last_log: dict[str, float] = {}
         self._listeners = []
+        self.decode_times: list | None = None   # set to a list to time decode() (seconds per accepted sample)
 
     def on_sample(self, sample) -> None:
         self.on_bytes(sample.payload.to_bytes())
@@ -305,8 +316,11 @@ class Inbox:
         rx = time.monotonic()
         with self._lock:
             self.stats.received += 1
+            c = time.perf_counter()
             try:
                 msg = decode(data, self.type)
+                if self.decode_times is not None:
+                    self.decode_times.append(time.perf_counter() - c)
             except ProtocolError as exc:
                 self.stats.rejected += 1
                 reason = str(exc).split(":")[0][:80]

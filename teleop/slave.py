@@ -155,6 +155,13 @@ class ZoneRegistry:
         return {"schema_version": 1, "a": za["id"], "b": zb["id"], "library": cmp.to_dict(), "statistical": stat.to_dict()}
 
 
+def _summary_us(times: list | None) -> dict:
+    if not times:
+        return {"n": 0}
+    a = np.asarray(times) * 1e6
+    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
 def _fit_dict(r) -> dict:
     return {
         "params": {n: float(v) for n, v in zip(r.parameter_names, r.theta)},
@@ -195,7 +202,9 @@ class Slave:
         self.f_desired = 0.0
         self.stats = {"cycles": 0, "watchdog_trips": 0, "safe_hold_reasons": [], "bad_commands": 0,
                       "force_clamped_cycles": 0, "identifications": 0, "aborted_palpations": 0, "mode_changes": []}
-        self.compute = Samples()
+        self.compute = Samples()     # observer + control law + encode, per cycle
+        self.publish = Samples()     # zenoh put of the two stream messages
+        self.master_in.decode_times = []
         self.truth_err = []  # (F̂_e − F_true)·n, scoring only
         self._stop = threading.Event()
 
@@ -461,16 +470,20 @@ class Slave:
                 log.error("device fault: %s", exc)
                 break
             c1 = time.perf_counter()
-            self.pub_state.send([*st.q.tolist(), *tau_prev.tolist(), self.f_desired])
             zeta = est.zeta.tolist() if est.zeta is not None else [0.0, 0.0, 0.0]
-            self.pub_est.send([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), last_echo[0], last_echo[1],
-                               *est.q.tolist(), *zeta], flags=int(est.flags) & 0xFFFF)
+            data_state, _, _ = self.pub_state.prepare([*st.q.tolist(), *tau_prev.tolist(), self.f_desired])
+            data_est, _, _ = self.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(),
+                                                   last_echo[0], last_echo[1], *est.q.tolist(), *zeta], flags=int(est.flags) & 0xFFFF)
+            c2 = time.perf_counter()
+            self.compute.add(compute + (c2 - c1))    # FTO, control, encode (decode is timed in the inbox)
+            self.pub_state.put(data_state)
+            self.pub_est.put(data_est)
+            self.publish.add(time.perf_counter() - c2)
             if self.sim is not None and self.stats["cycles"] % TRUTH_DECIMATION == 0:
                 truth = self.sim.ground_truth()   # scoring and viewers only; never reaches the control law
                 self.pub_truth.send([*truth.force_on_env.tolist(), *truth.p.tolist()])
                 if truth.contact is not None and truth.contact.in_contact:
                     self.truth_err.append(float(self.n @ (est.f - truth.force_on_env)))
-            self.compute.add(compute + (time.perf_counter() - c1))
             self.deliver_results()
             now = time.monotonic()
             if now >= next_status:
@@ -496,6 +509,8 @@ class Slave:
             "master_inbox": asdict(self.master_in.stats),
             "sent": {"state": self.pub_state.sent, "estimate": self.pub_est.sent, "status": self.pub_status.sent},
             "cycle_compute_us": self.compute.summary(),
+            "master_decode_us": _summary_us(self.master_in.decode_times),
+            "publish_us": self.publish.summary(),
             "estimate_vs_truth_in_contact_N": None if te.size == 0 else {"rms": float(np.sqrt(np.mean(te**2))), "n": int(te.size)},
             "zones": self.zones.listing()["zones"],
         }
