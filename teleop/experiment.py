@@ -4,7 +4,7 @@ For each material, N training and N test palpations (default 32 + 32) on a
 fresh per-trial draw of the material (seeded), each one: start 2 mm above
 the surface, approach, force control with eq 22 for 3 s (1 s transient
 discarded, 2 s identified), retract; FTO on the rigid-body model at 500 Hz
-(2 ms, as the paper), 10 physics sub-steps.  Both models are identified from
+(2 ms, as the paper; ``--rate``), 10 physics sub-steps.  Both models are identified from
 the estimated force and, for the paper's validation, again from the
 simulator's true contact force (paired t-tests).  Training trials give
 Tables 1–2 and the tissue library; test trials are classified by BC(k_l),
@@ -162,6 +162,7 @@ def run_protocol(
     separate_test_sets: bool = False,
     model: str = "rigid",
     progress: bool = True,
+    dt: float = 2e-3,
 ) -> list[dict]:
     """All trials of the protocol (parallel across processes), in a stable order."""
     from tqdm import tqdm
@@ -170,9 +171,9 @@ def run_protocol(
     n_test = trials * (len(CLASSIFIERS) if separate_test_sets else 1)
     for mi, mat in enumerate(materials):
         base = seed * 1_000_000 + mi * 10_000
-        specs += [TrialSpec(mat, base + i, "train", model=model, keep_record=(i == 0)) for i in range(trials)]
+        specs += [TrialSpec(mat, base + i, "train", dt=dt, model=model, keep_record=(i == 0)) for i in range(trials)]
         roles = [f"test{i // trials}" if separate_test_sets else "test" for i in range(n_test)]
-        specs += [TrialSpec(mat, base + 5_000 + i, roles[i], model=model) for i in range(n_test)]
+        specs += [TrialSpec(mat, base + 5_000 + i, roles[i], dt=dt, model=model) for i in range(n_test)]
     jobs = jobs or (os.cpu_count() or 1)
     bar = tqdm(total=len(specs), unit="trial", desc="palpations", disable=not progress)
     results = []
@@ -265,7 +266,7 @@ def build_library(results: list[dict], materials: list[str], provenance_note: st
     y = np.array([r["material"] for r in train])
     prov = Provenance(
         source="palpate experiment on the simulated Omni (FTO force estimates)",
-        protocol="eq 22 force profile, 3 s with 1 s transient discarded, 500 Hz, FTO (paper gains), rigid model, "
+        protocol="eq 22 force profile, 3 s with 1 s transient discarded, FTO (paper gains), rigid model, "
                  "x0 = detected contact point (0.05 N), shared by both models",
         notes=provenance_note,
     )
@@ -292,7 +293,7 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
         "",
         "Protocol: start 1.5–2.5 mm above the sample (±2 mm laterally), approach at 5 mm/s until the estimated force "
         "exceeds 0.05 N on 5 consecutive samples, eq 18 force control (k_Fi = 5, gravity compensation) tracking eq 22 "
-        "for 3 s, first 1 s discarded, FTO (K1 = 60, K2 = 1200, K3 = 8000, α = 3/4) on the rigid model at 2 ms, 10 "
+        f"for 3 s, first 1 s discarded, FTO (K1 = 60, K2 = 1200, K3 = 8000, α = 3/4) on the rigid model at {doc['rate_hz']:g} Hz, 10 "
         "physics sub-steps. x0 = the detected contact point, shared by both models. Identification repeated with the "
         "simulator's true force (the paper's force sensor) and the same estimated velocity. Units below as printed in "
         "the paper: k_l N/mm, b_l N·s/mm, k_nl N/mm³, b_nl N·s/mm.",
@@ -379,7 +380,7 @@ def write_figures(results: list[dict], out: Path, materials: list[str]) -> None:
 
 
 def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_test_sets=False, model="rigid",
-               progress=True, library_out=None) -> dict:
+               progress=True, library_out=None, rate: float = 500.0) -> dict:
     materials = list(materials or PAPER_SILICONES)
     known = set(list_materials())
     bad = [m for m in materials if m not in known]
@@ -391,7 +392,9 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
     out.mkdir(parents=True, exist_ok=True)
     jobs = jobs or (os.cpu_count() or 1)
     wall = time.perf_counter()
-    results = run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress)
+    if not 100.0 <= rate <= 5000.0:
+        raise ConfigError(f"--rate must be within 100-5000 Hz, got {rate}")
+    results = run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt=1.0 / rate)
     wall = time.perf_counter() - wall
     analysis = analyse(results, materials, separate_test_sets)
     doc = {
@@ -403,9 +406,11 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
         "jobs": jobs,
         "wall_time_s": wall,
         "model": model,
+        "rate_hz": rate,
         "analysis": analysis,
     }
-    library = build_library(results, materials, provenance_note=f"seed {seed}, {trials} training trials per material")
+    library = build_library(results, materials, provenance_note=f"seed {seed}, {trials} training trials per material, "
+                                                                f"control and observer at {rate:g} Hz")
     library.save(out / "tissue_library.json")
     if library_out:
         library.save(library_out)
@@ -507,7 +512,9 @@ def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--separate-test-sets", action="store_true", help="fresh test trials for each classifier input (the paper's protocol)")
     p.add_argument("--model", default="rigid", choices=["rigid", "paper"], help="model of the FTO and controller")
-    p.add_argument("--library-out", help="also write the tissue library here (e.g. classification/data/tissue_library.json)")
+    p.add_argument("--rate", type=float, default=500.0, help="control and observer rate, Hz (the paper: 500; the teleoperation slave: 1000)")
+    p.add_argument("--library-out", help="also write the tissue library here; the one shipped for the 1 kHz slave is made by "
+                   "'palpate experiment --rate 1000 --library-out classification/data/tissue_library.json'")
     p.add_argument("--calibrate", metavar="FILE",
                    help="instead: calibrate the four silicones' laws and write them to FILE (device/data/silicones.json in a checkout)")
     p.add_argument("--quiet", action="store_true")
@@ -524,7 +531,7 @@ def run_experiment(args: argparse.Namespace) -> int:
         print(f"written: {args.calibrate}")
         return 0
     doc = experiment(args.out, args.materials, args.trials, args.seed, args.jobs, args.separate_test_sets, args.model,
-                     not args.quiet, args.library_out)
+                     not args.quiet, args.library_out, args.rate)
     a = doc["analysis"]
     print(f"{a['n_ok']}/{a['n_trials']} trials completed in {doc['wall_time_s']:.1f} s; report: {Path(args.out) / 'report.md'}")
     print("Table 1 (means, per mm)      " + "  ".join(f"{m}: k_l {a['table1'][m]['k_l']:.4f} k_nl {a['table1'][m]['k_nl']:.4f}" for m in doc["materials"]))

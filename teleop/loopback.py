@@ -53,7 +53,9 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
             "error": None if z else reply.get("error"),
             "class": z["class"] if z else None,
             "correct": bool(z) and z["class"] == v["material_truth"],
-            "probability": z["probabilities"][z["class"]] if z else None,
+            "probability": z["probabilities"].get(z["class"]) if z else None,   # None for "unknown"
+            "most_likely": z.get("most_likely") if z else None,
+            "novelty_p_value": z.get("novelty_p_value") if z else None,
             "k_l_N_per_mm": z["linear"]["table_units"]["k_l"] if z else None,
             "b_l_Ns_per_mm": z["linear"]["table_units"]["b_l"] if z else None,
             "k_nl_N_per_mm3": z["cubic"]["table_units"]["k_nl"] if z else None,
@@ -108,7 +110,8 @@ def print_summary(report: dict, stream=sys.stdout) -> None:
         e = z.get("differs_from_earlier_visit")
         if e is not None:
             mark += f"; same zone as {e['zone']}: {'differs' if e['differs'] else 'same tissue'} (P={e['probability']:.2f})"
-        w(f"{z['label']:5s} {z['material_truth']:15s} {z['class']:15s} {z['probability']:6.3f} {z['k_l_N_per_mm']:9.4f} "
+        p = z["probability"] if z["probability"] is not None else float("nan")
+        w(f"{z['label']:5s} {z['material_truth']:15s} {z['class']:15s} {p:6.3f} {z['k_l_N_per_mm']:9.4f} "
           f"{z['k_nl_N_per_mm3']:11.4f} {dtxt:>22s}{mark}\n")
     t = report["teleop"]
     rtt = t["round_trip_master_publish_to_estimate_arrival_us"] or {}

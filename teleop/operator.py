@@ -186,7 +186,8 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
         zone = reply.get("zone") if reply.get("ok") else None
         if zone:
             d = zone.get("differs_from_previous")
-            log.info("zone %s: %s (P = %.2f), truth %s%s", label, zone["class"], zone["probabilities"][zone["class"]], z["material"],
+            log.info("zone %s: %s (P = %.2f), truth %s%s", label, zone["class"], zone["probabilities"].get(zone["most_likely"], float("nan")),
+                     z["material"],
                      "" if d is None else f"; differs from {d['label']}: {d['differs']} (P = {d.get('probability')})")
         else:
             log.warning("zone %s: identification failed: %s", label, reply.get("error"))

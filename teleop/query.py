@@ -52,14 +52,17 @@ def run_query(args: argparse.Namespace) -> int:
     if args.what == "identify":
         z = reply["zone"]
         lin, cub = z["linear"]["table_units"], z["cubic"]["table_units"]
-        print(f"{z['id']} ({z['label']}): class {z['class']} (P = {z['probabilities'][z['class']]:.3f})")
+        p = z["probabilities"].get(z["class"])
+        ptxt = f"P = {p:.3f}" if p is not None else f"most likely {z['most_likely']}, novelty p = {z['novelty_p_value']:.2g}"
+        print(f"{z['id']} ({z['label']}): class {z['class']} ({ptxt})")
         print(f"  k_l = {lin['k_l']:.4f} N/mm, b_l = {lin['b_l']:.4g} N.s/mm; k_nl = {cub['k_nl']:.4f} N/mm^3, b_nl = {cub['b_nl']:.4g} N.s/mm")
         d = z.get("differs_from_previous")
         if d:
             print(f"  differs from {d['label']} ({d['zone']}): {'yes' if d['differs'] else 'no'} (P = {d['probability']:.3f})")
     elif args.what == "zones" and not args.compare:
         for z in reply["zones"]:
-            print(f"{z['id']:8s} {z['label']:10s} {z['class']:16s} P = {z['probabilities'][z['class']]:.3f}  at {[round(v, 4) for v in z['position']]}")
+            p = z["probabilities"].get(z["class"], float("nan"))
+            print(f"{z['id']:8s} {z['label']:10s} {z['class']:16s} P = {p:.3f}  at {[round(v, 4) for v in z['position']]}")
     else:
         print(json.dumps(reply, indent=2))
     return 0

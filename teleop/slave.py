@@ -75,7 +75,7 @@ class SlaveConfig:
     normal: tuple[float, float, float] = (0.0, 0.0, -1.0)   # tissue normal, into the tissue
     force_limit: float = 1.5            # N along the normal
     resync_speed: float = 0.02          # m/s
-    watchdog_timeout: float = 0.015     # s (trip acted on within timeout + one period, inside 20 ms)
+    watchdog_timeout: float = 0.015     # s; + 2 ms confirmation + one period: safe-hold by 18 ms of silence
     max_gap: int = 20                   # samples
     status_period: float = 0.05         # s
     library: str | None = None          # tissue library JSON (default: the shipped one)
@@ -106,7 +106,9 @@ class ZoneRegistry:
         lin, cub = ident["linear"], ident["cubic"]
         x = np.array([[lin.theta[0] if f == "k_l" else cub.theta[0] for f in self.features]])
         proba = self.classifier.predict_proba(x)[0]
-        cls = str(self.classifier.predict(x)[0])
+        cls = str(self.classifier.predict(x)[0])          # "unknown" when no class explains the estimate
+        likely = str(self.classifier.classes_[int(np.argmax(proba))])
+        novelty = float(np.max(self.classifier.novelty_pvalue(x)))
         with self._lock:
             zid = f"zone-{len(self.zones) + 1}"
             label = label or zid
@@ -127,6 +129,8 @@ class ZoneRegistry:
                 "t": t,
                 "position": [float(v) for v in position],
                 "class": cls,
+                "most_likely": likely,
+                "novelty_p_value": novelty,
                 "probabilities": {str(c): float(p) for c, p in zip(self.classifier.classes_, proba)},
                 "linear": _fit_dict(lin),
                 "cubic": _fit_dict(cub),
@@ -568,7 +572,8 @@ def add_slave_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", type=float, default=1.0, help="motion scaling master -> slave (cartesian)")
     p.add_argument("--offset", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"), help="m")
     p.add_argument("--force-limit", type=float, default=1.5, help="N along the tissue normal (≤ 3.3)")
-    p.add_argument("--watchdog-ms", type=float, default=15.0, help="master silence that triggers safe-hold, ms (≤ 19)")
+    p.add_argument("--watchdog-ms", type=float, default=15.0,
+                   help="master silence that triggers safe-hold, ms (≤ 17: with the 2 ms confirmation and one period, within 20 ms)")
     p.add_argument("--library", help="tissue library JSON (default: the one shipped with palpate)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--stats", help="write the slave's statistics (JSON) here on exit")
@@ -580,8 +585,8 @@ def run_slave(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if not 100.0 <= args.rate <= 5000.0:
         raise ValueError(f"--rate must be within 100-5000 Hz, got {args.rate}")
-    if not 1.0 <= args.watchdog_ms <= 19.0:
-        raise ValueError("--watchdog-ms must be within 1-19 ms (safe-hold within 20 ms of master silence)")
+    if not 1.0 <= args.watchdog_ms <= 17.0:
+        raise ValueError("--watchdog-ms must be within 1-17 ms (safe-hold within 20 ms of master silence)")
     if not 0 < args.force_limit <= OMNI_FORCE_LIMIT:
         raise ValueError(f"--force-limit must be in (0, {OMNI_FORCE_LIMIT}] N")
     config = SlaveConfig(

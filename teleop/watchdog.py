@@ -4,9 +4,14 @@ The receiving loop calls ``check(now, rx_time, gaps)`` every cycle with the
 receive time of the newest accepted sample and the inbox's running count of
 lost samples.  It trips (latched) when the newest sample is older than
 ``timeout`` — which covers a killed peer, a frozen one (SIGSTOP) and a cut
-network alike, since all three look like silence — or when more than
-``max_gap`` samples were lost since the previous check.  Only ``rearm()``
-clears a trip.
+network alike, since all three look like silence — and still is ``confirm``
+later, or when more than ``max_gap`` samples were lost since the previous
+check.  The confirmation exists because the receiver itself can be held up
+(on a loaded or virtualised machine the whole process, its receiving
+thread included, may not run for 15 ms): when it resumes, the samples that
+queued meanwhile arrive within a millisecond, a silent peer's do not.  A
+silence is therefore acted on after timeout + confirm (+ one loop period):
+15 + 2 + 1 = 18 ms by default.  Only ``rearm()`` clears a trip.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ class Watchdog:
     timeout: float = 0.015
     max_gap: int = 20
     arm_after: float = 0.5
+    confirm: float = 0.002
 
     def __post_init__(self):
         self.tripped = False
@@ -42,6 +48,7 @@ class Watchdog:
         self._last_gaps = 0
         self._started = None
         self._first_seen = None
+        self._suspect = None
         self.armed = False
 
     def arm(self, now: float, gaps: int = 0) -> None:
@@ -49,6 +56,7 @@ class Watchdog:
         self.armed = True
         self.tripped = False
         self.reason = ""
+        self._suspect = None
         self._last_gaps = gaps
         self._started = now
 
@@ -69,8 +77,14 @@ class Watchdog:
             return True
         age = now - rx_time
         if age > self.timeout:
-            self._trip(f"no sample for {age * 1e3:.1f} ms (timeout {self.timeout * 1e3:.0f} ms)")
-            return False
+            if self._suspect is None:
+                self._suspect = now
+            if now - self._suspect >= self.confirm:
+                self._trip(f"no sample for {age * 1e3:.1f} ms (timeout {self.timeout * 1e3:.0f} ms, "
+                           f"confirmed after {self.confirm * 1e3:.0f} ms)")
+                return False
+            return True
+        self._suspect = None
         lost = gaps - self._last_gaps
         self._last_gaps = gaps
         if lost > self.max_gap:
