@@ -41,7 +41,7 @@ from estimation.differentiator import FilteredDifferentiator
 
 from . import protocol as P
 from .session import ZenohOptions, add_zenoh_arguments, options_from_args
-from .process import serve
+from .process import add_loop_arguments, serve, start_loop_process
 from .timing import RateLoop, Samples
 
 log = logging.getLogger("palpate.master")
@@ -55,7 +55,6 @@ class MasterConfig:
     fade_end: float = 0.015      # s: no force beyond this age
     force_limit: float = OMNI_FORCE_LIMIT
     model: str = "rigid"
-    status_log_period: float = 5.0
 
     def __post_init__(self):
         if not (0 <= self.fade_start < self.fade_end <= 0.020):
@@ -233,25 +232,16 @@ def main(options: ZenohOptions, session_name: str, config: MasterConfig, device_
 
 def add_master_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
-    p.add_argument("--device", default="sim", help="device backend: sim or can (default sim)")
-    p.add_argument("--device-config", help="backend configuration file")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default 1000)")
+    add_loop_arguments(p, "master")
     p.add_argument("--force-gain", type=float, default=1.0, help="k_f: reflected force per estimated force")
     p.add_argument("--fade-ms", type=float, nargs=2, default=(5.0, 15.0), metavar=("START", "END"),
                    help="estimate age where the force fade starts and reaches zero, ms (default 5 15)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--stats", help="write the master's statistics (JSON) here on exit")
-    p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO priority for the control loop")
-    p.add_argument("--log-level", default="INFO")
 
 
 def run_master(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    if not 100.0 <= args.rate <= 5000.0:
-        raise ValueError(f"--rate must be within 100-5000 Hz, got {args.rate}")
+    dt = start_loop_process(args)
     if not 0 <= args.force_gain <= 5:
         raise ValueError("--force-gain must be in [0, 5]")
-    config = MasterConfig(dt=1.0 / args.rate, force_gain=args.force_gain, fade_start=args.fade_ms[0] / 1e3, fade_end=args.fade_ms[1] / 1e3)
+    config = MasterConfig(dt=dt, force_gain=args.force_gain, fade_start=args.fade_ms[0] / 1e3, fade_end=args.fade_ms[1] / 1e3)
     return main(options_from_args(args), args.session, config, args.device, args.seed, args.duration, args.stats, args.device_config,
                 not args.no_realtime)

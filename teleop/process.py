@@ -9,7 +9,9 @@ undone and its statistics written.
 
 from __future__ import annotations
 
+import argparse
 import json
+import logging
 import signal
 from typing import Callable
 
@@ -19,6 +21,28 @@ from device.base import Device
 
 from .session import ZenohOptions
 from .timing import prepare_realtime_process
+
+
+def add_loop_arguments(p: argparse.ArgumentParser, role: str) -> None:
+    """Options every control-loop process takes (device, rate, duration, statistics, scheduling, logging)."""
+    p.add_argument("--device", default="sim",
+                   help="sim, can (real drives: give --device-config)" + (" or can-emulated (CAN backend on emulated drives)"
+                                                                          if role == "slave" else "") + " (default sim)")
+    p.add_argument("--device-config", help="backend configuration file (CAN: docs/can.md)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulation's tissue and noise")
+    p.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default 1000)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--stats", help=f"write the {role}'s statistics (JSON) here on exit")
+    p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO priority for the control loop")
+    p.add_argument("--log-level", default="INFO")
+
+
+def start_loop_process(args: argparse.Namespace) -> float:
+    """Configure logging and validate the common options; returns the control period, s."""
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not 100.0 <= args.rate <= 5000.0:
+        raise ValueError(f"--rate must be within 100-5000 Hz, got {args.rate}")
+    return 1.0 / args.rate
 
 
 def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], device: Device,

@@ -50,7 +50,7 @@ from . import protocol as P
 from .force_control import clamp_force_flag
 from .palpation import Palpation, PalpationConfig, identify_palpation
 from .session import ZenohOptions, add_zenoh_arguments, options_from_args
-from .process import serve
+from .process import add_loop_arguments, serve, start_loop_process
 from .timing import RateLoop, Samples
 from .watchdog import Watchdog
 
@@ -200,7 +200,6 @@ class Slave:
         self.routine: Palpation | None = None
         self.pending_query = None
         self.pending_label = None
-        self.setpoint = None
         self.hold_point = None
         self.resync_from = None
         self.f_desired = 0.0
@@ -363,7 +362,7 @@ class Slave:
                 self.start_resync(q)
             else:
                 self.f_desired = 0.0
-                return self.track(q, est, self.model.fk(q) if self.setpoint is None else self.setpoint)
+                return self.track(q, est, self.model.fk(q))   # hold until the master's stream is established
         self.f_desired = 0.0
         if self.mode == P.Mode.SAFE_HOLD:
             if self.hold_point is None:
@@ -560,12 +559,8 @@ def main(options: ZenohOptions, session_name: str, config: SlaveConfig, device_n
 
 def add_slave_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
-    p.add_argument("--device", default="sim",
-                   help="sim, can (real drives: give --device-config) or can-emulated (CAN backend on emulated drives)")
-    p.add_argument("--device-config", help="backend configuration file (CAN: docs/can.md)")
+    add_loop_arguments(p, "slave")
     p.add_argument("--phantom", default="three-zones", help="simulated phantom (sim device only)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated tissue and noise")
-    p.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default 1000)")
     p.add_argument("--model", default="rigid", choices=["rigid", "paper"])
     p.add_argument("--observer", default="fto", choices=["fto", "eso", "kalman", "ekf", "momentum"])
     p.add_argument("--mapping", default="cartesian", choices=["cartesian", "joint"])
@@ -575,22 +570,16 @@ def add_slave_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--watchdog-ms", type=float, default=15.0,
                    help="master silence that triggers safe-hold, ms (≤ 17: with the 2 ms confirmation and one period, within 20 ms)")
     p.add_argument("--library", help="tissue library JSON (default: the one shipped with palpate)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--stats", help="write the slave's statistics (JSON) here on exit")
-    p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO priority for the control loop")
-    p.add_argument("--log-level", default="INFO")
 
 
 def run_slave(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    if not 100.0 <= args.rate <= 5000.0:
-        raise ValueError(f"--rate must be within 100-5000 Hz, got {args.rate}")
+    dt = start_loop_process(args)
     if not 1.0 <= args.watchdog_ms <= 17.0:
         raise ValueError("--watchdog-ms must be within 1-17 ms (safe-hold within 20 ms of master silence)")
     if not 0 < args.force_limit <= OMNI_FORCE_LIMIT:
         raise ValueError(f"--force-limit must be in (0, {OMNI_FORCE_LIMIT}] N")
     config = SlaveConfig(
-        dt=1.0 / args.rate, model=args.model, observer=args.observer, mapping=args.mapping, scale=args.scale,
+        dt=dt, model=args.model, observer=args.observer, mapping=args.mapping, scale=args.scale,
         offset=tuple(args.offset), force_limit=args.force_limit, watchdog_timeout=args.watchdog_ms / 1e3, library=args.library,
     )
     return main(options_from_args(args), args.session, config, args.device, args.phantom, args.seed, args.duration, args.stats,

@@ -46,7 +46,6 @@ class Watchdog:
         self.reason = ""
         self.trips = 0
         self._last_gaps = 0
-        self._started = None
         self._first_seen = None
         self._suspect = None
         self.armed = False
@@ -58,7 +57,6 @@ class Watchdog:
         self.reason = ""
         self._suspect = None
         self._last_gaps = gaps
-        self._started = now
 
     def rearm(self, now: float, gaps: int = 0) -> None:
         self.arm(now, gaps)
