@@ -1,12 +1,19 @@
-"""The slave's cycle compute in a hot loop, without Zenoh or other processes.
+"""The slave's cycle compute (decode, FTO, control, encode) without Zenoh or other processes.
 
-Same code as the live slave (observer update, mode law, encode of the two
-stream messages), fed with master states decoded by the real Inbox, on the
-simulated Omni in lockstep.  Publishing goes to a null publisher, so the
-figure isolates the Python work per cycle; compare with bench_teleop.py's
-live figure, measured in the same way inside the running process.
+The live slave's code (teleop.slave.Slave: deferred master inbox, observer
+update, mode law, encode of the two stream messages), fed with encoded
+master states, on the simulated Omni in lockstep, through the modes a
+session spends its time in: TELEOP above the phantom, then an identify
+request that runs the whole palpation (approach, press, retract) and the
+re-sync.  Publishing goes to a null publisher, so the figure isolates the
+Python work per cycle; compare with bench_teleop.py's live figure, timed
+the same way inside the running process.
 
-Run: python bench/bench_slave_cycle.py [--cycles 5000]
+Two passes of the same session: a hot loop (as fast as the CPU allows) and
+paced at 1 kHz by sleeping (cold caches after each sleep, as in the live
+loop).  Percentiles per mode and overall.
+
+Run: python bench/bench_slave_cycle.py [--teleop-cycles 2000]
 """
 
 from __future__ import annotations
@@ -22,7 +29,6 @@ from device.sim import SimConfig, SimulatedOmni
 from teleop import protocol as P
 from teleop.scenarios import get_phantom
 from teleop.slave import Slave, SlaveConfig
-from teleop.timing import Samples
 
 
 class NullPublisher:
@@ -30,59 +36,125 @@ class NullPublisher:
         pass
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cycles", type=int, default=5000)
-    args = ap.parse_args()
-    print(f"machine: {machine()}")
+class Payload:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class Sample:
+    def __init__(self, data: bytes) -> None:
+        self.payload = Payload(data)
+
+
+class Ring:
+    """Stands in for a Zenoh subscriber with a ring channel: the slave's loop polls it."""
+
+    def __init__(self) -> None:
+        self.samples: list = []
+
+    def try_recv(self):
+        return self.samples.pop(0) if self.samples else None
+
+
+class Query:
+    """Stands in for a Zenoh query: keeps the reply."""
+
+    key_expr = "bench/identify"
+
+    def __init__(self) -> None:
+        self.reply_payload = None
+
+    def reply(self, key, payload) -> None:
+        self.reply_payload = payload
+
+    def reply_err(self, payload) -> None:
+        self.reply_payload = payload
+
+    def drop(self) -> None:
+        pass
+
+
+def session(teleop_cycles: int, paced: bool) -> tuple[dict[str, list], Slave]:
     surface = get_phantom("three-zones").surface(0)
     model = make_model("rigid")
-    q0 = model.kinematics.ik(surface.point_at(0, 0, -0.02))
+    q0 = model.kinematics.ik(surface.point_at(0.0, 0.0, -0.002))   # 2 mm above zone A
     sim = SimulatedOmni(SimConfig(q0=tuple(q0)), environments=[surface])
-    slave = Slave(None, P.Keys("bench"), sim, SlaveConfig(), sim=sim)
-    slave.watchdog.arm_after = 0.0   # lockstep runs faster than real time: arm at once, reach TELEOP
+    slave = Slave(None, P.Keys("bench"), sim, SlaveConfig(normal=tuple(surface.n)), sim=sim)
+    slave.watchdog.arm_after = 0.0   # lockstep runs faster than real time: arm at once
+    slave.watchdog.timeout = slave.watchdog.confirm = 1e9   # no master clock here: the watchdog is not under test
     null = NullPublisher()
     slave.pub_state = P.Outbox(null, P.MsgType.SLAVE_STATE)
     slave.pub_est = P.Outbox(null, P.MsgType.ESTIMATE)
     slave.pub_events = null
-    compute = Samples()
-    paced = Samples()
+    master_out = P.Outbox(null, P.MsgType.MASTER_STATE)
+    slave.master_source = ring = Ring()
+    master = [*q0.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    times: dict[str, list] = {}
     tau_prev = np.zeros(3)
+    query = None
+    k = 0
+    t0 = time.monotonic()
     with sim:
-        for k in range(args.cycles):
-            slave.master_in.on_bytes(P.encode(P.MsgType.MASTER_STATE, k, P.now(), [*q0, 0, 0, 0, 0, 0, 0]))
+        while True:
+            k += 1
+            if paced:
+                deadline = t0 + k * 1e-3
+                now = time.monotonic()
+                if deadline > now:
+                    time.sleep(deadline - now)
+            ring.samples.append(Sample(master_out.prepare(master)[0]))
             st = sim.read()
             c0 = time.perf_counter()
             est = slave.observer.update(st.q, tau_prev, st.t)
+            if not slave.requests.empty():
+                slave.handle_requests(st.t, st.q)
             tau = slave.cycle(st, est)
             c1 = time.perf_counter()
             tau_prev = sim.write(tau)
             c2 = time.perf_counter()
-            slave.pub_state.send([*st.q.tolist(), *tau_prev.tolist(), slave.f_desired])
-            slave.pub_est.send([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), 0.0, 0.0,
-                                *est.q.tolist(), *est.zeta.tolist()])
-            if k >= 500:
-                compute.add((c1 - c0) + (time.perf_counter() - c2))
-        # the same cycles paced at 1 kHz by sleeping (no other process, no Zenoh)
-        t0 = time.monotonic()
-        for k in range(args.cycles, args.cycles + 3000):
-            deadline = t0 + (k - args.cycles + 1) * 1e-3
-            now = time.monotonic()
-            if deadline > now:
-                time.sleep(deadline - now)
-            slave.master_in.on_bytes(P.encode(P.MsgType.MASTER_STATE, k, P.now(), [*q0, 0, 0, 0, 0, 0, 0]))
-            st = sim.read()
-            c0 = time.perf_counter()
-            est = slave.observer.update(st.q, tau_prev, st.t)
-            tau = slave.cycle(st, est)
-            slave.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), 0.0, 0.0,
-                                   *est.q.tolist(), *est.zeta.tolist()])
-            paced.add(time.perf_counter() - c0)
-            tau_prev = sim.write(tau)
-    for name, smp in (("hot loop", compute), ("paced at 1 kHz by sleep", paced)):
-        s = smp.summary()
-        print(f"slave cycle compute, {name} (mode {slave.mode.name}): p50 {s['p50']:.1f} µs  p90 {s['p90']:.1f}  "
-              f"p99 {s['p99']:.1f}  max {s['max']:.1f}  (n {s['n']})")
+            msg = slave.master_used
+            slave.pub_state.prepare([*st.q.tolist(), *tau_prev.tolist(), slave.f_desired])
+            slave.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), msg.seq, msg.t,
+                                   *est.q.tolist(), *est.zeta.tolist()], flags=int(est.flags) & 0xFFFF)
+            dt = (c1 - c0) + (time.perf_counter() - c2)
+            if k > 200:   # after the first cycles' lazy set-up
+                times.setdefault(slave.mode.name, []).append(dt)
+            if not slave.results.empty():
+                slave.deliver_results()
+            if k == teleop_cycles:
+                query = Query()
+                slave.requests.put(("identify", query, {"label": "A"}))
+            if query is not None and query.reply_payload is not None and slave.mode == P.Mode.TELEOP:
+                break
+            if k > teleop_cycles + 20_000:
+                raise RuntimeError(f"the palpation did not finish (mode {slave.mode.name})")
+    slave.zones.close()
+    return times, slave
+
+
+def line(name: str, t: list) -> str:
+    a = np.asarray(t) * 1e6
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return f"  {name:10s} p50 {p50:6.1f} µs  p90 {p90:6.1f}  p99 {p99:6.1f}  max {a.max():7.1f}  (n {a.size})"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--teleop-cycles", type=int, default=2000, help="TELEOP cycles before the identify request")
+    args = ap.parse_args()
+    print(f"machine: {machine()}")
+    for paced in (False, True):
+        times, slave = session(args.teleop_cycles, paced)
+        decode = slave.master_in.decode_timer.summary()
+        print(f"slave cycle compute (decode, FTO, control, encode), {'paced at 1 kHz by sleep' if paced else 'hot loop'}:")
+        for mode, t in times.items():
+            print(line(mode, t))
+        print(line("all", [x for t in times.values() for x in t]))
+        print(f"  of which decode: p50 {decode['p50']:.1f} µs  p99 {decode['p99']:.1f}; "
+              f"identifications {slave.stats['identifications']}, aborted {slave.stats['aborted_palpations']}")
 
 
 if __name__ == "__main__":

@@ -45,9 +45,11 @@ def main() -> None:
     print(f"session: {len(report['zones'])} identifications, status {report['status']}, {report['wall_time_s']:.1f} s")
     print(f"round trip, master publish -> estimate arrival: {fmt(t['round_trip_master_publish_to_estimate_arrival_us'])}")
     print(f"end to end, master publish -> force applied:    {fmt(t['master_publish_to_reflected_force_applied_us'])}")
-    print(f"slave cycle compute (FTO, control, encode): {fmt(t['slave_cycle_compute_us'])}  (target with decode: p99 ≤ 200 µs)")
+    print(f"slave cycle compute (decode, FTO, control, encode): {fmt(t['slave_cycle_compute_us'])}  (target p99 ≤ 200 µs)")
     sl = procs.get("slave", {})
-    print(f"slave decode of a master sample (callback thread): {fmt(sl.get('master_decode_us'))}")
+    for mode, d in sl.get("cycle_compute_by_mode_us", {}).items():
+        print(f"  in {mode:9s}: {fmt(d)}")
+    print(f"  of which decode of a master sample (in the cycle): {fmt(sl.get('master_decode_us'))}")
     print(f"slave publish (zenoh put of state + estimate):       {fmt(sl.get('publish_us'))}")
     print(f"master cycle compute:                              {fmt(t['master_cycle_compute_us'])}")
     for role in ("master", "slave"):

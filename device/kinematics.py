@@ -107,12 +107,15 @@ class OmniKinematics:
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """Tip position p(q) in the base frame, m, shape (3,)."""
-        l1, l2, h = self.geometry.l1, self.geometry.l2, self.geometry.h
-        c1, s1 = math.cos(q[0]), math.sin(q[0])
-        c2, s2 = math.cos(q[1]), math.sin(q[1])
-        c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
-        r = l1 * c2 + l2 * c23
-        return np.array([c1 * r, s1 * r, h + l1 * s2 + l2 * s23])
+        return np.array(self.fk_floats(q))
+
+    def fk_floats(self, q) -> tuple[float, float, float]:
+        """:meth:`fk` as a 3-tuple of floats (for the control loop); ``q``: three angles, rad."""
+        q1, q2, q3 = q.tolist() if isinstance(q, np.ndarray) else q
+        l1, l2 = self.geometry.l1, self.geometry.l2
+        r = l1 * math.cos(q2) + l2 * math.cos(q2 + q3)      # horizontal reach
+        z = l1 * math.sin(q2) + l2 * math.sin(q2 + q3)      # height above the shoulder
+        return (math.cos(q1) * r, math.sin(q1) * r, self.geometry.h + z)
 
     def J(self, q: np.ndarray) -> np.ndarray:
         """Geometric (linear-velocity) Jacobian ∂p/∂q, m/rad, shape (3, 3)."""
@@ -120,21 +123,30 @@ class OmniKinematics:
 
     def fk_and_J(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """p(q) and J(q) computed together (they share every trigonometric term)."""
-        l1, l2, h = self.geometry.l1, self.geometry.l2, self.geometry.h
-        c1, s1 = math.cos(q[0]), math.sin(q[0])
-        c2, s2 = math.cos(q[1]), math.sin(q[1])
-        c23, s23 = math.cos(q[1] + q[2]), math.sin(q[1] + q[2])
+        p, J = self.fk_and_J_floats(q)
+        return np.array(p), np.array(J)
+
+    def fk_and_J_floats(self, q) -> tuple[tuple[float, float, float], tuple[tuple[float, ...], ...]]:
+        """:meth:`fk_and_J` as plain floats: p as a 3-tuple, J as three row tuples.
+
+        For the control loop, where a 3-vector is cheaper as floats than as
+        a numpy array; ``q`` is any sequence of three angles, rad.
+        """
+        q1, q2, q3 = q.tolist() if isinstance(q, np.ndarray) else q
+        g = self.geometry
+        l1, l2 = g.l1, g.l2
+        c1, s1 = math.cos(q1), math.sin(q1)
+        c2, s2 = math.cos(q2), math.sin(q2)
+        c23, s23 = math.cos(q2 + q3), math.sin(q2 + q3)
         r = l1 * c2 + l2 * c23                 # horizontal reach
         z = l1 * s2 + l2 * s23                 # height above the shoulder
-        dr2 = -l1 * s2 - l2 * s23              # ∂r/∂q2
+        dr2 = -z                               # ∂r/∂q2 = −l1 s2 − l2 s23
         dr3 = -l2 * s23                        # ∂r/∂q3
-        p = np.array([c1 * r, s1 * r, h + z])
-        J = np.array(
-            [
-                [-s1 * r, c1 * dr2, c1 * dr3],
-                [c1 * r, s1 * dr2, s1 * dr3],
-                [0.0, l1 * c2 + l2 * c23, l2 * c23],
-            ]
+        p = (c1 * r, s1 * r, g.h + z)
+        J = (
+            (-s1 * r, c1 * dr2, c1 * dr3),
+            (c1 * r, s1 * dr2, s1 * dr3),
+            (0.0, r, l2 * c23),                # ∂z/∂q2 = l1 c2 + l2 c23 = r, ∂z/∂q3 = l2 c23
         )
         return p, J
 

@@ -1,6 +1,6 @@
 """The finite-time observer (FTO) of eqs 8–11 and its linear special case, the ESO.
 
-With ⌈z⌋^a = |z|^a sign(z) element-wise, q̃1 = q1 − q̂1 and exponents
+With ⌈z⌋^a = |z|^a sign(z) per joint, q̃1 = q1 − q̂1 and exponents
 α1 = α, α2 = 2α − 1, α3 = 3α − 2 (α = 3/4 gives 3/4, 1/2, 1/4)::
 
     q̂̇1 = q̂2 + K1 ⌈q̃1⌋^α1                                             (8)
@@ -21,21 +21,15 @@ period (τ and q held).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from functools import cached_property
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from device.model import RobotModel
 
 from .observer import Flags, Observer
-
-
-def spow(z: np.ndarray, a: float) -> np.ndarray:
-    """⌈z⌋^a = |z|^a sign(z), element-wise (a = 1: z itself)."""
-    if a == 1.0:
-        return z
-    return np.copysign(np.abs(z) ** a, z)
 
 
 @dataclass(frozen=True)
@@ -52,9 +46,9 @@ class FTOGains:
             k = np.asarray(getattr(self, name), dtype=float)
             if k.shape == ():
                 k = np.full(3, float(k))
-                object.__setattr__(self, name, tuple(k))
-            if k.shape not in ((3,), ()) or not np.all(np.isfinite(k)) or np.any(k <= 0):
+            if k.shape != (3,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
                 raise ValueError(f"FTO gain {name} must be 3 positive values, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, tuple(k.tolist()))   # plain floats: the hot path zips over them
         if not 0.0 < self.alpha <= 1.0:
             raise ValueError(f"FTO exponent parameter alpha must be in (0, 1], got {self.alpha!r}")
         if self.alpha <= 2.0 / 3.0:
@@ -65,19 +59,13 @@ class FTOGains:
         """Gains of (s + λ)³: K1 = 3λ, K2 = 3λ², K3 = λ³ (λ in rad/s)."""
         return cls((3 * lam,) * 3, (3 * lam * lam,) * 3, (lam**3,) * 3, alpha)
 
-    @cached_property
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """K1, K2, K3 as float arrays (cached: the hot path needs them every sample)."""
-        return tuple(np.asarray(k, dtype=float) for k in (self.K1, self.K2, self.K3))
-
     @property
     def exponents(self) -> tuple[float, float, float]:
         a = self.alpha
         return a, 2 * a - 1, 3 * a - 2
 
 
-@dataclass(frozen=True)
-class FTOState:
+class FTOState(NamedTuple):
     """q̂1 (rad), q̂2 (rad/s), ζ̂ (rad/s²), each (3,)."""
 
     q1: np.ndarray
@@ -91,18 +79,25 @@ def fto_step(
     """One forward-Euler step of eqs 8–11 (pure function).
 
     Returns the new state, τ̂_e (from the new ζ̂) and whether H(q) was
-    positive definite.
+    positive definite.  The model terms are numpy (Pinocchio); the
+    per-joint arithmetic is on Python floats, which for three joints is
+    several times faster than numpy temporaries.
     """
     a1, a2, a3 = gains.exponents
-    K1, K2, K3 = gains.arrays
-    e = q - x.q1                                                      # q̃1 = q1 − q̂1
     H, Hinv, pd = model.H_and_inv(q)
-    acc = Hinv @ (tau - model.nle(x.q1, x.q2) - model.tau_f(x.q2))   # H⁻¹[τ − C q̂2 − τ_f − g]
-    q1 = x.q1 + dt * (x.q2 + K1 * spow(e, a1))                        # (8)
-    q2 = x.q2 + dt * (acc + x.zeta + K2 * spow(e, a2))                # (9)
-    zeta = x.zeta + dt * (K3 * spow(e, a3))                           # (10)
-    tau_e = -(H @ zeta)                                               # (11)
-    return FTOState(q1, q2, zeta), tau_e, pd
+    r0, r1, r2 = (tau - model.nle(x.q1, x.q2) - model.tau_f(x.q2)).tolist()   # τ − C q̂2 − g − τ_f
+    acc = [h0 * r0 + h1 * r1 + h2 * r2 for h0, h1, h2 in Hinv.tolist()]      # H⁻¹[τ − C q̂2 − τ_f − g]
+    q1, q2, zeta = [], [], []
+    for qi, q1i, q2i, zi, ai, k1, k2, k3 in zip(q.tolist(), x.q1.tolist(), x.q2.tolist(), x.zeta.tolist(), acc,
+                                                gains.K1, gains.K2, gains.K3):
+        e = qi - q1i                                                  # q̃1 = q1 − q̂1
+        m = abs(e)                                                    # ⌈e⌋^a = copysign(|e|^a, e)
+        q1.append(q1i + dt * (q2i + k1 * math.copysign(m**a1, e)))           # (8)
+        q2.append(q2i + dt * (ai + zi + k2 * math.copysign(m**a2, e)))       # (9)
+        zeta.append(zi + dt * (k3 * math.copysign(m**a3, e)))                # (10)
+    z0, z1, z2 = zeta
+    tau_e = np.array([-(h0 * z0 + h1 * z1 + h2 * z2) for h0, h1, h2 in H.tolist()])   # (11) τ̂_e = −H ζ̂
+    return FTOState(np.array(q1), np.array(q2), np.array(zeta)), tau_e, pd
 
 
 class FiniteTimeObserver(Observer):
@@ -151,12 +146,8 @@ class FiniteTimeObserver(Observer):
             pd_all = pd_all and pd
         return self.state.q1, self.state.q2, tau_e, Flags.OK if pd_all else Flags.H_NOT_PD
 
-    def update(self, q, tau, t: float | None = None):
-        est = super().update(q, tau, t)
-        if self.state is not None:
-            est = replace(est, zeta=self.state.zeta)
-            self._last = est
-        return est
+    def _zeta(self):
+        return None if self.state is None else self.state.zeta
 
     def resume(self, q_hat, qd_hat, zeta, t: float | None = None) -> None:
         """Continue from a published state (q̂, q̂̇, ζ̂): the next :meth:`update` computes

@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
 from enum import IntFlag
+from typing import NamedTuple
 
 import numpy as np
 
@@ -52,9 +52,11 @@ class Flags(IntFlag):
         return "|".join(f.name for f in Flags if f and f in self) or "OK"
 
 
-@dataclass(frozen=True)
-class Estimate:
-    """One observer output (SI units; arrays of shape (3,))."""
+class Estimate(NamedTuple):
+    """One observer output (SI units; arrays of shape (3,)).
+
+    A named tuple: immutable, and cheap to build once per control period.
+    """
 
     t: float
     q: np.ndarray       # q̂, rad
@@ -70,10 +72,13 @@ class Estimate:
         return self.flags == Flags.OK
 
 
-def solve3(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
-    """x = A⁻¹ b for a 3×3 A by the adjugate (fast in Python), and det A."""
-    (a, b_, c), (d, e, f), (g, h, i) = A.tolist()
-    x0, x1, x2 = b.tolist()
+def solve3(A, b) -> tuple[np.ndarray, float]:
+    """x = A⁻¹ b for a 3×3 A by the adjugate (fast in Python), and det A.
+
+    ``A``: (3, 3) array or three row sequences; ``b``: (3,) array or sequence.
+    """
+    (a, b_, c), (d, e, f), (g, h, i) = A.tolist() if isinstance(A, np.ndarray) else A
+    x0, x1, x2 = b.tolist() if isinstance(b, np.ndarray) else b
     co00, co01, co02 = e * i - f * h, f * g - d * i, d * h - e * g
     det = a * co00 + b_ * co01 + c * co02
     if det == 0.0:
@@ -99,13 +104,18 @@ def cartesian_maps(model: RobotModel, q: np.ndarray, qd_hat: np.ndarray, tau_e_h
     (J Jᵀ + λ I)⁻¹ J τ̂_e and the flag SINGULAR_J is set.
     """
     kin = model.kinematics
-    J = kin.J(q)
-    v = J @ qd_hat
-    f, det = solve3(J.T, tau_e_hat)
+    _, J = kin.fk_and_J_floats(q)
+    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J
+    w0, w1, w2 = qd_hat.tolist()
+    v = np.array([j00 * w0 + j01 * w1 + j02 * w2,                  # v̂ = J q̂̇        (13)
+                  j10 * w0 + j11 * w1 + j12 * w2,
+                  j20 * w0 + j21 * w1 + j22 * w2])
+    f, det = solve3(((j00, j10, j20), (j01, j11, j21), (j02, j12, j22)), tau_e_hat)   # Jᵀ F̂_e = τ̂_e  (14)
     g = kin.geometry
     if abs(det) >= SINGULARITY_THRESHOLD * g.l1 * g.l2 * (g.l1 + g.l2):
         return v, f, Flags.OK
-    f = np.linalg.solve(J @ J.T + DLS_DAMPING * np.eye(3), J @ tau_e_hat)
+    Ja = np.array(J)
+    f = np.linalg.solve(Ja @ Ja.T + DLS_DAMPING * np.eye(3), Ja @ tau_e_hat)
     return v, f, Flags.SINGULAR_J
 
 
@@ -157,32 +167,36 @@ class Observer(ABC):
         self.t = self.t + self.dt if t is None else float(t)
         q = np.asarray(q, dtype=float)
         tau = np.asarray(tau, dtype=float)
-        # a NaN or inf anywhere makes the sum of squares non-finite (one cheap test)
-        if q.shape != (3,) or tau.shape != (3,) or not math.isfinite(float(q @ q + tau @ tau)):
+        # a NaN or inf anywhere makes the sum non-finite (one cheap test)
+        if q.shape != (3,) or tau.shape != (3,) or not math.isfinite(sum(q.tolist() + tau.tolist())):
             if self._last is None:
                 z = np.zeros(3)
                 return Estimate(self.t, z, z, z, z, z, Flags.NONFINITE_INPUT | Flags.INITIALISING)
             last = self._last
-            return Estimate(self.t, last.q, last.qd, last.tau_e, last.v, last.f, last.flags | Flags.NONFINITE_INPUT)
+            return Estimate(self.t, last.q, last.qd, last.tau_e, last.v, last.f, last.flags | Flags.NONFINITE_INPUT, last.zeta)
         if not self.initialised:
             self._init_state(q)
             self.initialised = True
             z = np.zeros(3)
-            est = Estimate(self.t, q.copy(), z, z, z, z, Flags.INITIALISING)
+            est = Estimate(self.t, q.copy(), z, z, z, z, Flags.INITIALISING, self._zeta())
             self._last = est
             return est
         q_hat, qd_hat, tau_e, flags = self._step(q, tau)
-        s2 = float(qd_hat @ qd_hat)
-        if not (s2 <= DIVERGENCE_VELOCITY**2 and math.isfinite(float(tau_e @ tau_e))):
+        w0, w1, w2 = qd_hat.tolist()
+        if not (w0 * w0 + w1 * w1 + w2 * w2 <= DIVERGENCE_VELOCITY**2 and math.isfinite(sum(tau_e.tolist()))):
             self._init_state(q)
             z = np.zeros(3)
-            est = Estimate(self.t, q.copy(), z, z, z, z, flags | Flags.DIVERGED)
+            est = Estimate(self.t, q.copy(), z, z, z, z, flags | Flags.DIVERGED, self._zeta())
             self._last = est
             return est
         v, f, cflags = cartesian_maps(self.model, q, qd_hat, tau_e)
-        est = Estimate(self.t, q_hat, qd_hat, tau_e, v, f, flags | cflags)
+        est = Estimate(self.t, q_hat, qd_hat, tau_e, v, f, flags | cflags if cflags else flags, self._zeta())
         self._last = est
         return est
+
+    def _zeta(self) -> np.ndarray | None:
+        """The disturbance state ζ̂ carried in estimates for resuming (FTO/ESO); None by default."""
+        return None
 
     @property
     def last(self) -> Estimate | None:

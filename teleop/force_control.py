@@ -68,22 +68,41 @@ class ForceControlConfig:
 
 
 def clamp_force(f: np.ndarray, n: np.ndarray, normal_limit: float, absolute_limit: float) -> np.ndarray:
-    """Clip the normal component to ±normal_limit and the norm to absolute_limit (N)."""
-    return clamp_force_flag(f, n, normal_limit, absolute_limit)[0]
+    """Clip the normal component to ±normal_limit and the norm to absolute_limit (N); f, n: (3,)."""
+    f, _ = clamp_force_floats(np.asarray(f, dtype=float).tolist(), np.asarray(n, dtype=float).tolist(), normal_limit, absolute_limit)
+    return np.array(f)
 
 
-def clamp_force_flag(f: np.ndarray, n: np.ndarray, normal_limit: float, absolute_limit: float) -> tuple[np.ndarray, bool]:
-    """:func:`clamp_force` and whether it changed anything."""
-    fn = float(n @ f)
+def clamp_force_floats(f, n, normal_limit: float, absolute_limit: float) -> tuple[tuple[float, float, float], bool]:
+    """:func:`clamp_force` on three floats (the control loops' form): (clamped f, whether it changed)."""
+    f0, f1, f2 = f
+    n0, n1, n2 = n
+    fn = n0 * f0 + n1 * f1 + n2 * f2                       # normal component nᵀf
     clamped = False
     if abs(fn) > normal_limit:
-        f = f + n * (math.copysign(normal_limit, fn) - fn)
+        d = math.copysign(normal_limit, fn) - fn           # f ← f + n (±limit − nᵀf)
+        f0, f1, f2 = f0 + n0 * d, f1 + n1 * d, f2 + n2 * d
         clamped = True
-    norm = math.sqrt(float(f @ f))
+    norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
     if norm > absolute_limit:
-        f = f * (absolute_limit / norm)
+        s = absolute_limit / norm                          # f ← f · limit / ‖f‖
+        f0, f1, f2 = f0 * s, f1 * s, f2 * s
         clamped = True
-    return f, clamped
+    return (f0, f1, f2), clamped
+
+
+def jacobian_transpose_torque(J, f, g=None) -> np.ndarray:
+    """τ = Jᵀ f (+ g), N·m, (3,).
+
+    ``J``: three row sequences (as :meth:`device.kinematics.OmniKinematics.fk_and_J_floats`
+    returns), m/rad; ``f``: three floats, N; ``g``: gravity torque, three floats or None.
+    """
+    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J
+    f0, f1, f2 = f
+    g0, g1, g2 = (0.0, 0.0, 0.0) if g is None else g
+    return np.array([g0 + j00 * f0 + j10 * f1 + j20 * f2,
+                     g1 + j01 * f0 + j11 * f1 + j21 * f2,
+                     g2 + j02 * f0 + j12 * f1 + j22 * f2])
 
 
 class ForceController:
@@ -106,7 +125,7 @@ class ForceController:
         if n.shape != (3,) or not math.isfinite(float(n @ n)) or np.linalg.norm(n) < 1e-9:
             raise ConfigError(f"surface normal must be a non-zero 3-vector, got {n!r}")
         self.n = n / np.linalg.norm(n)
-        self.P = np.eye(3) - np.outer(self.n, self.n)
+        self._n = tuple(self.n.tolist())
         self.dt = float(dt)
         self.config = config or ForceControlConfig()
         self.integral = 0.0
@@ -116,29 +135,35 @@ class ForceController:
         """Zero the integrator and hold the lateral position p_ref (m)."""
         self.integral = 0.0
         self.p_ref = np.asarray(p_ref, dtype=float).copy()
+        self._p_ref = tuple(self.p_ref.tolist())
 
     def torque(self, q: np.ndarray, f_hat: np.ndarray, v_hat: np.ndarray, f_desired: float) -> tuple[np.ndarray, np.ndarray]:
         """(τ, F_cmd): joint torque N·m and the commanded tip force N after clamping.
 
-        ``f_hat``, ``v_hat``: the observer's F̂_e and v̂ (base frame); ``f_desired``: F_d(t), N.
+        ``f_hat``, ``v_hat``: the observer's F̂_e and v̂ (base frame, (3,)); ``f_desired``: F_d(t), N.
+        The arithmetic is on floats (three components; see docs/performance.md).
         """
         c = self.config
-        n = self.n
-        p, J = self.model.kinematics.fk_and_J(q)
+        n0, n1, n2 = n = self._n
+        p, J = self.model.kinematics.fk_and_J_floats(q)
         if self.p_ref is None:
             self.reset(p)
+        f0, f1, f2 = f_hat.tolist()
+        v0, v1, v2 = v_hat.tolist()
         fd = min(max(f_desired, -c.force_limit), c.force_limit)
-        err = float(n @ f_hat) - fd                                   # nᵀF̂_e − F_d
+        err = n0 * f0 + n1 * f1 + n2 * f2 - fd                       # nᵀF̂_e − F_d
         # anti-windup: the integral term alone may not exceed the force limit
         i_max = c.force_limit / c.k_fi if c.k_fi > 0 else 0.0
         self.integral = min(max(self.integral + err * self.dt, -i_max), i_max)
-        fn = fd - c.k_fi * self.integral - c.k_fp * err - c.normal_damping * float(n @ v_hat)   # (18)
-        ft = self.P @ (c.lateral_stiffness * (self.p_ref - p) - c.lateral_damping * v_hat)
-        f_cmd = clamp_force(n * fn + ft, n, c.force_limit, c.absolute_limit)
-        tau = J.T @ f_cmd
-        if c.gravity_compensation:
-            tau = tau + self.model.g(q)
-        return tau, f_cmd
+        fn = fd - c.k_fi * self.integral - c.k_fp * err - c.normal_damping * (n0 * v0 + n1 * v1 + n2 * v2)   # (18)
+        K, D = c.lateral_stiffness, c.lateral_damping
+        r0, r1, r2 = self._p_ref
+        u0, u1, u2 = K * (r0 - p[0]) - D * v0, K * (r1 - p[1]) - D * v1, K * (r2 - p[2]) - D * v2
+        un = n0 * u0 + n1 * u1 + n2 * u2                             # F_t = P u = u − n nᵀu
+        f_cmd, _ = clamp_force_floats((n0 * (fn - un) + u0, n1 * (fn - un) + u1, n2 * (fn - un) + u2), n,
+                                      c.force_limit, c.absolute_limit)
+        g = self.model.g(q).tolist() if c.gravity_compensation else None
+        return jacobian_transpose_torque(J, f_cmd, g), np.array(f_cmd)
 
 
 class CartesianPD:
@@ -151,10 +176,18 @@ class CartesianPD:
         self.k, self.d, self.limit = float(stiffness), float(damping), float(absolute_limit)
 
     def torque(self, q, v_hat, p_desired, v_desired=None) -> tuple[np.ndarray, np.ndarray]:
-        p, J = self.model.kinematics.fk_and_J(q)
-        vd = 0.0 if v_desired is None else np.asarray(v_desired)
-        f = self.k * (np.asarray(p_desired) - p) + self.d * (vd - v_hat)
-        norm = float(np.linalg.norm(f))
+        """(τ, F): joint torque N·m and the commanded tip force N (norm clamped).
+
+        ``p_desired``, ``v_desired`` (optional): three floats or (3,) arrays, m and m/s.
+        """
+        p, J = self.model.kinematics.fk_and_J_floats(q)
+        d0, d1, d2 = p_desired.tolist() if isinstance(p_desired, np.ndarray) else p_desired
+        w0, w1, w2 = (0.0, 0.0, 0.0) if v_desired is None else (v_desired.tolist() if isinstance(v_desired, np.ndarray) else v_desired)
+        v0, v1, v2 = v_hat.tolist()
+        k, d = self.k, self.d
+        f0, f1, f2 = k * (d0 - p[0]) + d * (w0 - v0), k * (d1 - p[1]) + d * (w1 - v1), k * (d2 - p[2]) + d * (w2 - v2)
+        norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if norm > self.limit:
-            f = f * (self.limit / norm)
-        return self.model.g(q) + J.T @ f, f
+            s = self.limit / norm
+            f0, f1, f2 = f0 * s, f1 * s, f2 * s
+        return jacobian_transpose_torque(J, (f0, f1, f2), self.model.g(q).tolist()), np.array([f0, f1, f2])

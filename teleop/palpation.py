@@ -173,6 +173,7 @@ class Palpation:
         self.profile = profile or paper_profile
         n = np.asarray(self.config.normal, dtype=float)
         self.n = n / np.linalg.norm(n)
+        self._n = tuple(self.n.tolist())
         ctrl = self.config.control
         if ctrl.force_limit != self.config.force_limit:
             from dataclasses import replace
@@ -191,6 +192,7 @@ class Palpation:
     def start(self, t: float, q: np.ndarray) -> None:
         """Begin at time t from joint position q (the tip should be above the tissue)."""
         self.p_start = self.model.fk(q)
+        self._p_start = tuple(self.p_start.tolist())
         self.t_phase = t
         self.phase = Phase.APPROACH
         self.abort_reason = None
@@ -218,74 +220,82 @@ class Palpation:
     def step(self, t: float, q: np.ndarray, est: Estimate) -> np.ndarray:
         """One control period: returns the joint torque to apply (N·m)."""
         c = self.config
-        n = self.n
-        p = self.model.fk(q)
-        x = float(n @ p)
-        fn = float(n @ est.f)
-        if self.phase in (Phase.APPROACH, Phase.PRESS):
-            self._check_safety(x, fn, est)
-        if self.phase == Phase.APPROACH:
+        n0, n1, n2 = self._n
+        p = self.model.kinematics.fk_floats(q)
+        x = n0 * p[0] + n1 * p[1] + n2 * p[2]                  # nᵀp
+        f0, f1, f2 = est.f.tolist()
+        fn = n0 * f0 + n1 * f1 + n2 * f2                       # nᵀF̂_e
+        phase = self.phase
+        if phase is Phase.APPROACH or phase is Phase.PRESS:
+            self._check_safety(x, fn, math.sqrt(f0 * f0 + f1 * f1 + f2 * f2), est.flags)
+            phase = self.phase
+        if phase is Phase.APPROACH:
             travel = c.approach_speed * (t - self.t_phase)
             if fn > c.contact_threshold:
                 if self._above == 0:
-                    self._candidate = (t, x, p.copy())
+                    self._candidate = (t, x, np.array(p))
                 self._above += 1
             else:
                 self._above = 0
             if self._above >= c.contact_debounce:
                 self.t_contact, self.x0, self.contact_point = self._candidate
                 self.force.reset(self.contact_point)
-                self.phase = Phase.PRESS
+                self.phase = phase = Phase.PRESS
                 self.t_phase = self.t_contact
             elif travel > c.approach_max:
                 self.abort(f"no contact within {c.approach_max * 1e3:.1f} mm of approach "
                            f"(estimated normal force stayed below {c.contact_threshold} N)")
+                phase = self.phase
             else:
-                p_d = self.p_start + n * travel
-                tau, _ = self.pd.torque(q, est.v, p_d, n * c.approach_speed)
+                s0, s1, s2 = self._p_start
+                v = c.approach_speed
+                tau, _ = self.pd.torque(q, est.v, (s0 + n0 * travel, s1 + n1 * travel, s2 + n2 * travel), (n0 * v, n1 * v, n2 * v))
                 return tau
-        if self.phase == Phase.PRESS:
+        if phase is Phase.PRESS:
             tp = t - self.t_contact
             if tp >= c.duration:
-                self.phase = Phase.RETRACT
+                self.phase = phase = Phase.RETRACT
                 self._retract_from = None
             else:
                 fd = self.profile(tp)
-                self.record.t.append(tp)
-                self.record.x.append(x)
-                self.record.v.append(float(n @ est.v))
-                self.record.f.append(fn)
-                self.record.f_desired.append(fd)
+                v0, v1, v2 = est.v.tolist()
+                rec = self.record
+                rec.t.append(tp)
+                rec.x.append(x)
+                rec.v.append(n0 * v0 + n1 * v1 + n2 * v2)      # nᵀv̂
+                rec.f.append(fn)
+                rec.f_desired.append(fd)
                 tau, _ = self.force.torque(q, est.f, est.v, fd)
                 return tau
-        if self.phase == Phase.RETRACT:
+        if phase is Phase.RETRACT:
             if self._retract_from is None:
-                self._retract_from = (t, p.copy())
-            t0, p0 = self._retract_from
-            target = self.p_start - n * c.retract_distance
-            dist = float(np.linalg.norm(target - p0))
+                self._retract_from = (t, p)
+            t0, (a0, a1, a2) = self._retract_from
+            r = c.retract_distance
+            s0, s1, s2 = self._p_start
+            b0, b1, b2 = s0 - n0 * r, s1 - n1 * r, s2 - n2 * r  # target: above the start point
+            dist = math.sqrt((b0 - a0) ** 2 + (b1 - a1) ** 2 + (b2 - a2) ** 2)
             s = min(1.0, c.retract_speed * (t - t0) / dist) if dist > 1e-9 else 1.0
-            p_d = p0 + (target - p0) * s
-            if s >= 1.0 and float(np.linalg.norm(target - p)) < 0.5e-3:
+            if s >= 1.0 and math.sqrt((b0 - p[0]) ** 2 + (b1 - p[1]) ** 2 + (b2 - p[2]) ** 2) < 0.5e-3:
                 self.phase = Phase.ABORTED if self._aborted else Phase.DONE
-            tau, _ = self.pd.torque(q, est.v, p_d)
+            tau, _ = self.pd.torque(q, est.v, (a0 + (b0 - a0) * s, a1 + (b1 - a1) * s, a2 + (b2 - a2) * s))
             return tau
         # DONE / ABORTED / IDLE: hold where we are
         tau, _ = self.pd.torque(q, est.v, p)
         return tau
 
-    def _check_safety(self, x: float, fn: float, est: Estimate) -> None:
+    def _check_safety(self, x: float, fn: float, f_norm: float, flags: Flags) -> None:
         c = self.config
         if fn > self.max_force:
             self.max_force = fn
         if self.x0 is not None and x - self.x0 > self.max_indentation:
             self.max_indentation = x - self.x0
-        if est.flags & UNRELIABLE:
-            self.abort(f"force estimate unreliable ({Flags(est.flags & UNRELIABLE).describe()})")
+        if flags and flags & UNRELIABLE:
+            self.abort(f"force estimate unreliable ({Flags(flags & UNRELIABLE).describe()})")
         elif fn > c.force_limit:
             self.abort(f"estimated normal force {fn:.3f} N exceeded the {c.force_limit} N limit")
-        elif float(np.linalg.norm(est.f)) > OMNI_FORCE_LIMIT:
-            self.abort(f"estimated force {np.linalg.norm(est.f):.3f} N exceeded the device's {OMNI_FORCE_LIMIT} N")
+        elif f_norm > OMNI_FORCE_LIMIT:
+            self.abort(f"estimated force {f_norm:.3f} N exceeded the device's {OMNI_FORCE_LIMIT} N")
         elif self.x0 is not None and x - self.x0 > c.max_indentation:
             self.abort(f"indentation {(x - self.x0) * 1e3:.2f} mm exceeded the {c.max_indentation * 1e3:.1f} mm limit")
         elif self.x0 is not None and fn > 0.5 * c.force_limit and x - self.x0 < fn / c.max_stiffness:

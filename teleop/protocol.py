@@ -32,6 +32,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -165,9 +166,8 @@ class Keys:
 
 
 # ---------------------------------------------------------------- encoding
-@dataclass(frozen=True)
-class Message:
-    """A decoded stream message."""
+class Message(NamedTuple):
+    """A decoded stream message (a named tuple: immutable, cheap to build at 1 kHz)."""
 
     type: MsgType
     seq: int
@@ -206,9 +206,29 @@ def encode(msg_type: MsgType, seq: int, t: float, values, flags: int = 0) -> byt
     return HEADER.pack(MAGIC, VERSION, int(msg_type), seq, t, packer.size // 8, flags) + packer.pack(*values)
 
 
+_TYPES = {int(t): t for t in MsgType}
+#: per type, the range limit of each value (|x| ≤ limit)
+_LIMITS = {t: tuple(limit for _, n, limit in blocks for _ in range(n)) for t, blocks in LAYOUT.items()}
+
+
+def _bad_values(mt: MsgType, vals: tuple) -> ProtocolError:
+    """The error for values that failed the range test: non-finite ones first, else the block out of range."""
+    bad = [k for k, x in enumerate(vals) if not math.isfinite(x)]
+    if bad:
+        return ProtocolError(f"{mt.name} has non-finite values at positions {bad}")
+    i = 0
+    for name, n, limit in LAYOUT[mt]:
+        block = vals[i : i + n]
+        if any(abs(x) > limit for x in block):
+            return ProtocolError(f"{mt.name}.{name} = {list(block)} is out of range (|x| ≤ {limit:g})")
+        i += n
+    return ProtocolError(f"{mt.name} has invalid values {list(vals)}")
+
+
 def decode(data: bytes | bytearray | memoryview, expect: MsgType | None = None) -> Message:
     """Unpack and validate one message; raises ProtocolError naming the problem."""
-    data = bytes(data)
+    if not isinstance(data, bytes):
+        data = bytes(data)
     if len(data) < HEADER_SIZE:
         raise ProtocolError(f"message of {len(data)} bytes is shorter than the {HEADER_SIZE}-byte header")
     magic, version, mtype, seq, t, n, flags = HEADER.unpack_from(data)
@@ -216,32 +236,22 @@ def decode(data: bytes | bytearray | memoryview, expect: MsgType | None = None) 
         raise ProtocolError(f"bad magic {magic!r} (expected {MAGIC!r}): not a palpate message")
     if version != VERSION:
         raise ProtocolError(f"protocol version {version} is not supported (this build speaks {VERSION})")
-    try:
-        mtype = MsgType(mtype)
-    except ValueError:
-        raise ProtocolError(f"unknown message type {mtype}") from None
-    if expect is not None and mtype != expect:
-        raise ProtocolError(f"expected a {expect.name} message, got {mtype.name}")
-    if n != COUNTS[mtype]:
-        raise ProtocolError(f"{mtype.name} must carry {COUNTS[mtype]} values, header says {n}")
+    mt = _TYPES.get(mtype)
+    if mt is None:
+        raise ProtocolError(f"unknown message type {mtype}")
+    if expect is not None and mt != expect:
+        raise ProtocolError(f"expected a {expect.name} message, got {mt.name}")
+    if n != COUNTS[mt]:
+        raise ProtocolError(f"{mt.name} must carry {COUNTS[mt]} values, header says {n}")
     if len(data) != HEADER_SIZE + 8 * n:
-        raise ProtocolError(f"{mtype.name} with {n} values must be {HEADER_SIZE + 8 * n} bytes, got {len(data)}")
+        raise ProtocolError(f"{mt.name} with {n} values must be {HEADER_SIZE + 8 * n} bytes, got {len(data)}")
     if not math.isfinite(t):
         raise ProtocolError(f"sender timestamp {t} is not finite")
-    vals = _PACKERS[mtype].unpack_from(data, HEADER_SIZE)
-    isfinite = math.isfinite
-    i = 0
-    for name, size, limit in LAYOUT[mtype]:
-        for j in range(i, i + size):
-            v = vals[j]
-            if not isfinite(v):
-                bad = [k for k, x in enumerate(vals) if not isfinite(x)]
-                raise ProtocolError(f"{mtype.name} has non-finite values at positions {bad}")
-            if v > limit or v < -limit:
-                raise ProtocolError(f"{mtype.name}.{name} = {list(vals[i:i + size])} is out of range (|x| ≤ {limit:g})")
-        i += size
-    values = np.array(vals)
-    return Message(mtype, seq, t, values, flags)
+    vals = _PACKERS[mt].unpack_from(data, HEADER_SIZE)
+    for v, limit in zip(vals, _LIMITS[mt]):
+        if not -limit <= v <= limit:      # false for NaN and ±inf as well
+            raise _bad_values(mt, vals)
+    return Message(mt, seq, t, np.array(vals), flags)
 
 
 def now() -> float:
@@ -296,6 +306,13 @@ class Inbox:
     number is not newer than the last accepted one is dropped as stale.  The
     control loop reads ``latest()`` — the newest accepted message and its
     receive time (receiver's monotonic clock) — and never sees an exception.
+
+    A control loop can instead :meth:`poll` a subscriber declared with a
+    Zenoh channel handler (``zenoh.handlers.RingChannel``): the samples
+    wait in Zenoh's Rust queue and are decoded by the loop itself, inside
+    its own timed cycle, so no Python callback thread competes with the
+    loop for the GIL.  The receive time is then when the loop took the
+    sample (at most one period after its arrival).
     """
 
     def __init__(self, msg_type: MsgType, name: str = "") -> None:
@@ -307,20 +324,31 @@ class Inbox:
         self._rx_time = -math.inf
         self._last_log: dict[str, float] = {}
         self._listeners = []
-        self.decode_times: list | None = None   # set to a list to time decode() (seconds per accepted sample)
+        self.decode_timer = None   # set to a teleop.timing.Samples to time decode() (seconds per accepted sample)
 
     def on_sample(self, sample) -> None:
-        self.on_bytes(sample.payload.to_bytes())
+        self._process(sample.payload.to_bytes(), time.monotonic())
 
     def on_bytes(self, data: bytes) -> None:
-        rx = time.monotonic()
+        self._process(data, time.monotonic())
+
+    def poll(self, subscriber) -> int:
+        """Take and decode every sample waiting in ``subscriber`` (anything with ``try_recv()``
+        returning a sample or None, e.g. a Zenoh subscriber with a channel handler); returns how many."""
+        n = 0
+        while (sample := subscriber.try_recv()) is not None:
+            self._process(sample.payload.to_bytes(), time.monotonic())
+            n += 1
+        return n
+
+    def _process(self, data: bytes, rx: float) -> None:
         with self._lock:
             self.stats.received += 1
             c = time.perf_counter()
             try:
                 msg = decode(data, self.type)
-                if self.decode_times is not None:
-                    self.decode_times.append(time.perf_counter() - c)
+                if self.decode_timer is not None:
+                    self.decode_timer.add(time.perf_counter() - c)
             except ProtocolError as exc:
                 self.stats.rejected += 1
                 reason = str(exc).split(":")[0][:80]

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import queue
 import threading
 import time
@@ -42,20 +43,25 @@ import numpy as np
 import zenoh
 
 from device.base import OMNI_FORCE_LIMIT, Device
-from device.errors import DeviceError, IdentificationError, PalpateError
+from device.errors import DeviceError, PalpateError
 from device.models import make_model
 from estimation.observer import Flags, make_observer
 
 from . import protocol as P
-from .force_control import clamp_force_flag
-from .palpation import Palpation, PalpationConfig, identify_palpation
+from .force_control import clamp_force_floats, jacobian_transpose_torque
+from .palpation import Palpation, PalpationConfig
 from .session import ZenohOptions, add_zenoh_arguments, options_from_args
 from .process import add_loop_arguments, serve, start_loop_process
 from .timing import RateLoop, Samples
 from .watchdog import Watchdog
+from .zone_registry import ZoneWorker
 
 log = logging.getLogger("palpate.slave")
 
+#: master samples Zenoh keeps for the loop (64 ms at 1 kHz; the watchdog trips on far less silence)
+MASTER_RING = 64
+#: observer flags that make the slave report an ESTIMATE fault
+ESTIMATE_FAULTS = Flags.DIVERGED | Flags.NONFINITE_INPUT
 #: the simulator's truth is published (and scored) every this many cycles (100 Hz at 1 kHz)
 TRUTH_DECIMATION = 10
 
@@ -75,106 +81,11 @@ class SlaveConfig:
     normal: tuple[float, float, float] = (0.0, 0.0, -1.0)   # tissue normal, into the tissue
     force_limit: float = 1.5            # N along the normal
     resync_speed: float = 0.02          # m/s
-    watchdog_timeout: float = 0.015     # s; + 2 ms confirmation + one period: safe-hold by 18 ms of silence
+    watchdog_timeout: float = 0.014     # s; + 2 ms confirmation + two periods: safe-hold by 18 ms of silence
     max_gap: int = 20                   # samples
     status_period: float = 0.05         # s
     library: str | None = None          # tissue library JSON (default: the shipped one)
     palpation: PalpationConfig = field(default_factory=PalpationConfig)
-
-
-class ZoneRegistry:
-    """The zones explored so far: identification results, classes and comparisons."""
-
-    def __init__(self, library_path: str | None = None) -> None:
-        from importlib import resources
-
-        from classification.library import TissueLibrary
-
-        path = library_path or str(resources.files("classification") / "data" / "tissue_library.json")
-        self.library = TissueLibrary.load(path)
-        self.library_path = path
-        self.features = [f for f in ("k_l", "k_nl") if f in self.library.feature_names]
-        self.classifier = self.library.to_classifier(kind="naive", features=self.features, unknown_threshold=1e-3)
-        self.zones: list[dict] = []
-        self._results: dict[str, tuple] = {}
-        self._lock = threading.Lock()
-
-    def add(self, ident: dict, label: str | None, position, palpation_summary: dict, t: float) -> dict:
-        """Register an identification (dict of IdentificationResult) and build the reply."""
-        from classification.zones import compare_zones
-
-        lin, cub = ident["linear"], ident["cubic"]
-        x = np.array([[lin.theta[0] if f == "k_l" else cub.theta[0] for f in self.features]])
-        proba = self.classifier.predict_proba(x)[0]
-        cls = str(self.classifier.predict(x)[0])          # "unknown" when no class explains the estimate
-        likely = str(self.classifier.classes_[int(np.argmax(proba))])
-        novelty = float(np.max(self.classifier.novelty_pvalue(x)))
-        with self._lock:
-            zid = f"zone-{len(self.zones) + 1}"
-            label = label or zid
-            trial = [(lin, cub)]   # one trial whose two models are merged by parameter name
-            previous = self.zones[-1] if self.zones else None
-            differs_prev = None
-            if previous is not None:
-                cmp = compare_zones(trial, self._results[previous["id"]], library=self.library, parameters=self.features)
-                differs_prev = {"zone": previous["id"], "label": previous["label"], **cmp.to_dict()}
-            named = {}  # every earlier zone the operator gave a label to
-            for z in self.zones:
-                if z["label"] != z["id"]:
-                    cmp = compare_zones(trial, self._results[z["id"]], library=self.library, parameters=self.features)
-                    named.setdefault(z["label"], []).append({"zone": z["id"], **cmp.to_dict()})
-            entry = {
-                "id": zid,
-                "label": label,
-                "t": t,
-                "position": [float(v) for v in position],
-                "class": cls,
-                "most_likely": likely,
-                "novelty_p_value": novelty,
-                "probabilities": {str(c): float(p) for c, p in zip(self.classifier.classes_, proba)},
-                "linear": _fit_dict(lin),
-                "cubic": _fit_dict(cub),
-                "differs_from_previous": differs_prev,
-                "compared_with_named": named,
-                "palpation": palpation_summary,
-            }
-            self.zones.append(entry)
-            self._results[zid] = trial
-            return entry
-
-    def listing(self) -> dict:
-        with self._lock:
-            return {"schema_version": 1, "library": self.library_path, "zones": list(self.zones)}
-
-    def compare(self, a: str, b: str) -> dict:
-        from classification.zones import compare_zones
-
-        with self._lock:
-            ids = {z["id"]: z for z in self.zones} | {z["label"]: z for z in self.zones}
-            if a not in ids or b not in ids:
-                raise KeyError(f"unknown zone {a if a not in ids else b!r}; known: {sorted(ids)}")
-            za, zb = ids[a], ids[b]
-            cmp = compare_zones(self._results[za["id"]], self._results[zb["id"]], library=self.library, parameters=self.features)
-            stat = compare_zones(self._results[za["id"]], self._results[zb["id"]], parameters=self.features)
-        return {"schema_version": 1, "a": za["id"], "b": zb["id"], "library": cmp.to_dict(), "statistical": stat.to_dict()}
-
-
-def _summary_us(times: list | None) -> dict:
-    if not times:
-        return {"n": 0}
-    a = np.asarray(times) * 1e6
-    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
-
-
-def _fit_dict(r) -> dict:
-    return {
-        "params": {n: float(v) for n, v in zip(r.parameter_names, r.theta)},
-        "stderr": {n: float(v) for n, v in zip(r.parameter_names, r.stderr)},
-        "table_units": {k: float(v) for k, v in r.as_table_units().items()},
-        "r2": float(r.r2),
-        "residual_rms_N": float(r.residual_rms),
-        "x0_m": None if r.x0 is None else float(r.x0),
-    }
 
 
 class Slave:
@@ -189,9 +100,12 @@ class Slave:
         self.observer = make_observer(config.observer, self.model, config.dt)
         n = np.asarray(config.normal, dtype=float)
         self.n = n / np.linalg.norm(n)
+        self._n = tuple(self.n.tolist())
         self.pal_config = replace(config.palpation, normal=tuple(self.n), force_limit=config.force_limit)
-        self.zones = ZoneRegistry(config.library)
+        self.zones = ZoneWorker(config.library)   # identification and classification, in a child process
+        self.zone_entries: list[dict] = []        # the registry's entries, as its replies brought them
         self.master_in = P.Inbox(P.MsgType.MASTER_STATE, "master state")
+        self.master_source = None    # the master-state subscriber; polled (and decoded) by the loop each cycle
         self.watchdog = Watchdog(config.watchdog_timeout, config.max_gap)
         self.mode = P.Mode.STARTING
         self.faults = P.Fault.NONE
@@ -205,16 +119,22 @@ class Slave:
         self.f_desired = 0.0
         self.stats = {"cycles": 0, "watchdog_trips": 0, "safe_hold_reasons": [], "bad_commands": 0,
                       "force_clamped_cycles": 0, "identifications": 0, "aborted_palpations": 0, "mode_changes": []}
-        self.compute = Samples()     # observer + control law + encode, per cycle
+        self.compute = Samples()     # decode, observer, control law, encode, per cycle
+        self.compute_by_mode = {m: Samples(20_000) for m in P.Mode}
         self.publish = Samples()     # zenoh put of the two stream messages
-        self.master_in.decode_times = []
-        self.truth_err = []  # (F̂_e − F_true)·n, scoring only
+        self.master_in.decode_timer = Samples()
+        self.truth_err = [0, 0.0]  # count and Σ ((F̂_e − F_true)·n)², scoring only
+        self.master_used: P.Message | None = None   # the master sample the last cycle's law used
         self._stop = threading.Event()
 
     # ---------------------------------------------------------------- zenoh interface
     def declare(self):
         s, k = self.session, self.keys
-        self._subs = [s.declare_subscriber(k.master_state, self.master_in.on_sample)]
+        # a ring channel, not a callback: the samples wait in Zenoh's queue and the loop takes them, so no
+        # Python thread competes with the loop for the GIL; a stall longer than the ring drops the oldest
+        # samples, which the inbox counts as lost (sequence gaps)
+        self.master_source = s.declare_subscriber(k.master_state, zenoh.handlers.RingChannel(MASTER_RING))
+        self._subs = [self.master_source]
         self.pub_state = P.Outbox(s.declare_publisher(k.slave_state, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.SLAVE_STATE)
         self.pub_est = P.Outbox(s.declare_publisher(k.estimate, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.ESTIMATE)
         self.pub_status = P.Outbox(s.declare_publisher(k.status), P.MsgType.STATUS)
@@ -236,6 +156,7 @@ class Slave:
                    force_limit=self.config.force_limit, library=self.zones.library_path)
 
     def undeclare(self):
+        """Undeclare the Zenoh entities and stop the zone worker process."""
         for x in getattr(self, "_subs", []) + getattr(self, "_qs", []):
             try:
                 x.undeclare()
@@ -243,6 +164,7 @@ class Slave:
                 pass
         if getattr(self, "_token", None) is not None:
             self._token.undeclare()
+        self.zones.close()
 
     def _on_identify(self, query) -> None:
         params = dict(query.parameters) if query.parameters else {}
@@ -257,7 +179,7 @@ class Slave:
             if "a" in params and "b" in params:
                 doc = self.zones.compare(params["a"], params["b"])
             else:
-                doc = self.zones.listing()
+                doc = self.zone_listing()
             query.reply(query.key_expr, json.dumps(doc).encode())
         except (KeyError, PalpateError, ValueError) as exc:
             query.reply_err(json.dumps({"schema_version": 1, "error": str(exc)}).encode())
@@ -275,29 +197,36 @@ class Slave:
             log.warning("could not publish an event: %s", exc)
 
     # ---------------------------------------------------------------- modes
-    def set_mode(self, mode: P.Mode, why: str = "") -> None:
+    def set_mode(self, mode: P.Mode, why: str = "", **details) -> None:
+        """Change mode; the ``mode`` event carries ``why`` and any ``details``."""
         if mode != self.mode:
             log.info("mode %s -> %s %s", self.mode.name, mode.name, f"({why})" if why else "")
             self.stats["mode_changes"].append({"t": P.now(), "from": self.mode.name, "to": mode.name, "why": why})
             self.mode = mode
-            self.event("mode", mode=mode.name, why=why)
+            self.event("mode", mode=mode.name, why=why, **details)
 
-    def mapped_master(self, msg: P.Message) -> np.ndarray:
+    def mapped_master(self, msg: P.Message) -> tuple[float, float, float]:
+        """The slave's target for a master state: p_d = offset + scale · fk(q_m) (cartesian) or fk(q_m) (joint), m."""
         c = self.config
-        qm = msg.field("q")
+        p = self.model.kinematics.fk_floats(msg.values[:3])
         if c.mapping == "joint":
-            return self.model.fk(qm)
-        return np.asarray(c.offset) + c.scale * self.model.fk(qm)
+            return p
+        (o0, o1, o2), s = c.offset, c.scale
+        return (o0 + s * p[0], o1 + s * p[1], o2 + s * p[2])
 
     def track(self, q, est, p_d) -> np.ndarray:
-        """Cartesian PD + gravity with the network-independent clamps."""
+        """Cartesian PD + gravity with the network-independent clamps:
+        τ = g(q) + Jᵀ clamp(K (p_d − p) − D v̂), p_d: 3 floats or (3,), m."""
         c = self.config
-        p, J = self.model.kinematics.fk_and_J(q)
-        f = c.stiffness * (p_d - p) - c.damping * est.v
-        f, clamped = clamp_force_flag(f, self.n, c.force_limit, OMNI_FORCE_LIMIT)
+        p, J = self.model.kinematics.fk_and_J_floats(q)
+        K, D = c.stiffness, c.damping
+        pd0, pd1, pd2 = p_d.tolist() if isinstance(p_d, np.ndarray) else p_d
+        v0, v1, v2 = est.v.tolist()
+        f = (K * (pd0 - p[0]) - D * v0, K * (pd1 - p[1]) - D * v1, K * (pd2 - p[2]) - D * v2)
+        f, clamped = clamp_force_floats(f, self._n, c.force_limit, OMNI_FORCE_LIMIT)
         if clamped:
             self.stats["force_clamped_cycles"] += 1
-        return self.model.g(q) + J.T @ f
+        return jacobian_transpose_torque(J, f, self.model.g(q).tolist())     # g + Jᵀ f
 
     # ---------------------------------------------------------------- loop
     def handle_requests(self, t: float, q: np.ndarray) -> None:
@@ -333,7 +262,7 @@ class Slave:
                 self.set_mode(P.Mode.PALPATING, f"identify {self.pending_label or ''}".strip())
 
     def start_resync(self, q) -> None:
-        self.resync_from = (time.monotonic(), self.model.fk(q))
+        self.resync_from = (time.monotonic(), self.model.kinematics.fk_floats(q))
         self.set_mode(P.Mode.RESYNC, "towards the master")
 
     def trip(self, reason: str, fault: P.Fault) -> None:
@@ -345,13 +274,17 @@ class Slave:
             if self.pending_query is not None:
                 self.results.put((self.pending_query, {"schema_version": 1, "ok": False, "error": f"safe-hold: {reason}"}))
                 self.stats["aborted_palpations"] += 1
-        self.set_mode(P.Mode.SAFE_HOLD, reason)
+        last = self.master_used   # its sender time: the silence on the master's clock (one machine: the same clock)
+        self.set_mode(P.Mode.SAFE_HOLD, reason, last_master_sample_t=None if last is None else last.t)
 
     def cycle(self, st, est) -> np.ndarray:
         """The control law of the current mode; returns τ (not yet applied)."""
         t, q = st.t, st.q
         now = time.monotonic()
+        if self.master_source is not None:
+            self.master_in.poll(self.master_source)
         msg, rx = self.master_in.latest()
+        self.master_used = msg
         healthy = self.watchdog.check(now, rx, self.master_in.stats.gaps)
         if not healthy and self.mode not in (P.Mode.SAFE_HOLD, P.Mode.STOPPED):
             fault = P.Fault.SEQUENCE_GAP if "lost" in self.watchdog.reason else P.Fault.MASTER_SILENT
@@ -362,7 +295,7 @@ class Slave:
                 self.start_resync(q)
             else:
                 self.f_desired = 0.0
-                return self.track(q, est, self.model.fk(q))   # hold until the master's stream is established
+                return self.track(q, est, self.model.kinematics.fk_floats(q))   # hold until the master's stream is established
         self.f_desired = 0.0
         if self.mode == P.Mode.SAFE_HOLD:
             if self.hold_point is None:
@@ -376,18 +309,27 @@ class Slave:
                 self.finish_palpation(t, q)
                 self.start_resync(q)
             return tau
-        target = self.mapped_master(msg) if msg is not None else self.model.fk(q)
+        target = self.mapped_master(msg) if msg is not None else self.model.kinematics.fk_floats(q)
         if self.mode == P.Mode.RESYNC:
-            t0, p0 = self.resync_from
-            dist = float(np.linalg.norm(target - p0))
+            t0, (a0, a1, a2) = self.resync_from
+            d0, d1, d2 = target[0] - a0, target[1] - a1, target[2] - a2
+            dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             s = min(1.0, self.config.resync_speed * (now - t0) / dist) if dist > 1e-9 else 1.0
             if s >= 1.0:
                 self.set_mode(P.Mode.TELEOP, "re-synced")
-            return self.track(q, est, p0 + (target - p0) * s)
+            return self.track(q, est, (a0 + d0 * s, a1 + d1 * s, a2 + d2 * s))   # ramp from p0 towards the master
         return self.track(q, est, target)  # TELEOP
 
+    def zone_listing(self) -> dict:
+        """The zones query's reply: every zone identified so far."""
+        return {"schema_version": 1, "library": self.zones.library_path, "zones": list(self.zone_entries)}
+
     def finish_palpation(self, t: float, q: np.ndarray) -> None:
-        """Hand the record to a worker thread (identification is off the control loop)."""
+        """Hand the record to the zone worker process (identification is off the control loop and its GIL).
+
+        A thread waits for the answer (blocked on the pipe, without the GIL),
+        publishes the event and queues the reply for :meth:`deliver_results`.
+        """
         result = self.routine.result()
         query, label = self.pending_query, self.pending_label
         position = result.contact_point if result.contact_point is not None else self.model.fk(q)
@@ -395,20 +337,22 @@ class Slave:
 
         def work():
             try:
-                if not result.ok:
-                    raise IdentificationError(f"palpation aborted: {result.abort_reason}")
-                ident = identify_palpation(result)
-                entry = self.zones.add(ident, label, position, result.summary(), t)
-                reply = {"schema_version": 1, "ok": True, "zone": entry}
-                self.event("identification", zone=entry, normal=self.n.tolist(), x0=result.x0, transient=result.transient,
-                           t_contact=result.t_contact, t_contact_clock="slave device time (s)",
-                           record={k: v.tolist() for k, v in result.record.items()})
-                self.stats["identifications"] += 1
-            except (PalpateError, ValueError) as exc:
+                reply, data, event = self.zones.identify(result, label, position, t, self.n.tolist())
+            except PalpateError as exc:   # the worker process died
+                log.error("identification failed: %s", exc)
                 reply = {"schema_version": 1, "ok": False, "error": str(exc), "palpation": result.summary()}
+                data, event = json.dumps(reply).encode(), None
+            if reply["ok"]:
+                self.zone_entries.append(reply["zone"])
+                self.stats["identifications"] += 1
+            else:
                 self.stats["aborted_palpations"] += 1
-                self.event("fault", error=str(exc))
-            self.results.put((query, reply))
+            if event is not None:
+                try:
+                    self.pub_events.put(event)
+                except Exception as exc:  # events are for observers; never break the identification
+                    log.warning("could not publish an event: %s", exc)
+            self.results.put((query, data))
 
         threading.Thread(target=work, name="identify", daemon=True).start()
 
@@ -419,7 +363,7 @@ class Slave:
             except queue.Empty:
                 return
             try:
-                query.reply(query.key_expr, json.dumps(reply).encode())
+                query.reply(query.key_expr, reply if isinstance(reply, bytes) else json.dumps(reply).encode())
             except Exception as exc:  # the asker may have gone
                 log.warning("could not reply to identify: %s", exc)
             finally:
@@ -454,15 +398,16 @@ class Slave:
                 break
             c0 = time.perf_counter()
             est = self.observer.update(st.q, tau_prev, st.t)
-            if est.flags & (Flags.DIVERGED | Flags.NONFINITE_INPUT):
+            if est.flags and est.flags & ESTIMATE_FAULTS:
                 self.faults |= P.Fault.ESTIMATE
-            self.handle_requests(st.t, st.q)
-            tau = self.cycle(st, est)
-            if not np.all(np.isfinite(tau)):
+            if not self.requests.empty():
+                self.handle_requests(st.t, st.q)
+            tau = self.cycle(st, est)          # takes and decodes the master samples that arrived
+            if not math.isfinite(sum(tau.tolist())):
                 self.faults |= P.Fault.BAD_COMMAND
                 self.stats["bad_commands"] += 1
                 tau = self.model.g(st.q)
-            msg, _ = self.master_in.latest()
+            msg = self.master_used
             if msg is not None:
                 last_echo = (msg.seq, msg.t)
             compute = time.perf_counter() - c0
@@ -478,7 +423,9 @@ class Slave:
             data_est, _, _ = self.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(),
                                                    last_echo[0], last_echo[1], *est.q.tolist(), *zeta], flags=int(est.flags) & 0xFFFF)
             c2 = time.perf_counter()
-            self.compute.add(compute + (c2 - c1))    # FTO, control, encode (decode is timed in the inbox)
+            compute += c2 - c1                       # decode, FTO, control, encode (decode also timed alone in the inbox)
+            self.compute.add(compute)
+            self.compute_by_mode[self.mode].add(compute)
             self.pub_state.put(data_state)
             self.pub_est.put(data_est)
             self.publish.add(time.perf_counter() - c2)
@@ -486,13 +433,16 @@ class Slave:
                 truth = self.sim.ground_truth()   # scoring and viewers only; never reaches the control law
                 self.pub_truth.send([*truth.force_on_env.tolist(), *truth.p.tolist()])
                 if truth.contact is not None and truth.contact.in_contact:
-                    self.truth_err.append(float(self.n @ (est.f - truth.force_on_env)))
-            self.deliver_results()
+                    err = float(self.n @ (est.f - truth.force_on_env))
+                    self.truth_err[0] += 1
+                    self.truth_err[1] += err * err
+            if not self.results.empty():
+                self.deliver_results()
             now = time.monotonic()
             if now >= next_status:
                 next_status = now + c.status_period
                 self.pub_status.send([float(self.mode), float(self.faults), self.stats["watchdog_trips"],
-                                      self.master_in.stats.rejected, loop.overruns, len(self.zones.zones)], flags=int(self.mode))
+                                      self.master_in.stats.rejected, loop.overruns, len(self.zone_entries)], flags=int(self.mode))
             self.stats["cycles"] += 1
         self.stats["overruns"] = loop.overruns
         self.stats["rebases"] = loop.rebases
@@ -503,7 +453,7 @@ class Slave:
         self._stop.set()
 
     def report(self) -> dict:
-        te = np.asarray(self.truth_err)
+        n_err, sq_err = self.truth_err
         return {
             "role": "slave",
             **self.stats,
@@ -512,10 +462,11 @@ class Slave:
             "master_inbox": asdict(self.master_in.stats),
             "sent": {"state": self.pub_state.sent, "estimate": self.pub_est.sent, "status": self.pub_status.sent},
             "cycle_compute_us": self.compute.summary(),
-            "master_decode_us": _summary_us(self.master_in.decode_times),
+            "cycle_compute_by_mode_us": {m.name: smp.summary() for m, smp in self.compute_by_mode.items() if smp.n},
+            "master_decode_us": self.master_in.decode_timer.summary(),
             "publish_us": self.publish.summary(),
-            "estimate_vs_truth_in_contact_N": None if te.size == 0 else {"rms": float(np.sqrt(np.mean(te**2))), "n": int(te.size)},
-            "zones": self.zones.listing()["zones"],
+            "estimate_vs_truth_in_contact_N": None if n_err == 0 else {"rms": math.sqrt(sq_err / n_err), "n": n_err},
+            "zones": list(self.zone_entries),
         }
 
 
@@ -567,15 +518,15 @@ def add_slave_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", type=float, default=1.0, help="motion scaling master -> slave (cartesian)")
     p.add_argument("--offset", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"), help="m")
     p.add_argument("--force-limit", type=float, default=1.5, help="N along the tissue normal (≤ 3.3)")
-    p.add_argument("--watchdog-ms", type=float, default=15.0,
-                   help="master silence that triggers safe-hold, ms (≤ 17: with the 2 ms confirmation and one period, within 20 ms)")
+    p.add_argument("--watchdog-ms", type=float, default=14.0,
+                   help="master silence that triggers safe-hold, ms (≤ 16: with the 2 ms confirmation and up to two periods, within 20 ms)")
     p.add_argument("--library", help="tissue library JSON (default: the one shipped with palpate)")
 
 
 def run_slave(args: argparse.Namespace) -> int:
     dt = start_loop_process(args)
-    if not 1.0 <= args.watchdog_ms <= 17.0:
-        raise ValueError("--watchdog-ms must be within 1-17 ms (safe-hold within 20 ms of master silence)")
+    if not 1.0 <= args.watchdog_ms <= 16.0:
+        raise ValueError("--watchdog-ms must be within 1-16 ms (safe-hold within 20 ms of master silence)")
     if not 0 < args.force_limit <= OMNI_FORCE_LIMIT:
         raise ValueError(f"--force-limit must be in (0, {OMNI_FORCE_LIMIT}] N")
     config = SlaveConfig(

@@ -10,8 +10,10 @@ check.  The confirmation exists because the receiver itself can be held up
 (on a loaded or virtualised machine the whole process, its receiving
 thread included, may not run for 15 ms): when it resumes, the samples that
 queued meanwhile arrive within a millisecond, a silent peer's do not.  A
-silence is therefore acted on after timeout + confirm (+ one loop period):
-15 + 2 + 1 = 18 ms by default.  Only ``rearm()`` clears a trip.
+silence is therefore acted on after timeout + confirm (+ one loop period,
++ up to one more when the loop stamps a sample as it takes it from a
+polled subscriber): 14 + 2 + 2 = 18 ms by default.  Only ``rearm()`` clears
+a trip.
 """
 
 from __future__ import annotations
@@ -26,17 +28,17 @@ class Watchdog:
 
     Attributes
     ----------
-    timeout : a sample older than this trips the watchdog (default 15 ms: at
-        1 kHz fifteen missing samples; with a 1 ms loop the trip is acted on
-        within timeout + 1 ms, inside the 20 ms requirement, with margin for
-        the scheduling jitter of a loaded 2-core machine)
+    timeout : a sample older than this trips the watchdog (default 14 ms: at
+        1 kHz fourteen missing samples; with the confirmation and a 1 ms loop
+        the trip is acted on within 18 ms, inside the 20 ms requirement, with
+        margin for the scheduling jitter of a loaded 2-core machine)
     max_gap : lost samples between two checks that trip it
     arm_after : the link counts as established, and the watchdog arms, once
         samples have kept arriving (each younger than ``timeout``) for this
         long — so a peer's start-up hiccups do not trip it
     """
 
-    timeout: float = 0.015
+    timeout: float = 0.014
     max_gap: int = 20
     arm_after: float = 0.5
     confirm: float = 0.002

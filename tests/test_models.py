@@ -168,3 +168,11 @@ def test_malformed_pi_files_are_clear_errors(tmp_path):
     ok = tmp_path / "e.json"
     ok.write_text(json.dumps({"model": "paper", "params": {f"pi{i + 1}": float(v) for i, v in enumerate(TABLE_A1 * 2)}}))
     assert np.allclose(make_model("paper", params_file=ok).params, 2 * TABLE_A1)
+
+
+def test_float_kinematics_equal_the_array_forms(kin):
+    rng = np.random.default_rng(3)
+    for q, _, _ in random_states(rng, kin, 50):
+        p, J = kin.fk_and_J_floats(q)
+        assert np.array_equal(np.array(p), kin.fk(q)) and np.array_equal(np.array(J), kin.J(q))
+        assert kin.fk_floats(tuple(q.tolist())) == p    # plain sequences work too

@@ -38,7 +38,7 @@ def quantisation_bounds(model, gains: FTOGains, resolution: np.ndarray, q: np.nd
     """
     a1, a2, a3 = gains.exponents
     eps = float(np.max(resolution)) / 2
-    K1, K2, K3 = (float(np.max(k)) for k in gains.arrays)
+    K1, K2, K3 = (max(k) for k in (gains.K1, gains.K2, gains.K3))
     lam = K1 * eps ** (a1 - 1) / 3
     dzeta = K3 * eps**a3 / lam
     dqd = K2 * eps**a2 / lam
@@ -186,3 +186,30 @@ def test_unknown_observer_and_bad_gains():
         FTOGains(alpha=0.5)
     with pytest.raises(ValueError, match="positive"):
         FTOGains(K1=(60.0, -1.0, 60.0))
+
+
+@pytest.mark.parametrize("alpha", [0.75, 1.0])
+def test_fto_step_matches_the_equations_written_with_numpy(model, alpha):
+    """The float-per-joint fto_step against eqs 8–11 written as array expressions (an independent oracle)."""
+    from estimation.fto import FTOState, fto_step
+
+    rng = np.random.default_rng(7)
+    gains = FTOGains(K1=(60.0, 55.0, 70.0), K2=(1200.0, 1100.0, 1300.0), K3=(8000.0, 7000.0, 9000.0), alpha=alpha)
+    a1, a2, a3 = gains.exponents
+    K1, K2, K3 = (np.array(k) for k in (gains.K1, gains.K2, gains.K3))
+    spow = lambda z, a: np.sign(z) * np.abs(z) ** a   # ⌈z⌋^a
+    dt = 1e-3
+    for _ in range(50):
+        q = rng.uniform([-0.8, 0.0, -2.0], [0.8, 1.2, -0.6])
+        x = FTOState(q + rng.normal(0, 2e-3, 3), rng.normal(0, 0.5, 3), rng.normal(0, 5.0, 3))
+        tau = rng.normal(0, 0.2, 3)
+        e = q - x.q1
+        H = model.H(q)
+        acc = np.linalg.solve(H, tau - model.C(x.q1, x.q2) @ x.q2 - model.tau_f(x.q2) - model.g(x.q1))
+        q1 = x.q1 + dt * (x.q2 + K1 * spow(e, a1))
+        q2 = x.q2 + dt * (acc + x.zeta + K2 * spow(e, a2))
+        zeta = x.zeta + dt * K3 * spow(e, a3)
+        new, tau_e, pd = fto_step(x, q, tau, model, gains, dt)
+        assert pd
+        for got, want in ((new.q1, q1), (new.q2, q2), (new.zeta, zeta), (tau_e, -H @ zeta)):
+            assert np.allclose(got, want, rtol=1e-10, atol=1e-12)

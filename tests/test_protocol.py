@@ -109,3 +109,33 @@ def test_session_names_are_validated():
     for bad in ("", "a/b", "x*", "has space"):
         with pytest.raises(ProtocolError):
             Keys(bad).estimate
+
+
+class _Ring:
+    """A subscriber with a bounded channel that keeps the newest samples (like zenoh.handlers.RingChannel)."""
+
+    def __init__(self, capacity):
+        self.capacity, self.samples = capacity, []
+
+    def put(self, data):
+        self.samples = (self.samples + [type("S", (), {"payload": type("P", (), {"to_bytes": lambda s, d=data: d})()})()])[-self.capacity:]
+
+    def try_recv(self):
+        return self.samples.pop(0) if self.samples else None
+
+
+def test_inbox_polls_a_channel_subscriber_and_counts_what_the_ring_dropped():
+    box = Inbox(MsgType.MASTER_STATE)
+    ring = _Ring(capacity=4)
+    ok = lambda seq: encode(MsgType.MASTER_STATE, seq, 1.0, np.full(9, 0.01 * seq))
+    ring.put(ok(1))
+    assert box.poll(ring) == 1 and box.latest()[0].seq == 1
+    assert box.poll(ring) == 0                       # nothing waiting: nothing decoded, nothing raised
+    for seq in range(2, 12):                         # a stalled reader: the ring keeps the newest 4
+        ring.put(ok(seq))
+    ring.put(b"\x00" * 7)                            # and a malformed sample pushes 8 out: 9, 10, 11, junk
+    assert box.poll(ring) == 4
+    msg, _ = box.latest()
+    s = box.stats
+    assert msg.seq == 11 and np.allclose(msg.field("q"), 0.11)
+    assert s.accepted == 4 and s.rejected == 1 and s.gaps == 7   # 2..8 never decoded: counted as lost

@@ -159,8 +159,9 @@ class Harness:
 
 
 def _silence_ms(event) -> float:
-    # "no sample for 15.3 ms (timeout 15 ms)": the master silence the slave measured when it tripped
-    return float(event["why"].split("no sample for ")[1].split(" ms")[0])
+    # from the master's last published sample (its send time) to the slave's trip, both on this machine's
+    # CLOCK_MONOTONIC: the whole silence, including the delivery of that last sample
+    return 1e3 * (event["t"] - event["last_master_sample_t"])
 
 
 def test_loopback_session_identifies_classifies_and_reflects(tmp_path):
@@ -193,7 +194,9 @@ def test_master_silence_during_contact_gives_latched_safe_hold(tmp_path, how):
         os.kill(pid, signal.SIGKILL if how == "kill" else signal.SIGSTOP)
         try:
             event = h.safe_hold_event()
-            assert _silence_ms(event) <= 20.0                      # safe-hold within 20 ms of master silence
+            silence = _silence_ms(event)
+            print(f"safe-hold after {silence:.1f} ms of master silence ({how})")
+            assert silence <= 20.0                                 # safe-hold within 20 ms of master silence
             time.sleep(1.0)
             with h._lock:
                 after = [f for rx, _, f in h.truth if rx > t_signal]
