@@ -6,7 +6,7 @@ from the tissue library's Gaussian naive Bayes classifier, and its
 comparison with the previous zone and with every labelled one.
 
 :class:`ZoneWorker` runs a ZoneRegistry in a child process (spawned, at
-normal scheduling priority below the real-time loops) and talks to it over
+normal scheduling priority, below the real-time loops) and talks to it over
 a pipe.  Identification, classification and the JSON encoding of the
 identification event (the whole pressing record, ~150 kB) take 5–20 ms of
 Python and numpy; in a thread of the slave process they held the GIL the
@@ -16,6 +16,7 @@ Python and numpy; in a thread of the slave process they held the GIL the
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing
@@ -140,11 +141,7 @@ def serve_zones(conn, library_path: str | None) -> None:
     """The child process: answer (operation, arguments) requests on ``conn`` until "stop" or EOF."""
     import os
 
-    try:  # below the parent's real-time loops: SCHED_FIFO is inherited across fork/exec
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (AttributeError, OSError):
-        pass
-    try:
+    try:  # started under SCHED_OTHER (ZoneWorker); also below any nice level the parent fell back to
         os.nice(10)
     except (AttributeError, OSError):
         pass
@@ -169,6 +166,34 @@ def serve_zones(conn, library_path: str | None) -> None:
             conn.send(("error", exc))
 
 
+@contextlib.contextmanager
+def _normal_scheduling():
+    """Run the block under SCHED_OTHER, then restore the calling thread's real-time policy.
+
+    A child process inherits the scheduling policy of the thread that starts
+    it; started from a SCHED_FIFO loop thread, its start-up would compete
+    with the loops at their priority (it stalled the master's loop by 50–60 ms).
+    """
+    import os
+
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    except (AttributeError, OSError):
+        yield
+        return
+    if policy == os.SCHED_OTHER:
+        yield
+        return
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:
+        yield
+    finally:
+        try:
+            os.sched_setscheduler(0, policy, param)
+        except OSError as exc:
+            log.warning("could not restore the real-time scheduling policy %s: %s", policy, exc)
+
+
 class ZoneWorker:
     """A :class:`ZoneRegistry` in a child process; each call is a pipe round trip (thread-safe).
 
@@ -183,7 +208,8 @@ class ZoneWorker:
         ctx = multiprocessing.get_context("spawn")   # never fork a process that runs Zenoh's threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=serve_zones, args=(child, library_path), name="palpate-zones", daemon=True)
-        self._proc.start()
+        with _normal_scheduling():   # the child's start-up (a second of imports) must not run at the loops' priority
+            self._proc.start()
         child.close()
         self._lock = threading.Lock()
         self.library_path = self._receive()["library"]
