@@ -40,7 +40,7 @@ from device.models import make_model
 from estimation.differentiator import FilteredDifferentiator
 
 from . import protocol as P
-from .session import ZenohOptions, add_zenoh_arguments, options_from_args
+from .session import ZenohOptions, add_zenoh_arguments, options_from_args, undeclare_all
 from .process import add_loop_arguments, serve, start_loop_process
 from .timing import RateLoop, Samples
 
@@ -104,13 +104,7 @@ class Master:
         self._token = s.liveliness().declare_token(k.alive("master"))
 
     def undeclare(self):
-        for x in getattr(self, "_subs", []):
-            try:
-                x.undeclare()
-            except Exception:
-                pass
-        if getattr(self, "_token", None) is not None:
-            self._token.undeclare()
+        undeclare_all(*getattr(self, "_subs", []), getattr(self, "_token", None))
 
     def _on_hand(self, msg: P.Message) -> None:
         self.hand.set(msg.field("p_goal"), float(msg.field("stiffness")[0]), float(msg.field("damping")[0]), bool(msg.field("grip")[0] > 0.5))

@@ -25,7 +25,7 @@ import zenoh
 from device.errors import PalpateError
 
 from . import protocol as P
-from .session import ZenohOptions, add_zenoh_arguments, options_from_args
+from .session import ZenohOptions, add_zenoh_arguments, options_from_args, undeclare_all
 
 log = logging.getLogger("palpate.operator")
 
@@ -58,9 +58,7 @@ class Operator:
     def close(self):
         self._stop.set()
         self._thread.join(timeout=1.0)
-        for x in self._subs:
-            x.undeclare()
-        self._token.undeclare()
+        undeclare_all(*self._subs, self._token)
 
     def _publish_loop(self):
         while not self._stop.is_set():

@@ -1133,6 +1133,8 @@ def replay(conf, path, *, session: str | None = None, speed: float = 1.0, stop: 
     import zenoh
     from mcap.reader import make_reader
 
+    from .session import undeclare_all
+
     if not (speed > 0 and math.isfinite(speed)):
         raise ConfigError(f"speed must be a positive number, got {speed}")
     rec = read_recording(path)  # validates the whole file first: a corrupt one fails before publishing
@@ -1195,9 +1197,7 @@ def replay(conf, path, *, session: str | None = None, speed: float = 1.0, stop: 
                 clock["now_ns"] = msg.log_time
                 pubs[channel.topic].put(msg.data)
                 sent += 1
-        for q in qs:
-            q.undeclare()
-        token.undeclare()
+        undeclare_all(*qs, token)
     return ReplaySummary(sent, time.monotonic() - t_start, late)
 
 

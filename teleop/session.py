@@ -78,3 +78,17 @@ def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
 
 def options_from_args(args: argparse.Namespace) -> ZenohOptions:
     return ZenohOptions(args.mode, tuple(args.listen), tuple(args.connect), args.multicast_scouting, args.zenoh_config)
+
+
+def undeclare_all(*entities) -> None:
+    """Undeclare Zenoh entities (subscribers, queryables, liveliness tokens; None is skipped).
+
+    One that fails (its session already closed) does not stop the others.
+    """
+    for x in entities:
+        if x is None:
+            continue
+        try:
+            x.undeclare()
+        except Exception:  # zenoh raises ZError, whose type is not importable by name
+            pass

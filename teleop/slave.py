@@ -50,7 +50,7 @@ from estimation.observer import Flags, make_observer
 from . import protocol as P
 from .force_control import clamp_force_floats, jacobian_transpose_torque
 from .palpation import Palpation, PalpationConfig
-from .session import ZenohOptions, add_zenoh_arguments, options_from_args
+from .session import ZenohOptions, add_zenoh_arguments, options_from_args, undeclare_all
 from .process import add_loop_arguments, serve, start_loop_process
 from .timing import RateLoop, Samples
 from .watchdog import Watchdog
@@ -157,13 +157,7 @@ class Slave:
 
     def undeclare(self):
         """Undeclare the Zenoh entities and stop the zone worker process."""
-        for x in getattr(self, "_subs", []) + getattr(self, "_qs", []):
-            try:
-                x.undeclare()
-            except Exception:
-                pass
-        if getattr(self, "_token", None) is not None:
-            self._token.undeclare()
+        undeclare_all(*getattr(self, "_subs", []), *getattr(self, "_qs", []), getattr(self, "_token", None))
         self.zones.close()
 
     def _on_identify(self, query) -> None:

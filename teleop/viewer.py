@@ -739,6 +739,8 @@ def main(conf, session: str, *, rate: float = MAX_RATE, vis=None, stop: threadin
     """
     import zenoh
 
+    from .session import undeclare_all
+
     if not (0 < rate <= MAX_RATE):
         raise ConfigError(f"the drawing rate must be in (0, {MAX_RATE:g}] Hz, got {rate}")
     keys = P.Keys(session)
@@ -823,8 +825,7 @@ def main(conf, session: str, *, rate: float = MAX_RATE, vis=None, stop: threadin
                     next_frame = time.monotonic()  # behind: draw the next frame now, do not catch up
             stop.set()
             poller.join(timeout=2.0)
-            for s in subs:
-                s.undeclare()
+            undeclare_all(*subs)
         state.received = {n: b.stats.accepted for n, b in inboxes.items()}
     finally:
         if server is not None:
