@@ -22,6 +22,15 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path) -> Path:
+    """Lay out, write the PNG (110 dpi) and free the figure; returns the path."""
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def force_figure(t, f_true=None, estimates: dict | None = None, f_desired=None, path=None, title: str = "",
                  true_label="true (simulator)", reflected: dict | None = None, width: float = 8.0):
     """Normal force vs time (top) and errors (bottom); returns the path written.
@@ -64,11 +73,7 @@ def force_figure(t, f_true=None, estimates: dict | None = None, f_desired=None, 
     ax_e.set_ylabel("error (N)")
     ax_e.set_xlabel("time (s)")
     ax_e.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def force_traces(trial, traces: dict, path, title: str = ""):
@@ -89,10 +94,7 @@ def indentation_figure(t, x, path, title: str = "", x_true=None):
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
 
 
 def error_summary(table: dict, path, key: str = "rms_fn", label: str = ""):
@@ -111,10 +113,7 @@ def error_summary(table: dict, path, key: str = "rms_fn", label: str = ""):
     ax.set_ylabel(label or key)
     ax.grid(axis="y", alpha=0.3, which="both")
     ax.legend(fontsize=8, ncol=3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
 
 
 def tuning_curves(tuning: dict, path):
@@ -130,10 +129,7 @@ def tuning_curves(tuning: dict, path):
     ax.set_ylabel("RMS normal-force error (N)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
 
 
 def session_force_figure(t, path, *, f_desired=None, f_true=None, estimates: dict | None = None,
@@ -175,7 +171,4 @@ def identification_fit_figure(t, delta, f, fits: dict, path, title: str = "", ex
     ax_t.grid(alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
