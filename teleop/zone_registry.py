@@ -25,6 +25,8 @@ import time
 
 import numpy as np
 
+from device.errors import IdentificationError, PalpateError
+
 log = logging.getLogger("palpate.zones")
 
 
@@ -118,8 +120,6 @@ def _fit_dict(r) -> dict:
 
 def _identify(registry: ZoneRegistry, result, label: str | None, position, t: float, normal: list) -> tuple[dict, bytes, bytes]:
     """Identify, classify and register one palpation: (reply, reply JSON, event JSON)."""
-    from device.errors import IdentificationError, PalpateError
-
     from .palpation import identify_palpation
 
     try:
@@ -218,8 +218,6 @@ class ZoneWorker:
         try:
             status, value = self._conn.recv()
         except (EOFError, OSError) as exc:
-            from device.errors import PalpateError
-
             raise PalpateError(f"the zone worker process exited (exit code {self._proc.exitcode}): {exc!r}") from None
         if status == "error":
             raise value
@@ -230,8 +228,6 @@ class ZoneWorker:
             try:
                 self._conn.send((op, args))
             except (OSError, ValueError) as exc:
-                from device.errors import PalpateError
-
                 raise PalpateError(f"the zone worker process is gone (exit code {self._proc.exitcode}): {exc!r}") from None
             return self._receive()
 
