@@ -31,7 +31,10 @@ log = logging.getLogger("palpate.zones")
 
 
 class ZoneRegistry:
-    """The zones explored so far: identification results, classes and comparisons."""
+    """The zones explored so far: identification results, classes and comparisons.
+
+    Used by one thread (the zone worker process serves its requests in turn).
+    """
 
     def __init__(self, library_path: str | None = None) -> None:
         from importlib import resources
@@ -45,7 +48,6 @@ class ZoneRegistry:
         self.classifier = self.library.to_classifier(kind="naive", features=self.features, unknown_threshold=1e-3)
         self.zones: list[dict] = []
         self._results: dict[str, tuple] = {}
-        self._lock = threading.Lock()
 
     def add(self, ident: dict, label: str | None, position, palpation_summary: dict, t: float) -> dict:
         """Register an identification (dict of IdentificationResult) and build the reply."""
@@ -57,53 +59,47 @@ class ZoneRegistry:
         cls = str(self.classifier.predict(x)[0])          # "unknown" when no class explains the estimate
         likely = str(self.classifier.classes_[int(np.argmax(proba))])
         novelty = float(np.max(self.classifier.novelty_pvalue(x)))
-        with self._lock:
-            zid = f"zone-{len(self.zones) + 1}"
-            label = label or zid
-            trial = [(lin, cub)]   # one trial whose two models are merged by parameter name
-            previous = self.zones[-1] if self.zones else None
-            differs_prev = None
-            if previous is not None:
-                cmp = compare_zones(trial, self._results[previous["id"]], library=self.library, parameters=self.features)
-                differs_prev = {"zone": previous["id"], "label": previous["label"], **cmp.to_dict()}
-            named = {}  # every earlier zone the operator gave a label to
-            for z in self.zones:
-                if z["label"] != z["id"]:
-                    cmp = compare_zones(trial, self._results[z["id"]], library=self.library, parameters=self.features)
-                    named.setdefault(z["label"], []).append({"zone": z["id"], **cmp.to_dict()})
-            entry = {
-                "id": zid,
-                "label": label,
-                "t": t,
-                "position": [float(v) for v in position],
-                "class": cls,
-                "most_likely": likely,
-                "novelty_p_value": novelty,
-                "probabilities": {str(c): float(p) for c, p in zip(self.classifier.classes_, proba)},
-                "linear": _fit_dict(lin),
-                "cubic": _fit_dict(cub),
-                "differs_from_previous": differs_prev,
-                "compared_with_named": named,
-                "palpation": palpation_summary,
-            }
-            self.zones.append(entry)
-            self._results[zid] = trial
-            return entry
-
-    def listing(self) -> dict:
-        with self._lock:
-            return {"schema_version": 1, "library": self.library_path, "zones": list(self.zones)}
+        zid = f"zone-{len(self.zones) + 1}"
+        label = label or zid
+        trial = [(lin, cub)]   # one trial whose two models are merged by parameter name
+        previous = self.zones[-1] if self.zones else None
+        differs_prev = None
+        if previous is not None:
+            cmp = compare_zones(trial, self._results[previous["id"]], library=self.library, parameters=self.features)
+            differs_prev = {"zone": previous["id"], "label": previous["label"], **cmp.to_dict()}
+        named = {}  # every earlier zone the operator gave a label to
+        for z in self.zones:
+            if z["label"] != z["id"]:
+                cmp = compare_zones(trial, self._results[z["id"]], library=self.library, parameters=self.features)
+                named.setdefault(z["label"], []).append({"zone": z["id"], **cmp.to_dict()})
+        entry = {
+            "id": zid,
+            "label": label,
+            "t": t,
+            "position": [float(v) for v in position],
+            "class": cls,
+            "most_likely": likely,
+            "novelty_p_value": novelty,
+            "probabilities": {str(c): float(p) for c, p in zip(self.classifier.classes_, proba)},
+            "linear": _fit_dict(lin),
+            "cubic": _fit_dict(cub),
+            "differs_from_previous": differs_prev,
+            "compared_with_named": named,
+            "palpation": palpation_summary,
+        }
+        self.zones.append(entry)
+        self._results[zid] = trial
+        return entry
 
     def compare(self, a: str, b: str) -> dict:
         from classification.zones import compare_zones
 
-        with self._lock:
-            ids = {z["id"]: z for z in self.zones} | {z["label"]: z for z in self.zones}
-            if a not in ids or b not in ids:
-                raise KeyError(f"unknown zone {a if a not in ids else b!r}; known: {sorted(ids)}")
-            za, zb = ids[a], ids[b]
-            cmp = compare_zones(self._results[za["id"]], self._results[zb["id"]], library=self.library, parameters=self.features)
-            stat = compare_zones(self._results[za["id"]], self._results[zb["id"]], parameters=self.features)
+        ids = {z["id"]: z for z in self.zones} | {z["label"]: z for z in self.zones}
+        if a not in ids or b not in ids:
+            raise KeyError(f"unknown zone {a if a not in ids else b!r}; known: {sorted(ids)}")
+        za, zb = ids[a], ids[b]
+        cmp = compare_zones(self._results[za["id"]], self._results[zb["id"]], library=self.library, parameters=self.features)
+        stat = compare_zones(self._results[za["id"]], self._results[zb["id"]], parameters=self.features)
         return {"schema_version": 1, "a": za["id"], "b": zb["id"], "library": cmp.to_dict(), "statistical": stat.to_dict()}
 
 
