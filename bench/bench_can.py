@@ -1,8 +1,8 @@
 """CAN Omni over python-can's virtual bus with emulated MIT drives: cycle time and fault detection.
 
-One cycle = ``read()`` + ``write(tau)`` of :class:`device.can.omni.CanOmni`:
+One cycle = ``read()`` + ``write(tau)`` of :class:`device.backends.can.omni.CanOmni`:
 3 torque commands out, 3 replies in, through python-can's ``virtual``
-interface to :class:`device.can.emulator.MotorEmulator` (which decodes the
+interface to :class:`device.backends.can.emulator.MotorEmulator` (which decodes the
 commands, steps the simulated Omni one period and encodes the replies).
 Only the device calls are timed (the gravity-compensation torque is computed
 outside the timer).  Two emulator modes:
@@ -32,8 +32,8 @@ import can
 import numpy as np
 
 from common import machine, percentiles
-from device.can import CanConfig, CanOmni, MitLimits
-from device.can.emulator import MotorEmulator
+from device.backends.can import CanConfig, CanOmni, MitLimits
+from device.backends.can.emulator import MotorEmulator
 from device.errors import DeviceFaultError
 
 TARGET_P99_US = 300.0

@@ -16,8 +16,8 @@ import tempfile
 import time
 
 from common import machine
-from device.materials import PAPER_SILICONES
-from teleop.experiment import TrialSpec, experiment, run_trial
+from device.tissue.materials import PAPER_SILICONES
+from teleop.experiments.paper import TrialSpec, experiment, run_trial
 
 
 def main() -> None:

@@ -24,8 +24,8 @@ import time
 import zenoh
 
 from common import machine, percentiles
-from teleop import protocol as P
-from teleop.session import ZenohOptions, free_port
+from teleop.transport import protocol as P
+from teleop.transport.session import ZenohOptions, free_port
 
 PAYLOAD = 20 + 8 * 20
 

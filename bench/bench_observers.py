@@ -16,10 +16,10 @@ import time
 import numpy as np
 
 from common import machine, percentiles
-from device.models import make_model
-from estimation.compare import KNOBS
-from estimation.observer import make_observer
-from estimation.scenarios import CASES, simulate_trial
+from device.models.by_name import make_model
+from teleop.experiments.observers import KNOBS
+from estimation.observers.interface import make_observer
+from teleop.experiments.trials import CASES, simulate_trial
 
 TUNED = {"fto": {}, "eso": {"pole": 226.0}, "kalman": {"bandwidth": 27.0}, "ekf": {"bandwidth": 27.0}, "momentum": {"gain": 113.0}}
 

@@ -19,9 +19,9 @@ import numpy as np
 import pinocchio as pin
 
 from common import machine
-from device.materials import get_material
-from device.sim import SimConfig, SimulatedOmni
-from device.tissue import TissueSurface, Zone
+from device.tissue.materials import get_material
+from device.backends.sim import SimConfig, SimulatedOmni
+from device.tissue.laws import TissueSurface, Zone
 
 
 def run(integrator: str, contact: bool, seconds: float) -> float:

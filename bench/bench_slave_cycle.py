@@ -1,6 +1,6 @@
 """The slave's cycle compute (decode, FTO, control, encode) without Zenoh or other processes.
 
-The live slave's code (teleop.slave.Slave: deferred master inbox, observer
+The live slave's code (teleop.nodes.slave.Slave: deferred master inbox, observer
 update, mode law, encode of the two stream messages), fed with encoded
 master states, on the simulated Omni in lockstep, through the modes a
 session spends its time in: TELEOP above the phantom, then an identify
@@ -24,11 +24,11 @@ import time
 import numpy as np
 
 from common import machine
-from device.models import make_model
-from device.sim import SimConfig, SimulatedOmni
-from teleop import protocol as P
-from teleop.scenarios import get_phantom
-from teleop.slave import Slave, SlaveConfig
+from device.models.by_name import make_model
+from device.backends.sim import SimConfig, SimulatedOmni
+from teleop.transport import protocol as P
+from device.tissue.phantoms import get_phantom
+from teleop.nodes.slave import Slave, SlaveConfig
 
 
 class NullPublisher:

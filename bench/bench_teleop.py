@@ -19,8 +19,8 @@ import tempfile
 from pathlib import Path
 
 from common import machine
-from teleop.launcher import find_launch_file
-from teleop.loopback import loopback
+from teleop.nodes.launcher import find_launch_file
+from teleop.nodes.loopback import loopback
 
 
 def fmt(d: dict | None) -> str:

@@ -18,9 +18,9 @@ cli
     ``palpate identify | train | classify | phantoms`` subcommands.
 """
 
-from .bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier
-from .library import Provenance, TissueClass, TissueLibrary, paper_library, unit_factor
-from .zones import Driver, ZoneComparison, ZoneEstimates, compare_zones
+from classification.bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier
+from classification.library import Provenance, TissueClass, TissueLibrary, paper_library, unit_factor
+from classification.zones import Driver, ZoneComparison, ZoneEstimates, compare_zones
 
 __all__ = [
     "Driver",

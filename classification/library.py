@@ -26,9 +26,9 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from device.errors import ConfigError, DataFormatError
-from device.materials import PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2
+from device.tissue.materials import PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2
 
-from .bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier, check_features
+from classification.bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier, check_features
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -473,7 +473,7 @@ def paper_library(units: str = "SI", features: Iterable[str] | None = None) -> T
 
     Class names are the simulator's material names (``"ecoflex-gel"``,
     ``"ecoflex-00-50"``, ``"dragon-skin-10"``, ``"dragon-skin-30"``); the
-    numbers are :data:`device.materials.PAPER_TABLE1` / ``PAPER_TABLE2``.
+    numbers are :data:`device.tissue.materials.PAPER_TABLE1` / ``PAPER_TABLE2``.
 
     Parameters
     ----------

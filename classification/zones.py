@@ -41,7 +41,7 @@ from scipy.special import logsumexp
 
 from device.errors import ConfigError, DataFormatError
 
-from .library import TissueLibrary, unit_factor
+from classification.library import TissueLibrary, unit_factor
 
 __all__ = ["Driver", "ZoneComparison", "ZoneEstimates", "compare_zones"]
 

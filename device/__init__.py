@@ -2,8 +2,8 @@
 interface and its backends (the simulated Omni, and MIT-mode CAN drives in device/can/, docs/can.md), and
 the tissue phantoms the simulator presses on."""
 
-from .base import OMNI_FORCE_LIMIT, Device, JointState
-from .errors import (
+from device.backends.base import OMNI_FORCE_LIMIT, Device, JointState
+from device.errors import (
     ConfigError,
     DataFormatError,
     DeviceError,
@@ -18,8 +18,8 @@ from .errors import (
     ProtocolError,
     UnknownBackendError,
 )
-from .kinematics import JointLimits, OmniGeometry, OmniKinematics
-from .registry import available_backends, open_device
+from device.models.kinematics import JointLimits, OmniGeometry, OmniKinematics
+from device.backends.registry import available_backends, open_device
 
 __all__ = [
     "OMNI_FORCE_LIMIT",

@@ -10,7 +10,7 @@ Output CSV: the input's seven columns, then
 ``qd1,qd2,qd3,tau_e1,tau_e2,tau_e3,v_x,v_y,v_z,f_x,f_y,f_z,flags`` —
 q̂̇ (rad/s), τ̂_e (N·m), v̂ (m/s) and F̂_e (N, the force the tip exerts on the
 environment, base frame), and the integer bitmask of
-:class:`estimation.observer.Flags`.
+:class:`estimation.observers.interface.Flags`.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from device.errors import DataFormatError
-from device.models import MODEL_NAMES, make_model
+from device.models.by_name import MODEL_NAMES, make_model
 
-from .observer import OBSERVERS, Flags, make_observer
+from estimation.observers.interface import OBSERVERS, Flags, make_observer
 
 IN_COLUMNS = ("t", "q1", "q2", "q3", "tau1", "tau2", "tau3")
 OUT_COLUMNS = IN_COLUMNS + (
@@ -155,7 +155,7 @@ def add_observe_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_observe(args: argparse.Namespace) -> int:
     if args.input.endswith(".mcap"):
-        from teleop.recording import joint_log_from_recording
+        from teleop.record import joint_log_from_recording
 
         log = joint_log_from_recording(args.input)
     else:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from device.kinematics import OmniKinematics
+from device.models.kinematics import OmniKinematics
 
 
 @pytest.fixture

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from device.calibration import ExcitationRecord, excitation_trajectory, fit_parameters, run_excitation
+from device.models.calibration import ExcitationRecord, excitation_trajectory, fit_parameters, run_excitation
 from device.errors import IdentificationError
-from device.paper_model import PaperOmniModel
-from device.rigid_model import RigidOmniModel
-from device.sim import SimConfig, SimulatedOmni
+from device.models.paper import PaperOmniModel
+from device.models.rigid import RigidOmniModel
+from device.backends.sim import SimConfig, SimulatedOmni
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """The CAN backend: MIT frames, configuration, the CAN Omni against emulated drives, faults.
 
 Loopback only: python-can ``virtual`` buses on unique channels, with
-:class:`device.can.emulator.MotorEmulator` answering (threaded, or stepped
+:class:`device.backends.can.emulator.MotorEmulator` answering (threaded, or stepped
 inside the host's sends).  Bounds asserted here are the ones docs/can.md states.
 """
 
@@ -20,14 +20,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from device.can import mit
-from device.can.config import CanConfig
-from device.can.emulator import MotorEmulator, emulated_omni
-from device.can.mit import MOTOR_MODELS, MitCommand, MitLimits, MotorReply
-from device.can.omni import CanOmni
+from device.backends.can import mit
+from device.backends.can.config import CanConfig
+from device.backends.can.emulator import MotorEmulator, emulated_omni
+from device.backends.can.mit import MOTOR_MODELS, MitCommand, MitLimits, MotorReply
+from device.backends.can.omni import CanOmni
 from device.errors import ConfigError, DeviceFaultError, ProtocolError
-from device.registry import open_device
-from device.sim import SimConfig, SimulatedOmni
+from device.backends.registry import open_device
+from device.backends.sim import SimConfig, SimulatedOmni
 
 AK80_9 = MOTOR_MODELS["AK80-9"]
 #: ±1 N·m drives: one torque count is 0.49 mN·m (the Omni's torques are below 0.9 N·m)
@@ -442,8 +442,8 @@ def test_a_standalone_emulator_serves_a_device_that_opens_its_own_bus():
 
 def test_emulated_omni_presses_a_tissue_through_the_can_protocol():
     """The helper for an emulated slave: a CanOmni over emulated drives in front of a simulated phantom."""
-    from device.materials import get_material
-    from device.tissue import TissueSurface, Zone
+    from device.tissue.materials import get_material
+    from device.tissue.laws import TissueSurface, Zone
 
     surf = TissueSurface(point=(0.18, 0, 0.0302), zones=[Zone("z", get_material("dragon-skin-30"), (0, 0), 0.03)])
     sim = SimulatedOmni(SimConfig(dac_bits=None, encoder_resolution=(0.0, 0.0, 0.0)), environments=[surf])

@@ -18,7 +18,7 @@ from classification import (
 )
 from classification.library import Provenance
 from device.errors import ConfigError, DataFormatError, NotFittedError
-from device.materials import PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2
+from device.tissue.materials import PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2
 from estimation.identification import LINEAR, identify
 
 CLASSES = list(PAPER_SILICONES)  # gel, 00-50, DS10, DS30

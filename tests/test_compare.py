@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from estimation.compare import KNOBS, OBSERVER_ORDER, compare
+from teleop.experiments.observers import KNOBS, OBSERVER_ORDER, compare
 
 
 def test_short_comparison_writes_tables_and_figures(tmp_path):

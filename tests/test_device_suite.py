@@ -13,10 +13,10 @@ import threading
 import numpy as np
 import pytest
 
-from device.base import Device
+from device.backends.base import Device
 from device.errors import DeviceNotConnectedError, InvalidCommandError, UnknownBackendError
-from device.registry import open_device
-from device.sim import SimConfig, SimulatedOmni
+from device.backends.registry import open_device
+from device.backends.sim import SimConfig, SimulatedOmni
 
 
 def _sim():
@@ -33,8 +33,8 @@ def _can():
     """
     from uuid import uuid4
 
-    from device.can import CanConfig, MitLimits
-    from device.can.emulator import MotorEmulator
+    from device.backends.can import CanConfig, MitLimits
+    from device.backends.can.emulator import MotorEmulator
 
     cfg = CanConfig(
         interface="virtual",

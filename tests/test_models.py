@@ -11,10 +11,10 @@ import pytest
 
 from conftest import random_states
 from device.errors import JointLimitError, ModelError
-from device.model import RobotModel, christoffel_C
-from device.models import make_model
-from device.paper_model import TABLE_A1, NotPositiveDefiniteWarning, PaperOmniModel
-from device.rigid_model import RigidOmniModel, default_urdf_path
+from device.models.interface import RobotModel, christoffel_C
+from device.models.by_name import make_model
+from device.models.paper import TABLE_A1, NotPositiveDefiniteWarning, PaperOmniModel
+from device.models.rigid import RigidOmniModel, default_urdf_path
 
 
 @pytest.fixture(scope="module")

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from device.paper_model import PaperOmniModel
-from device.rigid_model import RigidOmniModel
-from estimation.compare import contact_masks, score
-from estimation.fto import FiniteTimeObserver, FTOGains
-from estimation.observer import Flags, cartesian_maps, make_observer
-from estimation.scenarios import CASES, run_observer, simulate_trial
+from device.models.paper import PaperOmniModel
+from device.models.rigid import RigidOmniModel
+from teleop.experiments.observers import contact_masks, score
+from estimation.observers.fto import FiniteTimeObserver, FTOGains
+from estimation.observers.interface import Flags, cartesian_maps, make_observer
+from teleop.experiments.trials import CASES, run_observer, simulate_trial
 
 
 @pytest.fixture(scope="module")
@@ -191,7 +191,7 @@ def test_unknown_observer_and_bad_gains():
 @pytest.mark.parametrize("alpha", [0.75, 1.0])
 def test_fto_step_matches_the_equations_written_with_numpy(model, alpha):
     """The float-per-joint fto_step against eqs 8–11 written as array expressions (an independent oracle)."""
-    from estimation.fto import FTOState, fto_step
+    from estimation.observers.fto import FTOState, fto_step
 
     rng = np.random.default_rng(7)
     gains = FTOGains(K1=(60.0, 55.0, 70.0), K2=(1200.0, 1100.0, 1300.0), K3=(8000.0, 7000.0, 9000.0), alpha=alpha)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from device.errors import DataFormatError
-from device.models import make_model
-from estimation.observer import make_observer
+from device.models.by_name import make_model
+from estimation.observers.interface import make_observer
 from estimation.offline import OUT_COLUMNS, JointLog, read_joint_csv, run_offline, write_joint_csv
-from estimation.scenarios import CASES, simulate_trial
+from teleop.experiments.trials import CASES, simulate_trial
 from teleop.cli import main
 
 

@@ -7,14 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from device.materials import get_material
-from device.models import make_model
-from device.sim import SimConfig, SimulatedOmni
-from device.tissue import LinearLaw, Material, TissueSurface, Zone
-from estimation.observer import Estimate, Flags, make_observer
-from teleop.experiment import experiment
-from teleop.force_control import clamp_force
-from teleop.palpation import Palpation, PalpationConfig, Phase, identify_palpation
+from device.tissue.materials import get_material
+from device.models.by_name import make_model
+from device.backends.sim import SimConfig, SimulatedOmni
+from device.tissue.laws import LinearLaw, Material, TissueSurface, Zone
+from estimation.observers.interface import Estimate, Flags, make_observer
+from teleop.experiments.paper import experiment
+from teleop.control.force_control import clamp_force
+from teleop.control.palpation import Palpation, PalpationConfig, Phase, identify_palpation
 
 DT = 2e-3
 

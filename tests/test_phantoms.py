@@ -12,8 +12,8 @@ import json
 import numpy as np
 import pytest
 
-from classification import cli
-from classification.phantoms import (
+from teleop.cli import classification as cli
+from teleop.experiments.phantoms import (
     curve_to_xvf,
     iter_phantom_curves,
     load_compression_curve,

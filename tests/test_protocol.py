@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from device.errors import ProtocolError
-from teleop.protocol import COUNTS, HEADER_SIZE, LAYOUT, Inbox, Keys, MsgType, decode, encode
+from teleop.transport.protocol import COUNTS, HEADER_SIZE, LAYOUT, Inbox, Keys, MsgType, decode, encode
 
 
 def _values(msg_type):

@@ -6,7 +6,7 @@ q_k and the torque applied at cycle k, ESTIMATE with the online estimates,
 TRUTH, events and a ``sim/scene`` queryable) through ``palpate record`` in a
 child process stopped by SIGTERM, then re-runs the FTO offline on
 ``joint_log_from_recording`` and compares.  Zenoh: loopback TCP, peer mode,
-multicast scouting off, ports from ``teleop.session.free_port()``.
+multicast scouting off, ports from ``teleop.transport.session.free_port()``.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ import pytest
 import zenoh
 
 from device.errors import DataFormatError
-from teleop import protocol as P
-from teleop import recording as R
-from teleop.session import ZenohOptions, free_port
+from teleop.transport import protocol as P
+from teleop import record as R
+from teleop.transport.session import ZenohOptions, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 1e-3
@@ -48,11 +48,11 @@ def emulate_slave(conf, session: str, n: int, ready: threading.Event, result: di
     Waits (up to ``match_timeout``) until every stream has a subscriber, so
     nothing is published into the void; stores what it sent in ``result``.
     """
-    from device.materials import get_material
-    from device.models import make_model
-    from device.sim import SimConfig, SimulatedOmni
-    from device.tissue import TissueSurface, Zone
-    from estimation.observer import make_observer
+    from device.tissue.materials import get_material
+    from device.models.by_name import make_model
+    from device.backends.sim import SimConfig, SimulatedOmni
+    from device.tissue.laws import TissueSurface, Zone
+    from estimation.observers.interface import make_observer
 
     surface = TissueSurface(point=(0.18, 0.0, 0.03), normal=(0, 0, -1),
                             zones=[Zone("B", get_material("dragon-skin-30"), (0.0, 0.0), 0.02)], seed=seed)
@@ -209,7 +209,7 @@ def test_recording_round_trip_reproduces_the_online_estimates(live_recording):
     assert rec.scene is not None and rec.scene["zones"][0]["name"] == "B"
     assert [e["type"] for e in rec.events()] == ["mode", "identification"]
     (pal,) = R.palpation_records_from_recording(rec)
-    from teleop.palpation import PalpationConfig
+    from teleop.control.palpation import PalpationConfig
 
     assert pal.transient == PalpationConfig().transient  # from the event, or the default when it has none
     alive = rec.streams.get(R.ALIVE_STREAM)
@@ -406,7 +406,7 @@ def test_palpation_records_feed_identify(tmp_path, capsys):
 
 
 def test_plot_of_a_synthetic_recording(tmp_path):
-    from teleop.plots import plot_recording
+    from teleop.record.plots import plot_recording
 
     written = plot_recording(_synthetic(tmp_path / "s.mcap"), tmp_path / "figs")
     assert sorted(p.name for p in written) == ["force.png", "identification_00_left.png", "indentation_00_left.png"]
@@ -504,9 +504,9 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
     The recorder may join after the slave's first cycles, so the offline FTO is resumed from the first recorded
     estimate (its q̂, q̂̇, ζ̂ are the observer's whole state) and then fed the recorded (q_k, τ_{k−1}).
     """
-    from device.models import make_model
-    from estimation.fto import FiniteTimeObserver
-    from teleop.loopback import loopback
+    from device.models.by_name import make_model
+    from estimation.observers.fto import FiniteTimeObserver
+    from teleop.nodes.loopback import loopback
 
     lf = tmp_path / "one.toml"
     lf.write_text((ROOT / "launch" / "loopback.toml").read_text().replace(

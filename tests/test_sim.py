@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from device.errors import ConfigError, JointLimitError
-from device.materials import get_material
-from device.sim import SimConfig, SimulatedOmni
-from device.tissue import TissueSurface, Zone
+from device.tissue.materials import get_material
+from device.backends.sim import SimConfig, SimulatedOmni
+from device.tissue.laws import TissueSurface, Zone
 
 
 def _press(sim: SimulatedOmni, seconds: float, force=1.0):
@@ -125,7 +125,7 @@ def test_config_and_start_errors():
 
 
 def test_ground_truth_is_not_part_of_the_device_interface():
-    from device.base import Device
+    from device.backends.base import Device
 
     assert not hasattr(Device, "ground_truth")
     sim = SimulatedOmni(SimConfig())

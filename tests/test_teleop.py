@@ -20,10 +20,10 @@ import pytest
 import zenoh
 
 from device.errors import ProtocolError
-from teleop import protocol as P
-from teleop.launcher import LaunchFile, ProcessSpec, Supervisor
-from teleop.loopback import loopback
-from teleop.session import ZenohOptions, free_port
+from teleop.transport import protocol as P
+from teleop.nodes.launcher import LaunchFile, ProcessSpec, Supervisor
+from teleop.nodes.loopback import loopback
+from teleop.transport.session import ZenohOptions, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 SURFACE = np.array([0.18, 0.0, 0.03])

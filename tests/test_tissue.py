@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from device.errors import ConfigError, DataFormatError
-from device.materials import PAPER_SILICONES, get_material, list_materials
-from device.phantom_data import list_phantom_materials, load_compression_curve, load_phantom, probe_table
-from device.tissue import (
+from device.tissue.materials import PAPER_SILICONES, get_material, list_materials
+from device.tissue.measured import list_phantom_materials, load_compression_curve, load_phantom, probe_table
+from device.tissue.laws import (
     CubicLaw,
     HuntCrossleyLaw,
     LinearCubicLaw,

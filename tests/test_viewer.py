@@ -27,10 +27,9 @@ import urllib.request
 import numpy as np
 import pytest
 
-from device.kinematics import OmniKinematics
-from teleop import protocol as P
+from device.models.kinematics import OmniKinematics
+from teleop.transport import protocol as P
 from teleop import viewer as V
-
 Q_POSE = np.array([0.3, 0.5, -1.4])
 
 
@@ -192,7 +191,7 @@ def test_live_viewer_follows_a_session():
     """main() subscribes, queries the scene and zones, and draws the newest state at ≤ rate."""
     import zenoh
 
-    from teleop.session import ZenohOptions, free_port
+    from teleop.transport.session import ZenohOptions, free_port
 
     port = free_port()
     session = f"view{os.getpid()}"
@@ -249,7 +248,7 @@ def test_view_cli_prints_the_url_and_cleans_up():
     import sys
     from pathlib import Path
 
-    from teleop.session import free_port
+    from teleop.transport.session import free_port
 
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen([sys.executable, "-m", "teleop.cli", "view", "--session", f"cli{os.getpid()}", "--duration", "2",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from teleop.watchdog import Watchdog
+from teleop.control.watchdog import Watchdog
 
 
 def run(wd: Watchdog, rx_times, until: float, gaps=lambda t: 0, dt: float = 1e-3):

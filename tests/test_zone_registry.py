@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from device.errors import PalpateError
-from teleop.palpation import PalpationResult, Phase
-from teleop.zone_registry import ZoneWorker
+from teleop.control.palpation import PalpationResult, Phase
+from teleop.nodes.zone_worker import ZoneWorker
 
 
 def spring_press(k_l: float, b: float, x0: float, rng, ok: bool = True) -> PalpationResult:

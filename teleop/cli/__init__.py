@@ -1,0 +1,95 @@
+"""The ``palpate`` command line.
+
+Each sub-command lives in the module that owns its work, as a pair
+``add_<name>_arguments(parser)`` / ``run_<name>(args) -> int``; this file
+only lists them and imports a module when its command runs, so ``palpate
+--help`` stays fast.  Bad input ends with a one-line error on stderr naming
+the problem and exit status 2, never a traceback; ``--debug`` shows the
+traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+from device.errors import PalpateError
+
+#: command -> (module, function stem, one-line help)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "loopback": ("teleop.nodes.loopback", "loopback", "the main job: a headless master-slave palpation session over Zenoh"),
+    "launch": ("teleop.nodes.launcher", "launch", "start and supervise the processes of a launch file (TOML)"),
+    "master": ("teleop.nodes.master", "master", "run the master process (haptic device side)"),
+    "slave": ("teleop.nodes.slave", "slave", "run the slave process (robot side, FTO, palpation)"),
+    "operator": ("teleop.nodes.operator", "operator", "run the scripted virtual operator"),
+    "router": ("teleop.nodes.router", "router", "run a Zenoh router for multi-machine sessions"),
+    "query": ("teleop.transport.query", "query", "ask a live session to identify the current zone or to list zones"),
+    "sim-demo": ("teleop.experiments.demo", "sim_demo", "the simulated Omni presses a tissue zone; prints what happened"),
+    "calibrate": ("teleop.cli.calibrate", "calibrate", "identify the robot model's parameters (pi) in free motion"),
+    "observe": ("estimation.offline", "observe", "re-run an observer offline on a CSV or recording"),
+    "compare-observers": ("teleop.experiments.observers", "compare_observers", "FTO vs ESO, Kalman and momentum observers"),
+    "experiment": ("teleop.experiments.paper", "experiment", "the paper's protocol in simulation: Tables 1-5, figures, report"),
+    "identify": ("teleop.cli.classification", "identify", "fit linear and cubic tissue models to a displacement/force CSV"),
+    "train": ("teleop.cli.classification", "train", "build a tissue library from labelled parameter estimates"),
+    "classify": ("teleop.cli.classification", "classify", "classify parameter estimates with a tissue library"),
+    "phantoms": ("teleop.cli.classification", "phantoms", "identify and classify the 190 measured phantom curves"),
+    "view": ("teleop.viewer", "view", "live 3-D meshcat view of a session"),
+    "record": ("teleop.record", "record", "record every session topic to an MCAP file"),
+    "replay": ("teleop.record", "replay", "republish an MCAP recording over Zenoh"),
+    "plot": ("teleop.record.plots", "plot", "PNG figures of a recording"),
+}
+
+
+def _available() -> dict[str, tuple[str, str, str]]:
+    """Commands whose module is present (an install may lack optional parts)."""
+    found = {}
+    for name, (module, stem, text) in COMMANDS.items():
+        if importlib.util.find_spec(module) is not None:
+            found[name] = (module, stem, text)
+    return found
+
+
+def build_parser(load: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; only the command ``load`` has its options filled in."""
+    parser = argparse.ArgumentParser(
+        prog="palpate",
+        description="Force-sensorless robot-assisted palpation: teleoperation over Zenoh, a finite-time "
+        "force observer, tissue identification and classification. Run 'palpate COMMAND --help' for details.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, stem, text) in _available().items():
+        p = sub.add_parser(name, help=text, description=text)
+        if name == load:
+            getattr(importlib.import_module(module), f"add_{stem}_arguments")(p)
+        else:
+            p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(load=command if command in COMMANDS else None)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    module, stem, _ = COMMANDS[args.command]
+    run = getattr(importlib.import_module(module), f"run_{stem}")
+    try:
+        return int(run(args) or 0)
+    except KeyboardInterrupt:
+        print("palpate: interrupted", file=sys.stderr)
+        return 130
+    except (PalpateError, OSError, ValueError) as exc:
+        if args.debug:
+            raise
+        print(f"palpate {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,542 @@
+"""``palpate experiment``: the paper's protocol on the simulated Omni.
+
+For each material, N training and N test palpations (default 32 + 32) on a
+fresh per-trial draw of the material (seeded), each one: start 2 mm above
+the surface, approach, force control with eq 22 for 3 s (1 s transient
+discarded, 2 s identified), retract; FTO on the rigid-body model at 500 Hz
+(2 ms, as the paper; ``--rate``), 10 physics sub-steps.  Both models are identified from
+the estimated force and, for the paper's validation, again from the
+simulator's true contact force (paired t-tests).  Training trials give
+Tables 1–2 and the tissue library; test trials are classified by BC(k_l),
+BC(k_nl) and SBC(k_l, k_nl) for Tables 3–5.  Each test trial is classified
+by all three (the paper ran 32 fresh trials per classifier input;
+``--separate-test-sets`` does that).
+
+Outputs in ``--out``: ``report.md`` (every table beside the paper's),
+``results.json``, ``trials.csv``, ``tissue_library.json`` and figures
+``fig2_force.png``, ``fig3_indentation.png``, ``fig4_k_l.png``, ``fig5_k_nl.png``,
+``scatter.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as _dt
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from device.errors import ConfigError, IdentificationError
+from device.tissue.materials import PAPER_LABELS, PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2, get_material, list_materials
+from device.models.by_name import make_model
+from device.backends.sim import SimConfig, SimulatedOmni
+from device.tissue.laws import TissueSurface, Zone
+from estimation.observers.interface import make_observer
+
+from teleop.control.palpation import Palpation, PalpationConfig, identify_palpation
+
+PARAMS = ("k_l", "b_l", "k_nl", "b_nl")
+#: paper Tables 3–5, percent correct (Gel, 00-50, DS10, DS30)
+PAPER_TABLES_345 = {
+    "BC(k_l)": dict(zip(PAPER_SILICONES, (100.0, 50.0, 50.0, 100.0))),
+    "BC(k_nl)": dict(zip(PAPER_SILICONES, (100.0, 96.88, 100.0, 100.0))),
+    "SBC(k_l,k_nl)": dict(zip(PAPER_SILICONES, (100.0, 100.0, 100.0, 100.0))),
+}
+CLASSIFIERS = {"BC(k_l)": ["k_l"], "BC(k_nl)": ["k_nl"], "SBC(k_l,k_nl)": ["k_l", "k_nl"]}
+SURFACE_POINT = (0.18, 0.0, 0.03)
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    material: str
+    seed: int
+    role: str                 # "train" or "test"
+    dt: float = 2e-3
+    substeps: int = 10
+    model: str = "rigid"
+    keep_record: bool = False
+    duration: float = 3.0
+    transient: float = 1.0
+    material_override: object = None   # a device.tissue.laws.Material used instead of the library's
+
+
+def run_trial(spec: TrialSpec) -> dict:
+    """One palpation trial in lockstep; returns a JSON-ready dict (SI units)."""
+    rng = np.random.default_rng(spec.seed)
+    material = spec.material_override or get_material(spec.material)
+    surface = TissueSurface(point=SURFACE_POINT, zones=[Zone("sample", material, (0.0, 0.0), 0.03)], seed=rng)
+    sim = SimulatedOmni(SimConfig(dt=spec.dt, substeps=spec.substeps, seed=int(rng.integers(2**31))), environments=[surface])
+    kin = sim.kinematics
+    # the sample sits under the tip, placed by hand: start 1.5-2.5 mm above it, ±2 mm laterally
+    start = surface.point_at(float(rng.uniform(-2e-3, 2e-3)), float(rng.uniform(-2e-3, 2e-3)), -float(rng.uniform(1.5e-3, 2.5e-3)))
+    sim.reset(kin.ik(start))
+    model = make_model(spec.model, for_simulator=True)
+    observer = make_observer("fto", model, spec.dt)
+    routine = Palpation(model, spec.dt, PalpationConfig(normal=tuple(surface.n), duration=spec.duration, transient=spec.transient))
+    n = surface.n
+    f_true, t_all, x_all, x_true_all, fest_all = [], [], [], [], []
+    with sim:
+        st = sim.read()
+        observer.update(st.q, np.zeros(3), st.t)
+        routine.start(st.t, st.q)
+        tau_prev = np.zeros(3)
+        t_max = 2.0 * (spec.duration + 5.0)
+        while not routine.finished and st.t < t_max:
+            st = sim.read()
+            est = observer.update(st.q, tau_prev, st.t)
+            n_rec = len(routine.record.t)
+            tau = routine.step(st.t, st.q, est)
+            if len(routine.record.t) > n_rec:  # a pressing sample was recorded: log the truth beside it
+                truth = sim.ground_truth()
+                f_true.append(float(n @ truth.force_on_env))
+                if spec.keep_record:
+                    x_true_all.append(float(n @ truth.p))
+            if spec.keep_record:
+                t_all.append(st.t)
+                x_all.append(float(n @ kin.fk(st.q)))
+                fest_all.append(float(n @ est.f))
+            tau_prev = sim.write(tau)
+    result = routine.result()
+    out = {
+        "material": spec.material,
+        "seed": spec.seed,
+        "role": spec.role,
+        "ok": result.ok,
+        "abort_reason": result.abort_reason if result.ok is False else None,
+        "law": surface.laws[0].to_dict(),
+        "surface_x": float(n @ surface.point),
+    }
+    if not result.ok and result.abort_reason is None:
+        out["abort_reason"] = "did not finish within the time limit"
+    if result.ok:
+        ft = np.asarray(f_true)
+        rec = result.record
+        used = rec["t"] >= result.transient
+        out["rms_estimation_error_N"] = float(np.sqrt(np.mean((rec["f"][used] - ft[used]) ** 2)))
+        out["rms_tracking_error_N"] = float(np.sqrt(np.mean((rec["f_desired"][used] - ft[used]) ** 2)))
+        out["x0_detected"] = result.x0
+        try:
+            est_id = identify_palpation(result)
+            true_id = identify_palpation(result, force=ft)
+            out["estimated"] = _params(est_id)
+            out["true_force"] = _params(true_id)
+            out["stderr"] = _params(est_id, "stderr")
+            out["x0_identified"] = est_id["linear"].x0
+        except IdentificationError as exc:
+            out["ok"] = False
+            out["abort_reason"] = f"identification failed: {exc}"
+        if spec.keep_record:
+            out["record"] = {
+                "t": (rec["t"]).tolist(),
+                "f_est": rec["f"].tolist(),
+                "f_true": ft.tolist(),
+                "f_desired": rec["f_desired"].tolist(),
+                "x": (rec["x"] - out["surface_x"]).tolist(),
+            }
+            out["timeline"] = {"t": t_all, "x": (np.asarray(x_all) - out["surface_x"]).tolist(), "f_est": fest_all}
+    return out
+
+
+def _params(ident: dict, attr: str = "theta") -> dict:
+    lin, cub = getattr(ident["linear"], attr), getattr(ident["cubic"], attr)
+    return {"k_l": float(lin[0]), "b_l": float(lin[1]), "k_nl": float(cub[0]), "b_nl": float(cub[1])}
+
+
+def _run(spec: TrialSpec) -> dict:
+    return run_trial(spec)
+
+
+# ---------------------------------------------------------------- the protocol
+def run_protocol(
+    materials: list[str],
+    trials: int = 32,
+    seed: int = 0,
+    jobs: int | None = None,
+    separate_test_sets: bool = False,
+    model: str = "rigid",
+    progress: bool = True,
+    dt: float = 2e-3,
+) -> list[dict]:
+    """All trials of the protocol (parallel across processes), in a stable order."""
+    from tqdm import tqdm
+
+    specs = []
+    n_test = trials * (len(CLASSIFIERS) if separate_test_sets else 1)
+    for mi, mat in enumerate(materials):
+        base = seed * 1_000_000 + mi * 10_000
+        specs += [TrialSpec(mat, base + i, "train", dt=dt, model=model, keep_record=(i == 0)) for i in range(trials)]
+        roles = [f"test{i // trials}" if separate_test_sets else "test" for i in range(n_test)]
+        specs += [TrialSpec(mat, base + 5_000 + i, roles[i], dt=dt, model=model) for i in range(n_test)]
+    jobs = jobs or (os.cpu_count() or 1)
+    bar = tqdm(total=len(specs), unit="trial", desc="palpations", disable=not progress)
+    results = []
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs) as pool:
+            for r in pool.map(_run, specs, chunksize=4):
+                results.append(r)
+                bar.update()
+    else:
+        for s in specs:
+            results.append(_run(s))
+            bar.update()
+    bar.close()
+    return results
+
+
+def _mm(name: str, value: float) -> float:
+    from device.tissue.materials import TABLE_TO_SI
+
+    return value / TABLE_TO_SI[name]
+
+
+def analyse(results: list[dict], materials: list[str], separate_test_sets: bool = False) -> dict:
+    """Tables 1–5, t-tests and the classifiers from the trial results."""
+    from scipy import stats
+
+    from classification.bayes import GaussianBayesClassifier
+
+    ok = [r for r in results if r["ok"]]
+    aborted = [r for r in results if not r["ok"]]
+    train = [r for r in ok if r["role"] == "train"]
+    test = [r for r in ok if r["role"].startswith("test")]
+    table1, table2 = {}, {}
+    for m in materials:
+        rows = [r["estimated"] for r in train if r["material"] == m]
+        if len(rows) < 2:
+            raise IdentificationError(f"material {m!r} has {len(rows)} successful training trials; need ≥ 2")
+        table1[m] = {p: float(np.mean([_mm(p, r[p]) for r in rows])) for p in PARAMS}
+        table2[m] = {p: float(np.std([_mm(p, r[p]) for r in rows], ddof=1)) for p in PARAMS}
+    # classification: classifiers fitted on training trials, tested on test trials
+    tables345 = {}
+    confusion = {}
+    for cname, feats in CLASSIFIERS.items():
+        Xtr = np.array([[r["estimated"][f] for f in feats] for r in train])
+        ytr = np.array([r["material"] for r in train])
+        clf = GaussianBayesClassifier().fit(Xtr, ytr, feature_names=feats)
+        tset = [r for r in test if r["role"] == f"test{list(CLASSIFIERS).index(cname)}"] if separate_test_sets else test
+        Xte = np.array([[r["estimated"][f] for f in feats] for r in tset])
+        yte = np.array([r["material"] for r in tset])
+        pred = clf.predict(Xte)
+        tables345[cname] = {m: float(100.0 * np.mean(pred[yte == m] == m)) if np.any(yte == m) else None for m in materials}
+        confusion[cname] = {m: {p: int(np.sum((yte == m) & (pred == p))) for p in materials} for m in materials}
+    # the paper's validation: estimated vs true-force identification, paired t-tests
+    ttests = {}
+    for m in materials:
+        rows = [r for r in ok if r["material"] == m]
+        ttests[m] = {}
+        for p in PARAMS:
+            a = np.array([r["estimated"][p] for r in rows])
+            b = np.array([r["true_force"][p] for r in rows])
+            t, pval = stats.ttest_rel(a, b)
+            ttests[m][p] = {"t": float(t), "p": float(pval), "mean_difference_table_units": float(_mm(p, np.mean(a - b))),
+                            "significant_at_0.05": bool(pval < 0.05)}
+    quality = {
+        m: {
+            "rms_estimation_error_N": float(np.mean([r["rms_estimation_error_N"] for r in ok if r["material"] == m])),
+            "rms_tracking_error_N": float(np.mean([r["rms_tracking_error_N"] for r in ok if r["material"] == m])),
+        }
+        for m in materials
+    }
+    return {
+        "table1": table1,
+        "table2": table2,
+        "tables345": tables345,
+        "confusion": confusion,
+        "ttests": ttests,
+        "quality": quality,
+        "n_trials": len(results),
+        "n_ok": len(ok),
+        "aborted": [{"material": r["material"], "seed": r["seed"], "reason": r["abort_reason"]} for r in aborted],
+    }
+
+
+def build_library(results: list[dict], materials: list[str], provenance_note: str = ""):
+    """The tissue library (k_l, k_nl, b_l, b_nl in SI) from the training trials."""
+    from classification.library import Provenance, TissueLibrary
+
+    train = [r for r in results if r["ok"] and r["role"] == "train" and r["material"] in materials]
+    X = np.array([[r["estimated"][p] for p in ("k_l", "k_nl", "b_l", "b_nl")] for r in train])
+    y = np.array([r["material"] for r in train])
+    prov = Provenance(
+        source="palpate experiment on the simulated Omni (FTO force estimates)",
+        protocol="eq 22 force profile, 3 s with 1 s transient discarded, FTO (paper gains), rigid model, "
+                 "x0 = detected contact point (0.05 N), shared by both models",
+        notes=provenance_note,
+    )
+    return TissueLibrary.from_samples(X, y, ["k_l", "k_nl", "b_l", "b_nl"], provenance=prov,
+                                      feature_units=["N/m", "N/m^3", "N*s/m", "N*s/m"])
+
+
+# ---------------------------------------------------------------- report
+def _fmt(x: float | None, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "–"
+    return f"{x:.{digits}g}"
+
+
+def report_markdown(doc: dict, materials: list[str]) -> str:
+    a = doc["analysis"]
+    paper = [m for m in materials if m in PAPER_TABLE1]
+    L = [
+        "# palpate experiment — the paper's protocol on the simulated Omni",
+        "",
+        f"{doc['trials_per_material']} training + {doc['test_trials_per_material']} test trials per material, seed {doc['seed']}, "
+        f"{a['n_ok']}/{a['n_trials']} trials completed, wall time {doc['wall_time_s']:.1f} s on {doc['jobs']} process(es) "
+        f"({doc['created']}).",
+        "",
+        "Protocol: start 1.5–2.5 mm above the sample (±2 mm laterally), approach at 5 mm/s until the estimated force "
+        "exceeds 0.05 N on 5 consecutive samples, eq 18 force control (k_Fi = 5, gravity compensation) tracking eq 22 "
+        f"for 3 s, first 1 s discarded, FTO (K1 = 60, K2 = 1200, K3 = 8000, α = 3/4) on the rigid model at {doc['rate_hz']:g} Hz, 10 "
+        "physics sub-steps. x0 = the detected contact point, shared by both models. Identification repeated with the "
+        "simulator's true force (the paper's force sensor) and the same estimated velocity. Units below as printed in "
+        "the paper: k_l N/mm, b_l N·s/mm, k_nl N/mm³, b_nl N·s/mm.",
+        "",
+        "## Materials (simulator laws)",
+        "",
+        "| material | law | parameters (SI) | per-trial variability |",
+        "|---|---|---|---|",
+    ]
+    for m in materials:
+        mat = get_material(m)
+        law = mat.law.to_dict()
+        params = ", ".join(f"{k} = {v:.4g}" for k, v in law.items() if k != "kind" and isinstance(v, (int, float)))
+        var = ", ".join(f"{k} {v * 100:.1f} %" for k, v in mat.variability.items()) or ("specimen draw" if mat.variants else "none")
+        L.append(f"| {m} | {law['kind']} | {params} | {var} |")
+    L += ["", "## Table 1 — means (simulation | paper)", "", "| material | k_l | b_l | k_nl | b_nl |", "|---|---|---|---|---|"]
+    for m in materials:
+        row = [f"{_fmt(a['table1'][m][p])} \\| {_fmt(PAPER_TABLE1.get(m, {}).get(p))}" for p in PARAMS]
+        L.append(f"| {PAPER_LABELS.get(m, m)} | " + " | ".join(row) + " |")
+    L += ["", "## Table 2 — standard deviations (simulation | paper)", "", "| material | k_l | b_l | k_nl | b_nl |", "|---|---|---|---|---|"]
+    for m in materials:
+        row = [f"{_fmt(a['table2'][m][p])} \\| {_fmt(PAPER_TABLE2.get(m, {}).get(p))}" for p in PARAMS]
+        L.append(f"| {PAPER_LABELS.get(m, m)} | " + " | ".join(row) + " |")
+    if paper:
+        L += ["", "Relative difference of the means from Table 1 (the calibration target is within 10 % for k_l and k_nl; "
+              "spreads within a factor 2 of Table 2):", "", "| material | k_l mean | k_nl mean | k_l sd ratio | k_nl sd ratio |", "|---|---|---|---|---|"]
+        for m in paper:
+            t1, t2 = a["table1"][m], a["table2"][m]
+            L.append(
+                f"| {PAPER_LABELS[m]} | {100 * (t1['k_l'] / PAPER_TABLE1[m]['k_l'] - 1):+.1f} % | "
+                f"{100 * (t1['k_nl'] / PAPER_TABLE1[m]['k_nl'] - 1):+.1f} % | {t2['k_l'] / PAPER_TABLE2[m]['k_l']:.2f} | "
+                f"{t2['k_nl'] / PAPER_TABLE2[m]['k_nl']:.2f} |"
+            )
+    for i, (cname, vals) in enumerate(a["tables345"].items()):
+        L += ["", f"## Table {3 + i} — {cname}, percent correct (simulation | paper)", "",
+              "| " + " | ".join(PAPER_LABELS.get(m, m) for m in materials) + " |", "|" + "---|" * len(materials)]
+        L.append("| " + " | ".join(f"{_fmt(vals[m], 4)} \\| {_fmt(PAPER_TABLES_345[cname].get(m), 4)}" for m in materials) + " |")
+    L += ["", "## Estimated vs true-force identification (paired t-tests, all completed trials)", "",
+          "| material | parameter | mean difference (table units) | t | p | significant at 0.05 |", "|---|---|---|---|---|---|"]
+    for m in materials:
+        for p in PARAMS:
+            tt = a["ttests"][m][p]
+            L.append(f"| {PAPER_LABELS.get(m, m)} | {p} | {_fmt(tt['mean_difference_table_units'], 3)} | {_fmt(tt['t'], 3)} | "
+                     f"{_fmt(tt['p'], 3)} | {'yes' if tt['significant_at_0.05'] else 'no'} |")
+    L += ["", "## Force estimation and tracking (identified window)", "", "| material | RMS estimation error (N) | RMS tracking error (N) |", "|---|---|---|"]
+    for m in materials:
+        qd = a["quality"][m]
+        L.append(f"| {PAPER_LABELS.get(m, m)} | {qd['rms_estimation_error_N']:.4f} | {qd['rms_tracking_error_N']:.4f} |")
+    if a["aborted"]:
+        L += ["", "## Aborted trials", ""] + [f"- {x['material']} seed {x['seed']}: {x['reason']}" for x in a["aborted"]]
+    L += ["", "## Figures", "", "![Fig. 2](fig2_force.png)", "", "![Fig. 3](fig3_indentation.png)", "",
+          "![Fig. 4](fig4_k_l.png)", "", "![Fig. 5](fig5_k_nl.png)", "", "![k_l vs k_nl](scatter.png)", ""]
+    return "\n".join(L)
+
+
+def write_figures(results: list[dict], out: Path, materials: list[str]) -> None:
+    from classification.plots import plot_parameter_distributions, plot_parameter_scatter
+    from estimation.plots import force_figure, indentation_figure
+
+    shown = next((r for r in results if r.get("record") and r["material"] == "ecoflex-00-50"), None)
+    shown = shown or next((r for r in results if r.get("record")), None)
+    if shown:
+        rec = shown["record"]
+        force_figure(np.array(rec["t"]), np.array(rec["f_true"]), {"FTO": np.array(rec["f_est"])}, np.array(rec["f_desired"]),
+                     out / "fig2_force.png", title=f"{PAPER_LABELS.get(shown['material'], shown['material'])}: force (time since contact)",
+                     true_label="true (simulator; the paper's sensor)")
+        tl = shown["timeline"]
+        indentation_figure(np.array(tl["t"]), np.array(tl["x"]), out / "fig3_indentation.png",
+                           title="tip position along n below the sample surface (positive = indenting)")
+    test = [r for r in results if r["ok"] and r["role"].startswith("test")]
+    train = [r for r in results if r["ok"] and r["role"] == "train"]
+    for name, fig in (("k_l", "fig4_k_l.png"), ("k_nl", "fig5_k_nl.png")):
+        stats = {}
+        for m in materials:
+            v = np.array([_mm(name, r["estimated"][name]) for r in train if r["material"] == m])
+            stats[m] = (float(v.mean()), float(v.std(ddof=1)))
+        vals = np.array([_mm(name, r["estimated"][name]) for r in test])
+        labels = np.array([r["material"] for r in test])
+        unit = "N/mm" if name == "k_l" else "N/mm³"
+        plot_parameter_distributions(vals, labels, out / fig, feature_name=name, unit=unit, stats=stats)
+    X = np.array([[_mm("k_l", r["estimated"]["k_l"]), _mm("k_nl", r["estimated"]["k_nl"])] for r in train + test])
+    labels = np.array([r["material"] for r in train + test])
+    plot_parameter_scatter(X, labels, out / "scatter.png", feature_names=("k_l", "k_nl"), units=("N/mm", "N/mm³"))
+
+
+def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_test_sets=False, model="rigid",
+               progress=True, library_out=None, rate: float = 500.0) -> dict:
+    materials = list(materials or PAPER_SILICONES)
+    known = set(list_materials())
+    bad = [m for m in materials if m not in known]
+    if bad:
+        raise ConfigError(f"unknown material(s) {bad}; available: {', '.join(sorted(known))}")
+    if trials < 2:
+        raise ConfigError("--trials must be at least 2 (a spread needs two)")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = jobs or (os.cpu_count() or 1)
+    wall = time.perf_counter()
+    if not 100.0 <= rate <= 5000.0:
+        raise ConfigError(f"--rate must be within 100-5000 Hz, got {rate}")
+    results = run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt=1.0 / rate)
+    wall = time.perf_counter() - wall
+    analysis = analyse(results, materials, separate_test_sets)
+    doc = {
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "materials": materials,
+        "trials_per_material": trials,
+        "test_trials_per_material": trials * (3 if separate_test_sets else 1),
+        "seed": seed,
+        "jobs": jobs,
+        "wall_time_s": wall,
+        "model": model,
+        "rate_hz": rate,
+        "analysis": analysis,
+    }
+    library = build_library(results, materials, provenance_note=f"seed {seed}, {trials} training trials per material, "
+                                                                f"control and observer at {rate:g} Hz")
+    library.save(out / "tissue_library.json")
+    if library_out:
+        library.save(library_out)
+    (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
+    with open(out / "trials.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["material", "role", "seed", "ok", "abort_reason", *[f"{p}_est" for p in PARAMS], *[f"{p}_true_force" for p in PARAMS],
+                    "rms_estimation_error_N", "rms_tracking_error_N"])
+        for r in results:
+            est, tru = r.get("estimated", {}), r.get("true_force", {})
+            w.writerow([r["material"], r["role"], r["seed"], r["ok"], r.get("abort_reason") or "",
+                        *[est.get(p, "") for p in PARAMS], *[tru.get(p, "") for p in PARAMS],
+                        r.get("rms_estimation_error_N", ""), r.get("rms_tracking_error_N", "")])
+    write_figures(results, out, materials)
+    (out / "report.md").write_text(report_markdown(doc, materials))
+    return doc
+
+
+# ---------------------------------------------------------------- calibration of the silicones
+CALIBRATION_NOTE = (
+    "Cubic law F = k3 d^3 + b v (eq 4): within eq 22's 0.4-1.4 N the paper's (k_l, k_nl) pairs satisfy "
+    "k_nl ~ k_l^3 (sum F^(2/3) / sum F^(4/3))^3, the signature of a cubic material; a linear component "
+    "lowers k_nl below Table 1 for any k_l. Under this protocol (x0 detected at 0.05 N, [1, 3] s window) "
+    "k_nl/k_l^3 comes out about 0.83 N^-2 for any law, below the paper's 0.92-1.11, so k_l and k_nl cannot both "
+    "match: k3 is scaled until their relative errors are equal and opposite; b is Table 1's b_l. One trial's two estimates move together (d log k_nl ~ 3 d log k_l for any change of "
+    "the law or of the contact point), so material variability alone cannot give Table 2's pattern "
+    "(k_l relatively more spread than k_nl); the log-normal sd of k3 is the geometric compromise "
+    "sqrt(3 s_l s_nl) of Table 2's relative spreads."
+)
+
+
+def calibrate_silicones(out_path, trials: int = 8, iterations: int = 3, seed: int = 90_000, jobs=None, progress=True) -> dict:
+    """Scale each silicone's k3 until k_l and k_nl miss Table 1 by equal and opposite factors; set the variability.
+
+    Writes the JSON that :func:`device.tissue.materials.silicone_laws` reads.
+    """
+    from device.tissue.materials import silicone_laws
+    from device.tissue.laws import CubicLaw, Material
+
+    laws = {m: dict(v) for m, v in silicone_laws().items()}
+    k3 = {m: float(laws[m]["law"].get("k3", PAPER_TABLE1[m]["k_nl"] * 1e9)) for m in PAPER_SILICONES}
+    b = {m: PAPER_TABLE1[m]["b_l"] * 1e3 for m in PAPER_SILICONES}
+    history = []
+    from tqdm import tqdm
+
+    for it in range(iterations):
+        specs = [
+            TrialSpec(m, seed + 100 * it + i, "train", material_override=Material(m, CubicLaw(k3[m], b[m])))
+            for m in PAPER_SILICONES
+            for i in range(trials)
+        ]
+        jobs_ = jobs or (os.cpu_count() or 1)
+        with ProcessPoolExecutor(jobs_) as pool:
+            res = list(tqdm(pool.map(_run, specs, chunksize=2), total=len(specs), desc=f"calibration {it + 1}/{iterations}",
+                            disable=not progress))
+        step = {}
+        for m in PAPER_SILICONES:
+            ok = [r["estimated"] for r in res if r["material"] == m and r["ok"]]
+            if not ok:
+                raise IdentificationError(f"calibration: no completed trial for {m}")
+            kl = float(np.mean([r["k_l"] for r in ok]))
+            knl = float(np.mean([r["k_nl"] for r in ok]))
+            step[m] = {"k3": k3[m], "k_l_mm": kl / 1e3, "k_nl_mm": knl / 1e9}
+            # balance the two relative errors, log(k_l/T1) = −log(k_nl/T1): for a cubic law scaling k3 by s
+            # scales k_nl by s and k_l by s^(1/3), so their log-error sum moves by (4/3) log s
+            e_sum = math.log(kl / (PAPER_TABLE1[m]["k_l"] * 1e3)) + math.log(knl / (PAPER_TABLE1[m]["k_nl"] * 1e9))
+            k3[m] *= math.exp(-0.75 * e_sum)
+        history.append(step)
+    materials = {}
+    for m in PAPER_SILICONES:
+        s_l = PAPER_TABLE2[m]["k_l"] / PAPER_TABLE1[m]["k_l"]
+        s_nl = PAPER_TABLE2[m]["k_nl"] / PAPER_TABLE1[m]["k_nl"]
+        last = history[-1][m]
+        materials[m] = {
+            "law": CubicLaw(k3[m], b[m]).to_dict(),
+            "variability": {"k3": math.sqrt(3.0 * s_l * s_nl)},
+            "calibration": {"k_l_mm_last_iteration": last["k_l_mm"], "k_nl_mm_last_iteration": last["k_nl_mm"],
+                            "k3_last_iteration": last["k3"]},
+            "notes": "cubic law; k3 balances the k_l and k_nl errors; variability sqrt(3 s_l s_nl)",
+        }
+    doc = {
+        "schema_version": 1,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "method": CALIBRATION_NOTE,
+        "trials_per_iteration": trials,
+        "history": history,
+        "materials": materials,
+    }
+    Path(out_path).write_text(json.dumps(doc, indent=2) + "\n")
+    return doc
+
+
+# ---------------------------------------------------------------- CLI
+def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trials", type=int, default=32, help="training trials per material; as many test trials (default 32)")
+    p.add_argument("--materials", nargs="+", help=f"materials (default: the paper's four: {', '.join(PAPER_SILICONES)})")
+    p.add_argument("--out", default="experiment", help="output folder (default ./experiment)")
+    p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--separate-test-sets", action="store_true", help="fresh test trials for each classifier input (the paper's protocol)")
+    p.add_argument("--model", default="rigid", choices=["rigid", "paper"], help="model of the FTO and controller")
+    p.add_argument("--rate", type=float, default=500.0, help="control and observer rate, Hz (the paper: 500; the teleoperation slave: 1000)")
+    p.add_argument("--library-out", help="also write the tissue library here; the one shipped for the 1 kHz slave is made by "
+                   "'palpate experiment --rate 1000 --library-out classification/data/tissue_library.json'")
+    p.add_argument("--calibrate", metavar="FILE",
+                   help="instead: calibrate the four silicones' laws and write them to FILE (device/data/silicones.json in a checkout)")
+    p.add_argument("--quiet", action="store_true")
+
+
+def run_experiment(args: argparse.Namespace) -> int:
+    if args.calibrate:
+        doc = calibrate_silicones(args.calibrate, jobs=args.jobs, progress=not args.quiet)
+        for m, v in doc["materials"].items():
+            c = v["calibration"]
+            print(f"{m:15s} k3 = {v['law']['k3']:.4g} N/m^3, b = {v['law']['b']:.3g} N.s/m, sd(log k3) = "
+                  f"{v['variability']['k3']:.3f}; last iteration k_l {c['k_l_mm_last_iteration']:.4f} N/mm, "
+                  f"k_nl {c['k_nl_mm_last_iteration']:.4f} N/mm^3 (Table 1: {PAPER_TABLE1[m]['k_l']}, {PAPER_TABLE1[m]['k_nl']})")
+        print(f"written: {args.calibrate}")
+        return 0
+    doc = experiment(args.out, args.materials, args.trials, args.seed, args.jobs, args.separate_test_sets, args.model,
+                     not args.quiet, args.library_out, args.rate)
+    a = doc["analysis"]
+    print(f"{a['n_ok']}/{a['n_trials']} trials completed in {doc['wall_time_s']:.1f} s; report: {Path(args.out) / 'report.md'}")
+    print("Table 1 (means, per mm)      " + "  ".join(f"{m}: k_l {a['table1'][m]['k_l']:.4f} k_nl {a['table1'][m]['k_nl']:.4f}" for m in doc["materials"]))
+    for cname, vals in a["tables345"].items():
+        print(f"{cname:14s} % correct: " + "  ".join(f"{m} {_fmt(v, 4)}" for m, v in vals.items()))
+    if a["aborted"]:
+        print(f"{len(a['aborted'])} trial(s) aborted; reasons in the report")
+    return 0

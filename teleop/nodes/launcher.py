@@ -1,0 +1,269 @@
+"""``palpate launch FILE``: start and supervise the processes of a launch file.
+
+A launch file (TOML, see launch/) names a session and lists processes::
+
+    [session]
+    name = "auto"                 # "auto": a unique name per run
+    [zenoh]
+    host = "127.0.0.1"            # endpoints tcp/<host>:<port>
+    multicast_scouting = false
+    [[process]]
+    role = "master"
+    command = ["master", "--device", "sim", "--seed", "{seed}"]
+    listen = "auto"               # a free port; or an endpoint "tcp/0.0.0.0:7447"; or "" (none)
+    connect = []                  # extra endpoints; peers of this file are connected automatically
+    until_exit = false            # true: the session ends when this process exits
+
+Each process runs ``python -m teleop.cli <command> --session S --listen …
+--connect …`` (a full mesh between the file's processes, so no router is
+needed on one machine).  ``{seed}``, ``{run_dir}`` and ``{session}`` in a
+command are replaced.  Output lines are prefixed with the role.  All
+processes stop together (SIGINT, then SIGTERM, then SIGKILL) when one fails,
+when an ``until_exit`` process ends, or on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from device.errors import ConfigError
+
+from teleop.transport.session import free_port
+
+ROLES_WITH_DEVICE = ("master", "slave")
+
+
+@dataclass
+class ProcessSpec:
+    role: str
+    command: list[str]
+    listen: str = "auto"
+    connect: list[str] = field(default_factory=list)
+    until_exit: bool = False
+    optional: bool = False
+
+
+@dataclass
+class LaunchFile:
+    path: str
+    session: str
+    host: str
+    multicast_scouting: bool
+    processes: list[ProcessSpec]
+
+
+def launch_dir() -> Path:
+    """The shipped launch files: teleop/launch_files in an install, launch/ in a checkout."""
+    installed = Path(str(resources.files("teleop"))) / "launch_files"
+    if installed.is_dir():
+        return installed
+    return Path(__file__).resolve().parents[2] / "launch"
+
+
+def find_launch_file(name: str) -> Path:
+    p = Path(name)
+    if p.is_file():
+        return p
+    candidate = launch_dir() / (name if name.endswith(".toml") else f"{name}.toml")
+    if candidate.is_file():
+        return candidate
+    raise ConfigError(f"launch file {name!r} not found (looked at {p} and {candidate}); shipped: "
+                      f"{', '.join(sorted(f.name for f in launch_dir().glob('*.toml')))}")
+
+
+def load_launch_file(path: str | Path) -> LaunchFile:
+    """Parse and validate a launch file; errors name the file and the key."""
+    path = find_launch_file(str(path))
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    session = doc.get("session", {}).get("name", "auto")
+    z = doc.get("zenoh", {})
+    procs = []
+    for i, p in enumerate(doc.get("process", [])):
+        where = f"{path}: [[process]] #{i + 1}"
+        if "role" not in p or "command" not in p:
+            raise ConfigError(f"{where} needs 'role' and 'command'")
+        cmd = p["command"]
+        if isinstance(cmd, str):
+            cmd = cmd.split()
+        if not (isinstance(cmd, list) and cmd and all(isinstance(c, str) for c in cmd)):
+            raise ConfigError(f"{where}: 'command' must be a list of strings (a palpate sub-command and its options)")
+        unknown = set(p) - {"role", "command", "listen", "connect", "until_exit", "optional"}
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}")
+        procs.append(ProcessSpec(p["role"], cmd, p.get("listen", "auto"), list(p.get("connect", [])),
+                                 bool(p.get("until_exit", False)), bool(p.get("optional", False))))
+    if not procs:
+        raise ConfigError(f"{path}: no [[process]] entries")
+    roles = [p.role for p in procs]
+    if len(set(roles)) != len(roles):
+        raise ConfigError(f"{path}: roles must be unique, got {roles}")
+    return LaunchFile(str(path), session, z.get("host", "127.0.0.1"), bool(z.get("multicast_scouting", False)), procs)
+
+
+class Supervisor:
+    """Runs a launch file's processes and stops them together."""
+
+    def __init__(self, lf: LaunchFile, seed: int = 0, run_dir: str | Path | None = None, extra: dict | None = None,
+                 session: str | None = None, stream=None) -> None:
+        self.lf = lf
+        self.session = session or (lf.session if lf.session != "auto" else f"run{os.getpid()}x{int(time.time() * 1e3) % 100000}")
+        self.seed = seed
+        self.run_dir = Path(run_dir or ".")
+        self.extra = extra or {}   # role -> extra argument list
+        self.stream = stream or sys.stdout
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._threads = []
+        self._lock = threading.Lock()
+
+    def endpoints(self) -> dict[str, str]:
+        """Each process's listen endpoint ("auto" resolved to a free port once per supervisor)."""
+        if getattr(self, "_eps", None) is not None:
+            return self._eps
+        eps = {}
+        for p in self.lf.processes:
+            if p.listen == "auto":
+                eps[p.role] = f"tcp/{self.lf.host}:{free_port(self.lf.host)}"
+            elif p.listen:
+                eps[p.role] = p.listen
+        self._eps = eps
+        return eps
+
+    def commands(self) -> dict[str, list[str]]:
+        eps = self.endpoints()
+        subst = {"seed": str(self.seed), "run_dir": str(self.run_dir), "session": self.session}
+        out = {}
+        for p in self.lf.processes:
+            cmd = [c.format(**subst) for c in p.command]
+            args = [sys.executable, "-m", "teleop.cli", *cmd, "--session", self.session]
+            if p.role in eps:
+                args += ["--listen", eps[p.role]]
+            for role, ep in eps.items():
+                if role != p.role:
+                    args += ["--connect", ep.replace("tcp/0.0.0.0", f"tcp/{self.lf.host}")]
+            for ep in p.connect:
+                args += ["--connect", ep]
+            if self.lf.multicast_scouting:
+                args.append("--multicast-scouting")
+            args += self.extra.get(p.role, [])
+            out[p.role] = args
+        return out
+
+    def _pump(self, role: str, pipe) -> None:
+        width = max(len(p.role) for p in self.lf.processes)
+        for line in iter(pipe.readline, ""):
+            with self._lock:
+                self.stream.write(f"[{role:>{width}}] {line}")
+                self.stream.flush()
+        pipe.close()
+
+    def start(self) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        for role, args in self.commands().items():
+            proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                                    start_new_session=True)
+            self.procs[role] = proc
+            t = threading.Thread(target=self._pump, args=(role, proc.stdout), daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def stop(self, grace: float = 4.0) -> None:
+        """SIGINT everyone, then SIGTERM, then SIGKILL (whole process groups)."""
+        for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+            alive = [p for p in self.procs.values() if p.poll() is None]
+            if not alive:
+                break
+            for p in alive:
+                try:
+                    os.killpg(p.pid, sig)
+                except ProcessLookupError:
+                    pass
+            t_end = time.monotonic() + wait
+            while time.monotonic() < t_end and any(p.poll() is None for p in alive):
+                time.sleep(0.05)
+        for t in self._threads:
+            t.join(timeout=1.0)
+
+    def wait(self, timeout: float | None = None) -> int:
+        """Supervise until an until_exit process ends, one fails, or ``timeout`` (s); then stop all.
+
+        Returns 0 on success, else the failing process's code (130 on Ctrl-C, 124 on timeout).
+        """
+        until = {p.role for p in self.lf.processes if p.until_exit}
+        optional = {p.role for p in self.lf.processes if p.optional}
+        t_end = None if timeout is None else time.monotonic() + timeout
+        code = 0
+        try:
+            while True:
+                done = {r: p.poll() for r, p in self.procs.items() if p.poll() is not None}
+                failed = {r: c for r, c in done.items() if c != 0 and r not in optional}
+                if failed:
+                    role, code = next(iter(failed.items()))
+                    self.stream.write(f"[launch] {role} exited with status {code}: stopping everything\n")
+                    break
+                if until and until <= set(done):
+                    break
+                if not until and len(done) == len(self.procs):
+                    break
+                if any(r in done for r in self.procs if r not in until and r not in optional) and until:
+                    role = next(r for r in done if r not in until and r not in optional)
+                    self.stream.write(f"[launch] {role} ended before the session did: stopping everything\n")
+                    code = 1
+                    break
+                if t_end is not None and time.monotonic() > t_end:
+                    self.stream.write("[launch] time limit reached: stopping everything\n")
+                    code = 124
+                    break
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            self.stream.write("[launch] interrupted: stopping everything\n")
+            code = 130
+        finally:
+            self.stop()
+        return code
+
+
+def add_launch_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", help="launch file (path, or the name of a shipped one: loopback, master, slave, router)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--session", help="session name (overrides the file's)")
+    p.add_argument("--run-dir", default=".", help="folder substituted for {run_dir} (statistics files)")
+    p.add_argument("--timeout", type=float, help="stop everything after this many seconds")
+    p.add_argument("--view", action="store_true", help="also start the meshcat viewer")
+    p.add_argument("--record", metavar="FILE.mcap", help="also record every session topic to this MCAP file")
+    p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+
+
+def with_observers(lf: LaunchFile, view: bool, record: str | None) -> LaunchFile:
+    """Add the optional viewer and recorder processes."""
+    procs = list(lf.processes)
+    if record:
+        procs.append(ProcessSpec("recorder", ["record", "-o", record], listen="auto", optional=True))
+    if view:
+        procs.append(ProcessSpec("viewer", ["view"], listen="auto", optional=True))
+    return LaunchFile(lf.path, lf.session, lf.host, lf.multicast_scouting, procs)
+
+
+def run_launch(args: argparse.Namespace) -> int:
+    lf = with_observers(load_launch_file(args.file), args.view, args.record)
+    sup = Supervisor(lf, seed=args.seed, run_dir=args.run_dir, session=args.session)
+    if args.dry_run:
+        for role, cmd in sup.commands().items():
+            print(f"{role}: {' '.join(cmd)}")
+        return 0
+    Path(args.run_dir).mkdir(parents=True, exist_ok=True)
+    print(f"[launch] session {sup.session!r} from {lf.path}: {', '.join(p.role for p in lf.processes)}")
+    sup.start()
+    return sup.wait(args.timeout)

@@ -1,0 +1,169 @@
+"""``palpate loopback``: the main job — a headless master–slave palpation session on one machine.
+
+Starts launch/loopback.toml (master, slave and the virtual operator, each its
+own process, Zenoh peers on loopback with multicast scouting off), lets the
+operator visit the phantom's zones — hover, touch, identify — and prints a
+summary; ``--report FILE.json`` writes everything: per zone the ground-truth
+material, the estimated parameters, the class and whether it differs from
+the previous zone; teleoperation statistics (round trip from master publish
+to reflected-force arrival, p50/p99; messages sent, received, rejected;
+watchdog trips; loop overruns; RMS error of the reflected force against the
+simulator's true contact force).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from teleop.nodes.launcher import Supervisor, load_launch_file, with_observers
+
+
+def collect(run_dir: Path) -> dict:
+    """Merge the processes' statistics files into the report."""
+    out = {}
+    for role in ("master", "slave", "operator"):
+        p = run_dir / f"{role}.json"
+        if p.is_file():
+            try:
+                out[role] = json.loads(p.read_text())
+            except json.JSONDecodeError as exc:
+                out[role] = {"error": f"unreadable statistics: {exc}"}
+    return out
+
+
+def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
+    op = parts.get("operator", {})
+    master = parts.get("master", {})
+    slave = parts.get("slave", {})
+    zones = []
+    for v in op.get("visits", []):
+        reply = v.get("reply", {})
+        z = reply.get("zone") if reply.get("ok") else None
+        d = (z or {}).get("differs_from_previous")
+        named = ((z or {}).get("compared_with_named") or {}).get(v["label"]) or []
+        zones.append({
+            "label": v["label"],
+            "material_truth": v["material_truth"],
+            "ok": bool(z),
+            "error": None if z else reply.get("error"),
+            "class": z["class"] if z else None,
+            "correct": bool(z) and z["class"] == v["material_truth"],
+            "probability": z["probabilities"].get(z["class"]) if z else None,   # None for "unknown"
+            "most_likely": z.get("most_likely") if z else None,
+            "novelty_p_value": z.get("novelty_p_value") if z else None,
+            "k_l_N_per_mm": z["linear"]["table_units"]["k_l"] if z else None,
+            "b_l_Ns_per_mm": z["linear"]["table_units"]["b_l"] if z else None,
+            "k_nl_N_per_mm3": z["cubic"]["table_units"]["k_nl"] if z else None,
+            "b_nl_Ns_per_mm": z["cubic"]["table_units"]["b_nl"] if z else None,
+            "stderr": {"linear": z["linear"]["stderr"], "cubic": z["cubic"]["stderr"]} if z else None,
+            "differs_from_previous": None if not d else {"previous": d["label"], "differs": d["differs"], "probability": d.get("probability")},
+            "differs_from_earlier_visit": None if not named else {"zone": named[-1]["zone"], "differs": named[-1]["differs"],
+                                                                  "probability": named[-1].get("probability")},
+            "felt_peak_reflected_N": v.get("felt_peak_reflected_N"),
+            "identify_seconds": v.get("identify_seconds"),
+        })
+    inbox_m = master.get("estimate_inbox", {})
+    inbox_s = slave.get("master_inbox", {})
+    teleop = {
+        "round_trip_master_publish_to_estimate_arrival_us": master.get("round_trip_us"),
+        "master_publish_to_reflected_force_applied_us": master.get("publish_to_applied_us"),
+        "messages": {
+            "master_sent": master.get("sent", {}),
+            "slave_sent": slave.get("sent", {}),
+            "master_received_estimates": inbox_m.get("received"),
+            "master_rejected": inbox_m.get("rejected"),
+            "slave_received_master_states": inbox_s.get("received"),
+            "slave_rejected": inbox_s.get("rejected"),
+            "slave_stale_dropped": inbox_s.get("stale"),
+            "slave_lost_master_states": inbox_s.get("gaps"),
+        },
+        "watchdog_trips": slave.get("watchdog_trips"),
+        "loop_overruns": {"master": master.get("overruns"), "slave": slave.get("overruns")},
+        "loop_cycles": {"master": master.get("cycles"), "slave": slave.get("cycles")},
+        "slave_cycle_compute_us": slave.get("cycle_compute_us"),
+        "master_cycle_compute_us": master.get("cycle_compute_us"),
+        "reflected_vs_true_force_rms_N": master.get("reflected_vs_true_force_rms_N"),
+        "estimate_vs_true_force_in_contact_rms_N": (slave.get("estimate_vs_truth_in_contact_N") or {}).get("rms"),
+        "force_clamped_cycles": slave.get("force_clamped_cycles"),
+        "max_reflected_force_N": master.get("max_reflected_N"),
+    }
+    return {"schema_version": 1, "seed": seed, "status": status, "wall_time_s": wall, "zones": zones, "teleop": teleop,
+            "processes": parts}
+
+
+def print_summary(report: dict, stream=sys.stdout) -> None:
+    w = stream.write
+    w("\nloopback session summary\n")
+    w(f"{'zone':5s} {'truth':15s} {'class':15s} {'P':>6s} {'k_l N/mm':>9s} {'k_nl N/mm3':>11s} {'differs from previous':>22s}\n")
+    for z in report["zones"]:
+        if not z["ok"]:
+            w(f"{z['label']:5s} {z['material_truth']:15s} identification failed: {z['error']}\n")
+            continue
+        d = z["differs_from_previous"]
+        dtxt = "–" if d is None else f"{'yes' if d['differs'] else 'no'} vs {d['previous']} (P={d['probability']:.2f})"
+        mark = "" if z["correct"] else "  (wrong)"
+        e = z.get("differs_from_earlier_visit")
+        if e is not None:
+            mark += f"; same zone as {e['zone']}: {'differs' if e['differs'] else 'same tissue'} (P={e['probability']:.2f})"
+        p = z["probability"] if z["probability"] is not None else float("nan")
+        w(f"{z['label']:5s} {z['material_truth']:15s} {z['class']:15s} {p:6.3f} {z['k_l_N_per_mm']:9.4f} "
+          f"{z['k_nl_N_per_mm3']:11.4f} {dtxt:>22s}{mark}\n")
+    t = report["teleop"]
+    rtt = t["round_trip_master_publish_to_estimate_arrival_us"] or {}
+    e2e = t["master_publish_to_reflected_force_applied_us"] or {}
+    m = t["messages"]
+    w(f"round trip master publish -> estimate arrival: p50 {rtt.get('p50', float('nan')) / 1e3:.2f} ms, "
+      f"p99 {rtt.get('p99', float('nan')) / 1e3:.2f} ms; publish -> reflected force applied p50 "
+      f"{e2e.get('p50', float('nan')) / 1e3:.2f} ms, p99 {e2e.get('p99', float('nan')) / 1e3:.2f} ms\n")
+    w(f"messages: master sent {m['master_sent'].get('state')}, slave received {m['slave_received_master_states']} "
+      f"(rejected {m['slave_rejected']}, lost {m['slave_lost_master_states']}); slave sent estimates "
+      f"{m['slave_sent'].get('estimate')}, master received {m['master_received_estimates']} (rejected {m['master_rejected']})\n")
+    rms = t["reflected_vs_true_force_rms_N"]
+    w(f"watchdog trips {t['watchdog_trips']}, loop overruns master {t['loop_overruns']['master']} / slave "
+      f"{t['loop_overruns']['slave']} of {t['loop_cycles']['master']} / {t['loop_cycles']['slave']} cycles; "
+      f"reflected vs true contact force RMS {'–' if rms is None else f'{rms:.3f} N'}\n")
+    n_ok = sum(z["ok"] for z in report["zones"])
+    n_right = sum(z["correct"] for z in report["zones"])
+    w(f"{n_ok}/{len(report['zones'])} zones identified, {n_right} classified as their true material; "
+      f"{report['wall_time_s']:.1f} s\n")
+
+
+def loopback(duration: float = 120.0, report_path: str | None = None, seed: int = 0, view: bool = False,
+             record: str | None = None, launch_file: str = "loopback", stream=sys.stdout) -> dict:
+    lf = with_observers(load_launch_file(launch_file), view, record)
+    with tempfile.TemporaryDirectory(prefix="palpate-loopback-") as tmp:
+        run_dir = Path(tmp)
+        extra = {"operator": ["--duration", str(duration)]}
+        sup = Supervisor(lf, seed=seed, run_dir=run_dir, extra=extra, stream=stream)
+        stream.write(f"[loopback] session {sup.session!r}: master, slave and operator on loopback (seed {seed})\n")
+        t0 = time.monotonic()
+        sup.start()
+        status = sup.wait(timeout=duration + 90.0)
+        wall = time.monotonic() - t0
+        report = build_report(collect(run_dir), seed, wall, status)
+    if report_path:
+        Path(report_path).write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=120.0, help="stop visiting new zones after this many seconds (default 120)")
+    p.add_argument("--report", metavar="FILE.json", help="write the full report here")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated tissues and noise")
+    p.add_argument("--view", action="store_true", help="also start the meshcat viewer (prints its URL)")
+    p.add_argument("--record", metavar="FILE.mcap", help="also record the session to an MCAP file")
+    p.add_argument("--launch-file", default="loopback", help="launch file to run (default: the shipped loopback.toml)")
+
+
+def run_loopback(args: argparse.Namespace) -> int:
+    report = loopback(args.duration, args.report, args.seed, args.view, args.record, args.launch_file)
+    print_summary(report)
+    if args.report:
+        print(f"report written to {args.report}")
+    ok = report["status"] == 0 and report["zones"] and all(z["ok"] for z in report["zones"])
+    return 0 if ok else 1

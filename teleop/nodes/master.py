@@ -1,0 +1,241 @@
+"""The master process: read the haptic device, publish its state, reflect the slave's force.
+
+Every control period (1 kHz, absolute deadlines)::
+
+    q, t   = device.read();  q̇̂ from a filtered difference
+    est    = newest accepted ESTIMATE from the slave
+    fade   = 1 while the estimate is fresh, → 0 linearly between ``fade_start``
+             and ``fade_end`` of age (default 5 → 15 ms), 0 beyond
+    F_m    = clamp(−k_f F̂_e · fade, 3.3 N)                  force on the operator's hand
+    τ_m    = g_m(q) + J_mᵀ F_m                               (τ_m = J_mᵀ(−k_f F̂_e), plus gravity)
+    publish MASTER_STATE (q, q̇̂, F_m)
+
+F̂_e is the force the slave's tip exerts on the tissue, so −F̂_e pushes the
+operator's hand back the way the tissue pushes the slave (for the identity
+mapping; with a mapping scale s the reflected force is not rescaled).  The
+clamp and the fade run in this process, independent of the network: a
+killed, frozen or cut-off slave fades the force to zero within
+``fade_end``.  Round trip and end-to-end latency are measured with the
+master sample the slave echoes in each estimate.
+
+With the simulated device, the operator's hand is a spring–damper
+(device.backends.hand) whose goal the virtual operator publishes on
+``operator/hand``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import zenoh
+
+from device.backends.base import OMNI_FORCE_LIMIT, Device
+from device.errors import DeviceError
+from device.models.by_name import make_model
+from estimation.observers.differentiator import FilteredDifferentiator
+
+from teleop.transport import protocol as P
+from teleop.transport.session import ZenohOptions, add_zenoh_arguments, options_from_args, undeclare_all
+from teleop.nodes.process import add_loop_arguments, serve, start_loop_process
+from teleop.transport.timing import RateLoop, Samples
+
+log = logging.getLogger("palpate.master")
+
+
+@dataclass(frozen=True)
+class MasterConfig:
+    dt: float = 1e-3
+    force_gain: float = 1.0      # k_f
+    fade_start: float = 0.005    # s of estimate age where the fade begins
+    fade_end: float = 0.015      # s: no force beyond this age
+    force_limit: float = OMNI_FORCE_LIMIT
+    model: str = "rigid"
+
+    def __post_init__(self):
+        if not (0 <= self.fade_start < self.fade_end <= 0.020):
+            raise ValueError("need 0 ≤ fade_start < fade_end ≤ 20 ms")
+        if not 0 < self.force_limit <= OMNI_FORCE_LIMIT:
+            raise ValueError(f"force_limit must be in (0, {OMNI_FORCE_LIMIT}] N")
+
+
+def fade_factor(age: float, start: float, end: float) -> float:
+    """1 for a fresh estimate, linear to 0 between ``start`` and ``end`` seconds of age."""
+    if age <= start:
+        return 1.0
+    if age >= end:
+        return 0.0
+    return (end - age) / (end - start)
+
+
+class Master:
+    def __init__(self, session: zenoh.Session, keys: P.Keys, device: Device, config: MasterConfig, hand=None) -> None:
+        self.session, self.keys, self.device, self.config = session, keys, device, config
+        self.hand = hand
+        self.model = make_model(config.model, for_simulator=True)
+        self.est_in = P.Inbox(P.MsgType.ESTIMATE, "slave estimate")
+        self.status_in = P.Inbox(P.MsgType.STATUS, "slave status")
+        self.hand_in = P.Inbox(P.MsgType.HAND, "operator hand")
+        self.truth_in = P.Inbox(P.MsgType.TRUTH, "simulator truth")
+        self.diff = FilteredDifferentiator(config.dt, 150.0)
+        self.rtt = Samples()
+        self.e2e = Samples()
+        self.compute = Samples()
+        self.refl_err = []  # reflected force vs k_f · true contact force (scoring, simulation)
+        self.stats = {"cycles": 0, "fade_cycles": 0, "zero_force_cycles": 0, "clamped_cycles": 0, "max_reflected_N": 0.0}
+        self._stop = threading.Event()
+        self._last_est_seq = None
+
+    def declare(self):
+        s, k = self.session, self.keys
+        self._subs = [
+            s.declare_subscriber(k.estimate, self.est_in.on_sample),
+            s.declare_subscriber(k.status, self.status_in.on_sample),
+            s.declare_subscriber(k.truth, self.truth_in.on_sample),
+        ]
+        if self.hand is not None:
+            self.hand_in.subscribe(self._on_hand)
+            self._subs.append(s.declare_subscriber(k.hand, self.hand_in.on_sample))
+        self.pub = P.Outbox(s.declare_publisher(k.master_state, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.MASTER_STATE)
+        self._token = s.liveliness().declare_token(k.alive("master"))
+
+    def undeclare(self):
+        undeclare_all(*getattr(self, "_subs", []), getattr(self, "_token", None))
+
+    def _on_hand(self, msg: P.Message) -> None:
+        self.hand.set(msg.field("p_goal"), float(msg.field("stiffness")[0]), float(msg.field("damping")[0]), bool(msg.field("grip")[0] > 0.5))
+
+    def reflected_force(self, now: float) -> tuple[np.ndarray, P.Message | None]:
+        c = self.config
+        est, rx = self.est_in.latest()
+        if est is None:
+            self.stats["zero_force_cycles"] += 1
+            return np.zeros(3), None
+        a = fade_factor(now - rx, c.fade_start, c.fade_end)
+        if a < 1.0:
+            self.stats["fade_cycles"] += 1
+            if a == 0.0:
+                self.stats["zero_force_cycles"] += 1
+        f = -c.force_gain * est.field("f") * a
+        norm = float(np.linalg.norm(f))
+        if norm > c.force_limit:
+            f *= c.force_limit / norm
+            self.stats["clamped_cycles"] += 1
+        return f, est
+
+    def run(self, duration: float | None = None) -> None:
+        import gc
+
+        c = self.config
+        # warm up every code path of the cycle once (lazy imports, first calls) before the loop's first deadline
+        st = self.device.read()
+        self.reflected_force(time.monotonic())
+        self.model.g(st.q) + self.model.J(st.q).T @ np.zeros(3)
+        self.pub.seq = 0
+        gc.collect()
+        gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
+        loop = RateLoop(c.dt)
+        t_end = None if duration is None else time.monotonic() + duration
+        while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            loop.wait()
+            try:
+                st = self.device.read()
+            except DeviceError as exc:
+                log.error("device fault: %s", exc)
+                break
+            c0 = time.perf_counter()
+            qd = self.diff.update(st.q)
+            now = time.monotonic()
+            f, est = self.reflected_force(now)
+            J = self.model.J(st.q)
+            tau = self.model.g(st.q) + J.T @ f
+            compute = time.perf_counter() - c0
+            try:
+                self.device.write(tau)
+            except DeviceError as exc:
+                log.error("device fault: %s", exc)
+                break
+            t_apply = time.monotonic()
+            if est is not None and est.seq != self._last_est_seq:
+                self._last_est_seq = est.seq
+                echo_t = float(est.field("echo_t")[0])
+                if echo_t > 0:
+                    self.e2e.add(t_apply - echo_t)     # master publish -> reflected force applied
+                    _, rx = self.est_in.latest()
+                    self.rtt.add(rx - echo_t)          # master publish -> estimate arrival
+            c1 = time.perf_counter()
+            self.pub.send([*st.q.tolist(), *qd.tolist(), *f.tolist()])
+            self.compute.add(compute + time.perf_counter() - c1)
+            norm = float(np.linalg.norm(f))
+            self.stats["max_reflected_N"] = max(self.stats["max_reflected_N"], norm)
+            truth, rx_t = self.truth_in.latest()
+            if truth is not None and now - rx_t < 0.01:
+                ft = truth.field("f_true")
+                if np.linalg.norm(ft) > 0.05:
+                    self.refl_err.append(float(np.linalg.norm(f - (-c.force_gain * ft))))
+            self.stats["cycles"] += 1
+        self.stats["overruns"] = loop.overruns
+        self.stats["rebases"] = loop.rebases
+        self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def report(self) -> dict:
+        re = np.asarray(self.refl_err)
+        return {
+            "role": "master",
+            **self.stats,
+            "sent": {"state": self.pub.sent},
+            "estimate_inbox": asdict(self.est_in.stats),
+            "hand_inbox": asdict(self.hand_in.stats),
+            "round_trip_us": self.rtt.summary(),
+            "publish_to_applied_us": self.e2e.summary(),
+            "cycle_compute_us": self.compute.summary(),
+            "reflected_vs_true_force_rms_N": None if re.size == 0 else float(np.sqrt(np.mean(re**2))),
+            "reflected_vs_true_samples": int(re.size),
+        }
+
+
+def main(options: ZenohOptions, session_name: str, config: MasterConfig, device_name: str = "sim", seed: int = 0,
+         duration: float | None = None, stats_path: str | None = None, device_config: str | None = None,
+         realtime: bool = True) -> int:
+    from device.backends.hand import HandImpedance
+    from device.backends.registry import open_device
+    from device.backends.sim import SimConfig
+
+    from device.tissue.phantoms import SURFACE_POINT
+
+    keys = P.Keys(session_name)
+    hand = None
+    if device_name == "sim":
+        start = np.array(SURFACE_POINT) + np.array([0.0, 0.0, 0.02])
+        hand = HandImpedance(goal=start)
+        q0 = make_model(config.model).kinematics.ik(start)
+        device = open_device("sim", SimConfig(dt=config.dt, mode="realtime", seed=seed + 1, q0=tuple(q0)), environments=[hand])
+    else:
+        device = open_device(device_name, device_config) if device_config else open_device(device_name)
+    serve(options, lambda session: Master(session, keys, device, config, hand=hand), device, duration,
+          stats_path, realtime)
+    return 0
+
+
+def add_master_arguments(p: argparse.ArgumentParser) -> None:
+    add_zenoh_arguments(p)
+    add_loop_arguments(p, "master")
+    p.add_argument("--force-gain", type=float, default=1.0, help="k_f: reflected force per estimated force")
+    p.add_argument("--fade-ms", type=float, nargs=2, default=(5.0, 15.0), metavar=("START", "END"),
+                   help="estimate age where the force fade starts and reaches zero, ms (default 5 15)")
+
+
+def run_master(args: argparse.Namespace) -> int:
+    dt = start_loop_process(args)
+    if not 0 <= args.force_gain <= 5:
+        raise ValueError("--force-gain must be in [0, 5]")
+    config = MasterConfig(dt=dt, force_gain=args.force_gain, fade_start=args.fade_ms[0] / 1e3, fade_end=args.fade_ms[1] / 1e3)
+    return main(options_from_args(args), args.session, config, args.device, args.seed, args.duration, args.stats, args.device_config,
+                not args.no_realtime)

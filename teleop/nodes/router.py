@@ -1,0 +1,30 @@
+"""``palpate router``: a Zenoh router run from Python, for multi-machine sessions."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+import zenoh
+
+from teleop.transport.session import ZenohOptions, add_zenoh_arguments
+
+
+def main(options: ZenohOptions) -> int:
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    with zenoh.open(options.config()) as session:
+        print(f"zenoh router {session.zid()} listening on {', '.join(options.listen) or 'the default endpoints'}", flush=True)
+        stop.wait()
+    return 0
+
+
+def add_router_arguments(p: argparse.ArgumentParser) -> None:
+    add_zenoh_arguments(p)
+
+
+def run_router(args: argparse.Namespace) -> int:
+    options = ZenohOptions("router", tuple(args.listen), tuple(args.connect), args.multicast_scouting, args.zenoh_config)
+    return main(options)

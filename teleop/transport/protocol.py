@@ -1,0 +1,391 @@
+"""palpate's wire protocol: key expressions and a compact binary encoding (docs/protocol.md).
+
+Every stream sample is one message::
+
+    offset  size  type      field
+    0       2     bytes     magic b"PL"
+    2       1     uint8     protocol version (1)
+    3       1     uint8     message type (MsgType)
+    4       4     uint32    sequence number (per sender and key, +1 per message)
+    8       8     float64   sender timestamp, s (the sender's CLOCK_MONOTONIC)
+    16      2     uint16    number n of float64 values that follow
+    18      2     uint16    flags (meaning per type; 0 if unused)
+    20      8 n   float64   values (layout per type, SI units)
+
+little-endian throughout; total length 20 + 8 n bytes.  Decoding validates
+the length, magic, version, type, the value count for the type, finiteness
+and ranges, and raises :class:`ProtocolError` naming the problem;
+:class:`Inbox` wraps decoding for subscriber callbacks so that a rejected
+sample is counted and logged with its reason and never raises, and drops
+stale or reordered samples (sequence not increasing).
+
+Queries (identify, zones, rearm, scene) and the events stream carry UTF-8
+JSON (schema_version 1).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from device.errors import ProtocolError
+
+MAGIC = b"PL"
+VERSION = 1
+HEADER = struct.Struct("<2sBBIdHH")
+HEADER_SIZE = HEADER.size  # 20
+MAX_VALUES = 64
+#: a sequence number that goes backwards after this much silence (s) is a restarted sender, not a stale sample
+RESTART_SILENCE = 0.5
+
+log = logging.getLogger("palpate.protocol")
+
+
+class MsgType(enum.IntEnum):
+    MASTER_STATE = 1   # q(3) rad, qd(3) rad/s, f_reflected(3) N (force the master applies to the hand)
+    SLAVE_STATE = 2    # q(3) rad, tau(3) N·m applied this cycle, f_desired N (palpation; 0 otherwise)
+    ESTIMATE = 3       # f(3) N, v(3) m/s, tau_e(3) N·m, qd(3) rad/s, echo_seq, echo_t, q_hat(3) rad, zeta(3) rad/s²  (flags: Flags)
+    STATUS = 4         # mode, faults, watchdog_trips, rejected, overruns, zone_count  (flags: mode)
+    TRUTH = 5          # simulation only: f_true(3) N, p_tip(3) m
+    HAND = 6           # operator: p_goal(3) m (master frame), stiffness N/m, damping N·s/m, grip (0/1)
+
+
+#: value count and the physical range of each value block, per type
+LAYOUT: dict[MsgType, tuple[tuple[str, int, float], ...]] = {
+    MsgType.MASTER_STATE: (("q", 3, 10.0), ("qd", 3, 200.0), ("f_reflected", 3, 50.0)),
+    MsgType.SLAVE_STATE: (("q", 3, 10.0), ("tau", 3, 50.0), ("f_desired", 1, 50.0)),
+    MsgType.ESTIMATE: (("f", 3, 1e3), ("v", 3, 100.0), ("tau_e", 3, 1e3), ("qd", 3, 200.0), ("echo_seq", 1, 2.0**32), ("echo_t", 1, 1e12),
+                       ("q_hat", 3, 10.0), ("zeta", 3, 1e7)),
+    MsgType.STATUS: (("mode", 1, 16.0), ("faults", 1, 2.0**32), ("watchdog_trips", 1, 1e12), ("rejected", 1, 1e12),
+                     ("overruns", 1, 1e12), ("zones", 1, 1e9)),
+    MsgType.TRUTH: (("f_true", 3, 1e4), ("p_tip", 3, 10.0)),
+    MsgType.HAND: (("p_goal", 3, 10.0), ("stiffness", 1, 1e5), ("damping", 1, 1e4), ("grip", 1, 1.0)),
+}
+COUNTS = {t: sum(n for _, n, _ in blocks) for t, blocks in LAYOUT.items()}
+
+
+class Mode(enum.IntEnum):
+    """Slave modes, carried in STATUS messages."""
+
+    STARTING = 0
+    TELEOP = 1
+    PALPATING = 2
+    SAFE_HOLD = 3
+    RESYNC = 4
+    STOPPED = 5
+
+
+class Fault(enum.IntFlag):
+    NONE = 0
+    MASTER_SILENT = 1       # watchdog: no master state within the timeout
+    SEQUENCE_GAP = 2        # watchdog: too many master samples lost
+    DEVICE = 4              # the device raised a fault
+    ESTIMATE = 8            # the observer flagged its estimate unreliable
+    FORCE_LIMIT = 16        # the force clamp was active
+    BAD_COMMAND = 32        # a computed torque was not finite (zeroed)
+
+
+# ---------------------------------------------------------------- key expressions
+def key(session: str, *parts: str) -> str:
+    """``palpate/<session>/<parts...>``; the session name must be a plain key chunk."""
+    if not session or any(c in "/*$?#" or c.isspace() for c in session):
+        raise ProtocolError(f"session name {session!r} must be non-empty without '/', '*', '$', '?', '#' or spaces")
+    return "/".join(("palpate", session) + parts)
+
+
+@dataclass(frozen=True)
+class Keys:
+    """All key expressions of one session."""
+
+    session: str
+
+    @property
+    def master_state(self) -> str:
+        return key(self.session, "master", "state")
+
+    @property
+    def slave_state(self) -> str:
+        return key(self.session, "slave", "state")
+
+    @property
+    def estimate(self) -> str:
+        return key(self.session, "slave", "estimate")
+
+    @property
+    def status(self) -> str:
+        return key(self.session, "slave", "status")
+
+    @property
+    def identify(self) -> str:
+        return key(self.session, "slave", "identify")
+
+    @property
+    def zones(self) -> str:
+        return key(self.session, "slave", "zones")
+
+    @property
+    def rearm(self) -> str:
+        return key(self.session, "slave", "rearm")
+
+    @property
+    def events(self) -> str:
+        """JSON events: mode changes, faults, identification results (for recordings)."""
+        return key(self.session, "slave", "events")
+
+    @property
+    def truth(self) -> str:
+        return key(self.session, "sim", "truth")
+
+    @property
+    def scene(self) -> str:
+        """Queryable (simulation): the phantom's geometry, zones and materials, and the master→slave mapping (JSON)."""
+        return key(self.session, "sim", "scene")
+
+    @property
+    def hand(self) -> str:
+        return key(self.session, "operator", "hand")
+
+    def alive(self, role: str) -> str:
+        return key(self.session, "alive", role)
+
+    @property
+    def alive_all(self) -> str:
+        return key(self.session, "alive", "*")
+
+    @property
+    def all(self) -> str:
+        return key(self.session, "**")
+
+
+# ---------------------------------------------------------------- encoding
+class Message(NamedTuple):
+    """A decoded stream message (a named tuple: immutable, cheap to build at 1 kHz)."""
+
+    type: MsgType
+    seq: int
+    t: float               # sender timestamp, s
+    values: np.ndarray     # float64, layout per LAYOUT[type]
+    flags: int = 0
+
+    def field(self, name: str) -> np.ndarray:
+        """The named block of values (e.g. ``msg.field("q")``)."""
+        i = 0
+        for fname, n, _ in LAYOUT[self.type]:
+            if fname == name:
+                return self.values[i : i + n]
+            i += n
+        raise KeyError(f"{self.type.name} has no field {name!r}")
+
+
+_PACKERS = {t: struct.Struct(f"<{n}d") for t, n in COUNTS.items()}
+
+
+def encode(msg_type: MsgType, seq: int, t: float, values, flags: int = 0) -> bytes:
+    """Pack one message (see module docstring).  Raises ProtocolError on bad input.
+
+    ``values``: a sequence of COUNTS[msg_type] numbers (floats or a numpy array).
+    """
+    try:
+        packer = _PACKERS[msg_type]
+    except KeyError:
+        raise ProtocolError(f"unknown message type {msg_type!r}") from None
+    if not (0 <= seq < 2**32 and 0 <= flags < 2**16):
+        raise ProtocolError(f"sequence {seq} or flags {flags} out of range")
+    if isinstance(values, np.ndarray):
+        values = values.tolist()
+    if len(values) != packer.size // 8:
+        raise ProtocolError(f"{MsgType(msg_type).name} carries {packer.size // 8} values, got {len(values)}")
+    return HEADER.pack(MAGIC, VERSION, int(msg_type), seq, t, packer.size // 8, flags) + packer.pack(*values)
+
+
+_TYPES = {int(t): t for t in MsgType}
+#: per type, the range limit of each value (|x| ≤ limit)
+_LIMITS = {t: tuple(limit for _, n, limit in blocks for _ in range(n)) for t, blocks in LAYOUT.items()}
+
+
+def _bad_values(mt: MsgType, vals: tuple) -> ProtocolError:
+    """The error for values that failed the range test: non-finite ones first, else the block out of range."""
+    bad = [k for k, x in enumerate(vals) if not math.isfinite(x)]
+    if bad:
+        return ProtocolError(f"{mt.name} has non-finite values at positions {bad}")
+    i = 0
+    for name, n, limit in LAYOUT[mt]:
+        block = vals[i : i + n]
+        if any(abs(x) > limit for x in block):
+            return ProtocolError(f"{mt.name}.{name} = {list(block)} is out of range (|x| ≤ {limit:g})")
+        i += n
+    return ProtocolError(f"{mt.name} has invalid values {list(vals)}")
+
+
+def decode(data: bytes | bytearray | memoryview, expect: MsgType | None = None) -> Message:
+    """Unpack and validate one message; raises ProtocolError naming the problem."""
+    if not isinstance(data, bytes):
+        data = bytes(data)
+    if len(data) < HEADER_SIZE:
+        raise ProtocolError(f"message of {len(data)} bytes is shorter than the {HEADER_SIZE}-byte header")
+    magic, version, mtype, seq, t, n, flags = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError(f"bad magic {magic!r} (expected {MAGIC!r}): not a palpate message")
+    if version != VERSION:
+        raise ProtocolError(f"protocol version {version} is not supported (this build speaks {VERSION})")
+    mt = _TYPES.get(mtype)
+    if mt is None:
+        raise ProtocolError(f"unknown message type {mtype}")
+    if expect is not None and mt != expect:
+        raise ProtocolError(f"expected a {expect.name} message, got {mt.name}")
+    if n != COUNTS[mt]:
+        raise ProtocolError(f"{mt.name} must carry {COUNTS[mt]} values, header says {n}")
+    if len(data) != HEADER_SIZE + 8 * n:
+        raise ProtocolError(f"{mt.name} with {n} values must be {HEADER_SIZE + 8 * n} bytes, got {len(data)}")
+    if not math.isfinite(t):
+        raise ProtocolError(f"sender timestamp {t} is not finite")
+    vals = _PACKERS[mt].unpack_from(data, HEADER_SIZE)
+    for v, limit in zip(vals, _LIMITS[mt]):
+        if not -limit <= v <= limit:      # false for NaN and ±inf as well
+            raise _bad_values(mt, vals)
+    return Message(mt, seq, t, np.array(vals), flags)
+
+
+def now() -> float:
+    """The protocol's sender clock: CLOCK_MONOTONIC in seconds (shared by processes on one machine)."""
+    return time.monotonic()
+
+
+class Outbox:
+    """Per-key sender: numbers messages and counts what was sent."""
+
+    def __init__(self, publisher, msg_type: MsgType) -> None:
+        self.publisher = publisher
+        self.type = msg_type
+        self.seq = 0
+        self.sent = 0
+
+    def send(self, values, flags: int = 0, t: float | None = None) -> tuple[int, float]:
+        """Encode the next message and publish it; returns (seq, t)."""
+        data, seq, t = self.prepare(values, flags, t)
+        self.put(data)
+        return seq, t
+
+    def prepare(self, values, flags: int = 0, t: float | None = None) -> tuple[bytes, int, float]:
+        """Encode the next message without publishing it (so a loop can time encoding apart)."""
+        t = now() if t is None else t
+        seq = self.seq
+        data = encode(self.type, seq, t, values, flags)
+        self.seq = (seq + 1) % 2**32
+        return data, seq, t
+
+    def put(self, data: bytes) -> None:
+        self.publisher.put(data)
+        self.sent += 1
+
+
+@dataclass
+class InboxStats:
+    received: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    stale: int = 0           # reordered or duplicated (sequence not increasing)
+    gaps: int = 0            # messages missing between accepted ones
+    restarts: int = 0        # sender restarted its numbering after a silence
+    reasons: dict = field(default_factory=dict)
+
+
+class Inbox:
+    """Thread-safe latest-value holder for one stream, fed by a Zenoh subscriber callback.
+
+    ``on_sample`` decodes; a malformed sample is counted under its reason and
+    logged (at most once per second per reason), a sample whose sequence
+    number is not newer than the last accepted one is dropped as stale.  The
+    control loop reads ``latest()`` — the newest accepted message and its
+    receive time (receiver's monotonic clock) — and never sees an exception.
+
+    A control loop can instead :meth:`poll` a subscriber declared with a
+    Zenoh channel handler (``zenoh.handlers.RingChannel``): the samples
+    wait in Zenoh's Rust queue and are decoded by the loop itself, inside
+    its own timed cycle, so no Python callback thread competes with the
+    loop for the GIL.  The receive time is then when the loop took the
+    sample (at most one period after its arrival).
+    """
+
+    def __init__(self, msg_type: MsgType, name: str = "") -> None:
+        self.type = msg_type
+        self.name = name or msg_type.name
+        self.stats = InboxStats()
+        self._lock = threading.Lock()
+        self._latest: Message | None = None
+        self._rx_time = -math.inf
+        self._last_log: dict[str, float] = {}
+        self._listeners = []
+        self.decode_timer = None   # set to a teleop.transport.timing.Samples to time decode() (seconds per accepted sample)
+
+    def on_sample(self, sample) -> None:
+        self._process(sample.payload.to_bytes(), time.monotonic())
+
+    def on_bytes(self, data: bytes) -> None:
+        self._process(data, time.monotonic())
+
+    def poll(self, subscriber) -> int:
+        """Take and decode every sample waiting in ``subscriber`` (anything with ``try_recv()``
+        returning a sample or None, e.g. a Zenoh subscriber with a channel handler); returns how many."""
+        n = 0
+        while (sample := subscriber.try_recv()) is not None:
+            self._process(sample.payload.to_bytes(), time.monotonic())
+            n += 1
+        return n
+
+    def _process(self, data: bytes, rx: float) -> None:
+        with self._lock:
+            self.stats.received += 1
+            c = time.perf_counter()
+            try:
+                msg = decode(data, self.type)
+                if self.decode_timer is not None:
+                    self.decode_timer.add(time.perf_counter() - c)
+            except ProtocolError as exc:
+                self.stats.rejected += 1
+                reason = str(exc).split(":")[0][:80]
+                self.stats.reasons[reason] = self.stats.reasons.get(reason, 0) + 1
+                if rx - self._last_log.get(reason, -math.inf) > 1.0:
+                    self._last_log[reason] = rx
+                    log.warning("%s: rejected a sample: %s", self.name, exc)
+                return
+            last = self._latest
+            if last is not None:
+                ahead = (msg.seq - last.seq) % 2**32
+                if ahead == 0 or ahead > 2**31:  # duplicate, or older (modulo wrap-around)
+                    if rx - self._rx_time < RESTART_SILENCE:
+                        self.stats.stale += 1
+                        return
+                    self.stats.restarts += 1  # the sender restarted its numbering after a silence
+                else:
+                    self.stats.gaps += ahead - 1
+            self.stats.accepted += 1
+            self._latest = msg
+            self._rx_time = rx
+            listeners = list(self._listeners)
+        for fn in listeners:
+            fn(msg)
+
+    def latest(self) -> tuple[Message | None, float]:
+        """(newest accepted message or None, its receive time in s)."""
+        with self._lock:
+            return self._latest, self._rx_time
+
+    def subscribe(self, fn) -> None:
+        """Call ``fn(msg)`` on each accepted message (from the Zenoh callback thread)."""
+        with self._lock:
+            self._listeners.append(fn)
+
+    def reset(self) -> None:
+        """Forget the newest message (e.g. after the sender restarted)."""
+        with self._lock:
+            self._latest = None
+            self._rx_time = -math.inf
