@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from device.models.calibration import ExcitationRecord, excitation_trajectory, fit_parameters, run_excitation
+from device.calibration import ExcitationRecord, excitation_trajectory, fit_parameters, run_excitation
 from device.errors import IdentificationError
 from device.models.paper import PaperOmniModel
 from device.models.rigid import RigidOmniModel

@@ -1,1 +1,1 @@
-"""The Omni's kinematics and dynamic models: the RobotModel interface, the paper's Appendix A model, the Pinocchio rigid-body model, calibration, choosing a model by name."""
+"""The Omni's kinematics and dynamic models: the RobotModel interface, the paper's Appendix A model, the Pinocchio rigid-body model, choosing a model by name."""

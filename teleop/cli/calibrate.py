@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from device.models.calibration import excitation_trajectory, fit_parameters, run_excitation
+from device.calibration import excitation_trajectory, fit_parameters, run_excitation
 from device.models.by_name import MODEL_NAMES, make_model
 from device.backends.registry import available_backends, open_device
 from device.backends.sim import SimConfig

@@ -25,6 +25,7 @@ import zenoh
 from device.errors import PalpateError
 
 from teleop.transport import protocol as P
+from teleop.transport.query import ask
 from teleop.transport.session import ZenohOptions, add_zenoh_arguments, options_from_args, undeclare_all
 
 log = logging.getLogger("palpate.operator")
@@ -124,12 +125,7 @@ class Operator:
             time.sleep(0.05)
 
     def query(self, key_expr: str, params: str = "", timeout: float = 30.0) -> dict:
-        sel = f"{key_expr}?{params}" if params else key_expr
-        for reply in self.session.get(sel, timeout=timeout):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-            return json.loads(reply.err.payload.to_bytes())
-        raise TimeoutError(f"no reply to {sel} within {timeout:.0f} s")
+        return ask(self.session, f"{key_expr}?{params}" if params else key_expr, timeout)
 
 
 def run_script(op: Operator, visits: list[str] | None, duration: float, hover: float = 3e-3, touch: float = 2.5e-3) -> dict:

@@ -1,68 +1,86 @@
-"""``palpate query identify|zones|rearm``: ask a live session from a terminal."""
+"""JSON queries over Zenoh: one way to ask, one way to answer (docs/protocol.md, "Queries").
+
+Every query reply palpate sends is a JSON object with ``schema_version``
+(currently 1); a refusal or failure carries ``ok: false`` and ``error``.
+:func:`reply_doc` builds such an object, :func:`answer` sends it and drops
+the query; :func:`ask` is the asking side (first reply, ok or error, parsed)
+and :func:`try_ask` the variant for background pollers that must never
+raise (recorder, viewer).
+"""
 
 from __future__ import annotations
 
-import argparse
 import json
+from typing import Any
 
 import zenoh
 
-from teleop.transport import protocol as P
-from teleop.transport.session import add_zenoh_arguments, options_from_args
+#: the version of every JSON reply and event document
+SCHEMA_VERSION = 1
 
 
-def ask(session: zenoh.Session, selector: str, timeout: float) -> dict:
-    """The first reply to ``selector`` as a dict; TimeoutError if none."""
-    for reply in session.get(selector, timeout=timeout):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())
-        return json.loads(reply.err.payload.to_bytes())
-    raise TimeoutError(f"no reply to {selector} within {timeout:.0f} s: is the slave of this session running "
+def reply_doc(**fields: Any) -> dict:
+    """A reply document: ``{"schema_version": 1, **fields}``."""
+    return {"schema_version": SCHEMA_VERSION, **fields}
+
+
+def error_doc(error: str, **fields: Any) -> dict:
+    """A refusal or failure: ``{"schema_version": 1, "ok": false, "error": error, **fields}``."""
+    return reply_doc(ok=False, error=error, **fields)
+
+
+def answer(query: zenoh.Query, doc: dict | bytes, *, error: bool = False) -> None:
+    """Reply to ``query`` with ``doc`` (a dict is JSON-encoded) and drop it.
+
+    ``error=True`` sends a Zenoh error reply (``reply_err``).  A failure to
+    reply (the asker has gone) is not an error of the replier: it is swallowed.
+    """
+    data = doc if isinstance(doc, bytes) else json.dumps(doc).encode()
+    try:
+        if error:
+            query.reply_err(data)
+        else:
+            query.reply(query.key_expr, data)
+    finally:
+        query.drop()
+
+
+def selector(key_expr: str, **params: str | None) -> str:
+    """``key_expr?a=1;b=2`` with the parameters that are not None."""
+    items = [f"{k}={v}" for k, v in params.items() if v is not None]
+    return f"{key_expr}?{';'.join(items)}" if items else key_expr
+
+
+def ask(session: zenoh.Session, sel: str, timeout: float) -> dict:
+    """The first reply to the selector ``sel``, ok or error, parsed as a JSON object.
+
+    Raises
+    ------
+    TimeoutError
+        No reply within ``timeout`` s (no slave of that session reachable).
+    ValueError
+        The reply is not JSON.
+    """
+    for reply in session.get(sel, timeout=timeout):
+        payload = reply.ok.payload if reply.ok is not None else reply.err.payload
+        try:
+            return json.loads(payload.to_bytes())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"the reply to {sel} is not JSON: {exc}") from None
+    raise TimeoutError(f"no reply to {sel} within {timeout:g} s: is the slave of this session running "
                        "and reachable (check --session and --connect)?")
 
 
-def add_query_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("what", choices=["identify", "zones", "rearm"],
-                   help="identify: palpate here and classify; zones: list (or compare with --compare A B); rearm: leave safe-hold")
-    p.add_argument("--label", help="name for the identified zone (identify)")
-    p.add_argument("--compare", nargs=2, metavar=("A", "B"), help="zones to compare (zones)")
-    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the answer")
-    p.add_argument("--json", action="store_true", help="print the raw JSON reply")
-    add_zenoh_arguments(p)
-
-
-def run_query(args: argparse.Namespace) -> int:
-    keys = P.Keys(args.session)
-    selector = {"identify": keys.identify, "zones": keys.zones, "rearm": keys.rearm}[args.what]
-    params = []
-    if args.label:
-        params.append(f"label={args.label}")
-    if args.compare:
-        params += [f"a={args.compare[0]}", f"b={args.compare[1]}"]
-    if params:
-        selector += "?" + ";".join(params)
-    with zenoh.open(options_from_args(args).config()) as session:
-        reply = ask(session, selector, args.timeout)
-    if args.json:
-        print(json.dumps(reply, indent=2))
-        return 0 if reply.get("ok", True) else 1
-    if "error" in reply:
-        print(f"slave: {reply['error']}")
-        return 1
-    if args.what == "identify":
-        z = reply["zone"]
-        lin, cub = z["linear"]["table_units"], z["cubic"]["table_units"]
-        p = z["probabilities"].get(z["class"])
-        ptxt = f"P = {p:.3f}" if p is not None else f"most likely {z['most_likely']}, novelty p = {z['novelty_p_value']:.2g}"
-        print(f"{z['id']} ({z['label']}): class {z['class']} ({ptxt})")
-        print(f"  k_l = {lin['k_l']:.4f} N/mm, b_l = {lin['b_l']:.4g} N.s/mm; k_nl = {cub['k_nl']:.4f} N/mm^3, b_nl = {cub['b_nl']:.4g} N.s/mm")
-        d = z.get("differs_from_previous")
-        if d:
-            print(f"  differs from {d['label']} ({d['zone']}): {'yes' if d['differs'] else 'no'} (P = {d['probability']:.3f})")
-    elif args.what == "zones" and not args.compare:
-        for z in reply["zones"]:
-            p = z["probabilities"].get(z["class"], float("nan"))
-            print(f"{z['id']:8s} {z['label']:10s} {z['class']:16s} P = {p:.3f}  at {[round(v, 4) for v in z['position']]}")
-    else:
-        print(json.dumps(reply, indent=2))
-    return 0
+def try_ask(session: zenoh.Session, sel: str, timeout: float) -> dict | None:
+    """The first OK reply that parses as JSON, or None (no reply, an error reply, a closing session)."""
+    try:
+        for reply in session.get(sel, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                return json.loads(reply.ok.payload.to_bytes())
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                continue
+    except Exception:  # the session is closing: zenoh raises ZError, not importable by name
+        return None
+    return None

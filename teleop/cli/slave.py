@@ -1,0 +1,3 @@
+"""``palpate slave``."""
+
+from teleop.nodes.slave import add_slave_arguments, run_slave  # noqa: F401
