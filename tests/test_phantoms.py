@@ -19,7 +19,7 @@ from teleop.experiments.phantoms import (
     load_compression_curve,
     load_recording,
     phantom_dir,
-    run_phantoms,
+    phantom_study,
     specimen_of,
     stratified_folds,
 )
@@ -101,7 +101,7 @@ def test_stratified_folds_are_balanced_and_seeded():
 
 
 def test_run_phantoms_subset_writes_outputs(tmp_path):
-    rep = run_phantoms(tmp_path, materials=["EF10_0T", "EF10_100T", "EF50_0T"], folds=5, seed=1)
+    rep = phantom_study(tmp_path, materials=["EF10_0T", "EF10_100T", "EF50_0T"], folds=5, seed=1)
     for name in ("results.json", "summary.md", "phantom_library.json", "features.png",
                  "confusion_SBC_k_l_k_nl.png", "confusion_Full_k_l_k_nl.png", "k_l_distributions.png"):
         assert (tmp_path / name).stat().st_size > 0, name
@@ -123,7 +123,7 @@ def test_full_phantom_accuracy(all_curves, tmp_path):
     deterministic; the bounds leave 5–6 curves of slack for floating-point
     differences at near-tied decisions on other platforms.
     """
-    rep = run_phantoms(tmp_path, curves=all_curves, plots=False)
+    rep = phantom_study(tmp_path, curves=all_curves, plots=False)
     acc = {k: v["accuracy"] for k, v in rep["classification"].items()}
     assert acc["SBC(k_l,k_nl)"] >= 0.95
     assert acc["BC(k_l)"] >= 0.95

@@ -34,6 +34,8 @@ class RobotModel(ABC):
 
     #: short name used by configuration files and the CLI ("paper", "rigid")
     name: str = ""
+    #: which parameter set π the model carries ("urdf", "table-a1", "sim" or a file; set by device.models.by_name)
+    param_set: str = "default"
 
     def __init__(self, kinematics: OmniKinematics | None = None) -> None:
         self.kinematics = kinematics or OmniKinematics()

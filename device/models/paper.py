@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from device.errors import ModelError
-from device.models.kinematics import OmniKinematics
 from device.models.interface import GRAVITY, RobotModel
+from device.models.kinematics import OmniKinematics
 
 #: Table A1 of the paper (identified with the force sensor mounted), SI units.
 TABLE_A1 = np.array(

@@ -27,8 +27,8 @@ import pinocchio as pin
 import scipy.linalg
 
 from device.errors import ModelError
-from device.models.kinematics import JointLimits, OmniGeometry, OmniKinematics
 from device.models.interface import RobotModel
+from device.models.kinematics import JointLimits, OmniGeometry, OmniKinematics
 
 #: Joint names expected in the URDF, in order q1, q2, q3.
 JOINT_NAMES = ("waist", "shoulder", "elbow")

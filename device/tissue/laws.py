@@ -301,6 +301,11 @@ def tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t1, t2
 
 
+#: where the simulated tissue's surface is unless a phantom says otherwise: in front of the Omni's base,
+#: reachable with the elbow well away from the paper model's singular band (docs/conventions.md), m
+DEFAULT_SURFACE_POINT = (0.18, 0.0, 0.03)
+
+
 class TissueSurface:
     """A planar tissue surface with material zones, the simulator's environment.
 
@@ -327,7 +332,7 @@ class TissueSurface:
 
     def __init__(
         self,
-        point=(0.18, 0.0, 0.03),
+        point=DEFAULT_SURFACE_POINT,
         normal=(0.0, 0.0, -1.0),
         zones: Sequence[Zone] = (),
         base: Material | None = None,

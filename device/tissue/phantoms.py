@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from device.errors import ConfigError
+from device.tissue.laws import DEFAULT_SURFACE_POINT, TissueSurface, Zone
 from device.tissue.materials import get_material
-from device.tissue.laws import TissueSurface, Zone
 
-SURFACE_POINT = (0.18, 0.0, 0.03)
+SURFACE_POINT = DEFAULT_SURFACE_POINT
 
 
 @dataclass(frozen=True)

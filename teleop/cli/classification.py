@@ -417,7 +417,7 @@ def run_phantoms(args: argparse.Namespace) -> int:
         if x0 is None:
             raise ConfigError("--x0 auto is not meaningful here: give mm, fit or detect")
         mats = [m.strip() for m in args.materials.split(",")] if args.materials else None
-        rep = phantoms.run_phantoms(args.out, window=(lo * 1e-3, hi * 1e-3), folds=folds, seed=args.seed,
+        rep = phantoms.phantom_study(args.out, window=(lo * 1e-3, hi * 1e-3), folds=folds, seed=args.seed,
                                     x0=x0, materials=mats, plots=not args.no_plots)
     except (PalpateError, OSError) as exc:
         return _fail("phantoms", exc)

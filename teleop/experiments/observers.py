@@ -25,7 +25,6 @@ Procedure (docs/observers.md):
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -35,8 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from device.models.by_name import make_model
-
+from device.models.by_name import describe, make_model
 from estimation.observers.interface import make_observer
 from teleop.experiments.trials import CASES, TrialRecord, observer_model, run_observer, simulate_trial
 
@@ -148,18 +146,18 @@ def _simulate(args) -> TrialRecord:
 
 
 def _tune_one(args) -> tuple[str, float, float]:
-    name, value, trials, model_name = args
+    name, value, trials, (model_name, params) = args
     errs = []
     for trial in trials:
-        model = observer_model(CASES[trial.case], make_model(model_name, for_simulator=True))
+        model = observer_model(CASES[trial.case], make_model(model_name, params=params, for_simulator=True))
         run = run_observer(_build(name, model, trial.dt, value), trial)
         errs.append(score(trial, run.f, run.v, run.seconds_per_update).rms_fn)
     return name, float(value), float(np.mean(errs))
 
 
 def _evaluate(args):
-    trial, tuned, model_name = args
-    model = observer_model(CASES[trial.case], make_model(model_name, for_simulator=True))
+    trial, tuned, (model_name, params) = args
+    model = observer_model(CASES[trial.case], make_model(model_name, params=params, for_simulator=True))
     out = {}
     traces = {}
     for name in OBSERVER_ORDER:
@@ -180,6 +178,7 @@ def compare(
     jobs: int | None = None,
     progress: bool = True,
     knob_points: int = 9,
+    params: str | None = None,
 ) -> dict:
     """Run the whole comparison; write JSON, PNG and a Markdown table into ``out_dir``.
 
@@ -203,7 +202,7 @@ def compare(
         tune_specs = [("quantised", 10_000 + seed + i, duration) for i in range(tuning_trials)]
         tune_trials = list(mapper(_simulate, tune_specs))
         pick = np.unique(np.round(np.linspace(0, 8, max(1, min(9, knob_points)))).astype(int))
-        grid = [(name, float(v), tune_trials, model_name) for name in KNOBS for v in KNOBS[name][1][pick]]
+        grid = [(name, float(v), tune_trials, (model_name, params)) for name in KNOBS for v in KNOBS[name][1][pick]]
         tuning: dict[str, list] = {name: [] for name in KNOBS}
         for name, value, err in tqdm(mapper(_tune_one, grid), total=len(grid), desc="tuning", disable=not progress):
             tuning[name].append((value, err))
@@ -212,7 +211,7 @@ def compare(
         specs = [(c, seed * 1000 + list(CASES).index(c) * 100 + i, duration) for c in cases for i in range(trials_per_case)]
         trials = list(tqdm(mapper(_simulate, specs), total=len(specs), desc="trials", disable=not progress))
         results = list(
-            tqdm(mapper(_evaluate, [(t, tuned, model_name) for t in trials]), total=len(trials), desc="observers", disable=not progress)
+            tqdm(mapper(_evaluate, [(t, tuned, (model_name, params)) for t in trials]), total=len(trials), desc="observers", disable=not progress)
         )
     finally:
         if pool:
@@ -232,6 +231,7 @@ def compare(
             table[case][name] = agg
     doc = {
         "model": model_name,
+        "model_params": describe(make_model(model_name, params=params, for_simulator=True)),
         "trials_per_case": trials_per_case,
         "tuning_trials": tuning_trials,
         "duration_s": duration,
@@ -258,7 +258,7 @@ def compare(
 def markdown_table(doc: dict) -> str:
     """The results as a Markdown table (one row per case and observer)."""
     lines = [
-        f"Model: {doc['model']}; {doc['trials_per_case']} scored trials per case of {doc['duration_s']} s; "
+        f"Model: {doc.get('model_params', doc['model'])}; {doc['trials_per_case']} scored trials per case of {doc['duration_s']} s; "
         f"tuned on {doc['tuning_trials']} separate trials.",
         "",
         "Tuned knobs: " + ", ".join(f"{n} {t['knob']} = {t['chosen']:.3g}" for n, t in doc["tuning"].items()),
@@ -283,24 +283,3 @@ def markdown_table(doc: dict) -> str:
 
 
 # ---------------------------------------------------------------- CLI
-def add_compare_observers_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="compare-observers", help="output folder (default ./compare-observers)")
-    p.add_argument("--trials", type=int, default=3, help="scored trials per case (default 3)")
-    p.add_argument("--tuning-trials", type=int, default=2, help="trials used to tune every observer (default 2)")
-    p.add_argument("--cases", nargs="+", choices=list(CASES), help="subset of cases (default: all)")
-    p.add_argument("--model", default="rigid", choices=["rigid", "paper"], help="model the observers use")
-    p.add_argument("--duration", type=float, default=3.5, help="trial length, s (default 3.5)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: 2)")
-    p.add_argument("--quiet", action="store_true")
-
-
-def run_compare_observers(args: argparse.Namespace) -> int:
-    if args.trials < 1 or args.tuning_trials < 1:
-        raise ValueError("--trials and --tuning-trials must be at least 1")
-    doc = compare(
-        args.out, args.trials, args.tuning_trials, args.cases, args.model, args.duration, args.seed, args.jobs, not args.quiet
-    )
-    print(markdown_table(doc))
-    print(f"written: {Path(args.out) / 'compare_observers.json'}, .md and PNG figures")
-    return 0

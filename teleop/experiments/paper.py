@@ -20,7 +20,6 @@ Outputs in ``--out``: ``report.md`` (every table beside the paper's),
 
 from __future__ import annotations
 
-import argparse
 import csv
 import datetime as _dt
 import json
@@ -33,13 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-from device.errors import ConfigError, IdentificationError
-from device.tissue.materials import PAPER_LABELS, PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2, get_material, list_materials
-from device.models.by_name import make_model
 from device.backends.sim import SimConfig, SimulatedOmni
-from device.tissue.laws import TissueSurface, Zone
+from device.errors import ConfigError, IdentificationError
+from device.models.by_name import describe, make_model
+from device.tissue.laws import DEFAULT_SURFACE_POINT, TissueSurface, Zone
+from device.tissue.materials import PAPER_LABELS, PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2, get_material, list_materials
 from estimation.observers.interface import make_observer
-
 from teleop.control.palpation import Palpation, PalpationConfig, identify_palpation
 
 PARAMS = ("k_l", "b_l", "k_nl", "b_nl")
@@ -50,7 +48,6 @@ PAPER_TABLES_345 = {
     "SBC(k_l,k_nl)": dict(zip(PAPER_SILICONES, (100.0, 100.0, 100.0, 100.0))),
 }
 CLASSIFIERS = {"BC(k_l)": ["k_l"], "BC(k_nl)": ["k_nl"], "SBC(k_l,k_nl)": ["k_l", "k_nl"]}
-SURFACE_POINT = (0.18, 0.0, 0.03)
 
 
 @dataclass(frozen=True)
@@ -61,6 +58,7 @@ class TrialSpec:
     dt: float = 2e-3
     substeps: int = 10
     model: str = "rigid"
+    params: str | None = None         # parameter set of the model (device.models.by_name.make_model)
     keep_record: bool = False
     duration: float = 3.0
     transient: float = 1.0
@@ -71,13 +69,13 @@ def run_trial(spec: TrialSpec) -> dict:
     """One palpation trial in lockstep; returns a JSON-ready dict (SI units)."""
     rng = np.random.default_rng(spec.seed)
     material = spec.material_override or get_material(spec.material)
-    surface = TissueSurface(point=SURFACE_POINT, zones=[Zone("sample", material, (0.0, 0.0), 0.03)], seed=rng)
+    surface = TissueSurface(point=DEFAULT_SURFACE_POINT, zones=[Zone("sample", material, (0.0, 0.0), 0.03)], seed=rng)
     sim = SimulatedOmni(SimConfig(dt=spec.dt, substeps=spec.substeps, seed=int(rng.integers(2**31))), environments=[surface])
     kin = sim.kinematics
     # the sample sits under the tip, placed by hand: start 1.5-2.5 mm above it, ±2 mm laterally
     start = surface.point_at(float(rng.uniform(-2e-3, 2e-3)), float(rng.uniform(-2e-3, 2e-3)), -float(rng.uniform(1.5e-3, 2.5e-3)))
     sim.reset(kin.ik(start))
-    model = make_model(spec.model, for_simulator=True)
+    model = make_model(spec.model, params=spec.params, for_simulator=True)
     observer = make_observer("fto", model, spec.dt)
     routine = Palpation(model, spec.dt, PalpationConfig(normal=tuple(surface.n), duration=spec.duration, transient=spec.transient))
     n = surface.n
@@ -163,6 +161,7 @@ def run_protocol(
     model: str = "rigid",
     progress: bool = True,
     dt: float = 2e-3,
+    params: str | None = None,
 ) -> list[dict]:
     """All trials of the protocol (parallel across processes), in a stable order."""
     from tqdm import tqdm
@@ -171,9 +170,9 @@ def run_protocol(
     n_test = trials * (len(CLASSIFIERS) if separate_test_sets else 1)
     for mi, mat in enumerate(materials):
         base = seed * 1_000_000 + mi * 10_000
-        specs += [TrialSpec(mat, base + i, "train", dt=dt, model=model, keep_record=(i == 0)) for i in range(trials)]
+        specs += [TrialSpec(mat, base + i, "train", dt=dt, model=model, params=params, keep_record=(i == 0)) for i in range(trials)]
         roles = [f"test{i // trials}" if separate_test_sets else "test" for i in range(n_test)]
-        specs += [TrialSpec(mat, base + 5_000 + i, roles[i], dt=dt, model=model) for i in range(n_test)]
+        specs += [TrialSpec(mat, base + 5_000 + i, roles[i], dt=dt, model=model, params=params) for i in range(n_test)]
     jobs = jobs or (os.cpu_count() or 1)
     bar = tqdm(total=len(specs), unit="trial", desc="palpations", disable=not progress)
     results = []
@@ -257,7 +256,7 @@ def analyse(results: list[dict], materials: list[str], separate_test_sets: bool 
     }
 
 
-def build_library(results: list[dict], materials: list[str], provenance_note: str = ""):
+def build_library(results: list[dict], materials: list[str], provenance_note: str = "", model: str = "rigid model, parameters urdf"):
     """The tissue library (k_l, k_nl, b_l, b_nl in SI) from the training trials."""
     from classification.library import Provenance, TissueLibrary
 
@@ -266,7 +265,7 @@ def build_library(results: list[dict], materials: list[str], provenance_note: st
     y = np.array([r["material"] for r in train])
     prov = Provenance(
         source="palpate experiment on the simulated Omni (FTO force estimates)",
-        protocol="eq 22 force profile, 3 s with 1 s transient discarded, FTO (paper gains), rigid model, "
+        protocol="eq 22 force profile, 3 s with 1 s transient discarded, FTO (paper gains), " + model + ", "
                  "x0 = detected contact point (0.05 N), shared by both models",
         notes=provenance_note,
     )
@@ -293,7 +292,7 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
         "",
         "Protocol: start 1.5–2.5 mm above the sample (±2 mm laterally), approach at 5 mm/s until the estimated force "
         "exceeds 0.05 N on 5 consecutive samples, eq 18 force control (k_Fi = 5, gravity compensation) tracking eq 22 "
-        f"for 3 s, first 1 s discarded, FTO (K1 = 60, K2 = 1200, K3 = 8000, α = 3/4) on the rigid model at {doc['rate_hz']:g} Hz, 10 "
+        f"for 3 s, first 1 s discarded, FTO (K1 = 60, K2 = 1200, K3 = 8000, α = 3/4) on the {doc.get('model_params', 'rigid model')} at {doc['rate_hz']:g} Hz, 10 "
         "physics sub-steps. x0 = the detected contact point, shared by both models. Identification repeated with the "
         "simulator's true force (the paper's force sensor) and the same estimated velocity. Units below as printed in "
         "the paper: k_l N/mm, b_l N·s/mm, k_nl N/mm³, b_nl N·s/mm.",
@@ -380,7 +379,12 @@ def write_figures(results: list[dict], out: Path, materials: list[str]) -> None:
 
 
 def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_test_sets=False, model="rigid",
-               progress=True, library_out=None, rate: float = 500.0) -> dict:
+               progress=True, library_out=None, rate: float = 500.0, params: str | None = None) -> dict:
+    """The paper's protocol (module docstring): trials, analysis, library, figures and report in ``out_dir``.
+
+    ``model`` and ``params`` choose the FTO's and the controller's dynamic
+    model and its parameter set (:func:`device.models.by_name.make_model`).
+    """
     materials = list(materials or PAPER_SILICONES)
     known = set(list_materials())
     bad = [m for m in materials if m not in known]
@@ -394,7 +398,8 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
     wall = time.perf_counter()
     if not 100.0 <= rate <= 5000.0:
         raise ConfigError(f"--rate must be within 100-5000 Hz, got {rate}")
-    results = run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt=1.0 / rate)
+    model_text = describe(make_model(model, params=params, for_simulator=True))   # fails early on a bad --params
+    results = run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt=1.0 / rate, params=params)
     wall = time.perf_counter() - wall
     analysis = analyse(results, materials, separate_test_sets)
     doc = {
@@ -406,11 +411,12 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
         "jobs": jobs,
         "wall_time_s": wall,
         "model": model,
+        "model_params": model_text,
         "rate_hz": rate,
         "analysis": analysis,
     }
     library = build_library(results, materials, provenance_note=f"seed {seed}, {trials} training trials per material, "
-                                                                f"control and observer at {rate:g} Hz")
+                                                                f"control and observer at {rate:g} Hz", model=model_text)
     library.save(out / "tissue_library.json")
     if library_out:
         library.save(library_out)
@@ -447,8 +453,8 @@ def calibrate_silicones(out_path, trials: int = 8, iterations: int = 3, seed: in
 
     Writes the JSON that :func:`device.tissue.materials.silicone_laws` reads.
     """
-    from device.tissue.materials import silicone_laws
     from device.tissue.laws import CubicLaw, Material
+    from device.tissue.materials import silicone_laws
 
     laws = {m: dict(v) for m, v in silicone_laws().items()}
     k3 = {m: float(laws[m]["law"].get("k3", PAPER_TABLE1[m]["k_nl"] * 1e9)) for m in PAPER_SILICONES}
@@ -504,39 +510,3 @@ def calibrate_silicones(out_path, trials: int = 8, iterations: int = 3, seed: in
 
 
 # ---------------------------------------------------------------- CLI
-def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--trials", type=int, default=32, help="training trials per material; as many test trials (default 32)")
-    p.add_argument("--materials", nargs="+", help=f"materials (default: the paper's four: {', '.join(PAPER_SILICONES)})")
-    p.add_argument("--out", default="experiment", help="output folder (default ./experiment)")
-    p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--separate-test-sets", action="store_true", help="fresh test trials for each classifier input (the paper's protocol)")
-    p.add_argument("--model", default="rigid", choices=["rigid", "paper"], help="model of the FTO and controller")
-    p.add_argument("--rate", type=float, default=500.0, help="control and observer rate, Hz (the paper: 500; the teleoperation slave: 1000)")
-    p.add_argument("--library-out", help="also write the tissue library here; the one shipped for the 1 kHz slave is made by "
-                   "'palpate experiment --rate 1000 --library-out classification/data/tissue_library.json'")
-    p.add_argument("--calibrate", metavar="FILE",
-                   help="instead: calibrate the four silicones' laws and write them to FILE (device/data/silicones.json in a checkout)")
-    p.add_argument("--quiet", action="store_true")
-
-
-def run_experiment(args: argparse.Namespace) -> int:
-    if args.calibrate:
-        doc = calibrate_silicones(args.calibrate, jobs=args.jobs, progress=not args.quiet)
-        for m, v in doc["materials"].items():
-            c = v["calibration"]
-            print(f"{m:15s} k3 = {v['law']['k3']:.4g} N/m^3, b = {v['law']['b']:.3g} N.s/m, sd(log k3) = "
-                  f"{v['variability']['k3']:.3f}; last iteration k_l {c['k_l_mm_last_iteration']:.4f} N/mm, "
-                  f"k_nl {c['k_nl_mm_last_iteration']:.4f} N/mm^3 (Table 1: {PAPER_TABLE1[m]['k_l']}, {PAPER_TABLE1[m]['k_nl']})")
-        print(f"written: {args.calibrate}")
-        return 0
-    doc = experiment(args.out, args.materials, args.trials, args.seed, args.jobs, args.separate_test_sets, args.model,
-                     not args.quiet, args.library_out, args.rate)
-    a = doc["analysis"]
-    print(f"{a['n_ok']}/{a['n_trials']} trials completed in {doc['wall_time_s']:.1f} s; report: {Path(args.out) / 'report.md'}")
-    print("Table 1 (means, per mm)      " + "  ".join(f"{m}: k_l {a['table1'][m]['k_l']:.4f} k_nl {a['table1'][m]['k_nl']:.4f}" for m in doc["materials"]))
-    for cname, vals in a["tables345"].items():
-        print(f"{cname:14s} % correct: " + "  ".join(f"{m} {_fmt(v, 4)}" for m, v in vals.items()))
-    if a["aborted"]:
-        print(f"{len(a['aborted'])} trial(s) aborted; reasons in the report")
-    return 0

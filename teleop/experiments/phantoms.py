@@ -38,7 +38,7 @@ along the surface normal, into the tissue) and ``f`` (N, pressing positive)
 are required, ``v`` (m/s) is optional (computed as ``np.gradient(x, t)`` when
 absent); order is free and other columns are ignored.  All values SI.
 
-The check (:func:`run_phantoms`)
+The check (:func:`phantom_study`)
 --------------------------------
 Each curve is identified on a compression window after contact (default
 0–10 mm, i.e. up to 33 % strain, which the project's cylinder-to-probe
@@ -70,6 +70,8 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from classification.bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier
+from classification.library import Provenance, TissueLibrary, software_version
 from device.errors import ConfigError, DataFormatError, IdentificationError
 from device.tissue.measured import (
     CompressionCurve,
@@ -80,9 +82,6 @@ from device.tissue.measured import (
     phantom_dir,
 )
 from estimation.identification import identify
-
-from classification.bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier
-from classification.library import Provenance, TissueLibrary, software_version
 
 __all__ = [
     "CREDIT",
@@ -96,12 +95,12 @@ __all__ = [
     "load_compression_curve",
     "load_recording",
     "phantom_dir",
-    "run_phantoms",
+    "phantom_study",
     "specimen_of",
     "stratified_folds",
 ]
 
-#: Default compression window of :func:`run_phantoms`, m (module docstring).
+#: Default compression window of :func:`phantom_study`, m (module docstring).
 DEFAULT_WINDOW = (0.0, 10e-3)
 #: Attribution required by the data's CC BY 4.0 licence.
 CREDIT = ("Phantom data: A. B. Dawood, Z. Zhang, D. Osman, C. Suulker, A. Abdulali, M. Angelmahr,"
@@ -409,7 +408,7 @@ def _evaluate(X, y, classes, fold_of):
     return out
 
 
-def run_phantoms(out_dir, *, window: tuple[float, float] = DEFAULT_WINDOW, folds: str | int | None = "loo",
+def phantom_study(out_dir, *, window: tuple[float, float] = DEFAULT_WINDOW, folds: str | int | None = "loo",
                  seed: int = 0, x0: float | str = 0.0, materials: Sequence[str] | None = None,
                  curves: Sequence[CompressionCurve] | None = None, plots: bool = True) -> dict[str, Any]:
     """Identify every phantom curve, cross-validate the classifiers, write a report.

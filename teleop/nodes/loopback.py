@@ -13,7 +13,6 @@ simulator's true contact force).
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -149,21 +148,3 @@ def loopback(duration: float = 120.0, report_path: str | None = None, seed: int 
     if report_path:
         Path(report_path).write_text(json.dumps(report, indent=2) + "\n")
     return report
-
-
-def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=120.0, help="stop visiting new zones after this many seconds (default 120)")
-    p.add_argument("--report", metavar="FILE.json", help="write the full report here")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated tissues and noise")
-    p.add_argument("--view", action="store_true", help="also start the meshcat viewer (prints its URL)")
-    p.add_argument("--record", metavar="FILE.mcap", help="also record the session to an MCAP file")
-    p.add_argument("--launch-file", default="loopback", help="launch file to run (default: the shipped loopback.toml)")
-
-
-def run_loopback(args: argparse.Namespace) -> int:
-    report = loopback(args.duration, args.report, args.seed, args.view, args.record, args.launch_file)
-    print_summary(report)
-    if args.report:
-        print(f"report written to {args.report}")
-    ok = report["status"] == 0 and report["zones"] and all(z["ok"] for z in report["zones"])
-    return 0 if ok else 1

@@ -25,7 +25,6 @@ With the simulated device, the operator's hand is a spring–damper
 
 from __future__ import annotations
 
-import argparse
 import logging
 import threading
 import time
@@ -35,32 +34,46 @@ import numpy as np
 import zenoh
 
 from device.backends.base import OMNI_FORCE_LIMIT, Device
-from device.errors import DeviceError
+from device.errors import ConfigError, DeviceError
 from device.models.by_name import make_model
+from device.settings import Settings, setting
 from estimation.observers.differentiator import FilteredDifferentiator
-
+from teleop.nodes.process import LoopOptions, serve
 from teleop.transport import protocol as P
-from teleop.transport.session import ZenohOptions, add_zenoh_arguments, options_from_args, undeclare_all
-from teleop.nodes.process import add_loop_arguments, serve, start_loop_process
+from teleop.transport.session import ZenohOptions, undeclare_all
 from teleop.transport.timing import RateLoop, Samples
 
 log = logging.getLogger("palpate.master")
 
 
 @dataclass(frozen=True)
-class MasterConfig:
-    dt: float = 1e-3
-    force_gain: float = 1.0      # k_f
-    fade_start: float = 0.005    # s of estimate age where the fade begins
-    fade_end: float = 0.015      # s: no force beyond this age
-    force_limit: float = OMNI_FORCE_LIMIT
-    model: str = "rigid"
+class MasterConfig(Settings):
+    """Master parameters (SI)."""
+
+    dt: float = setting(1e-3, "control period (set from --rate)", unit="s", bounds=(2e-4, 1e-2), cli_hidden=True)
+    force_gain: float = setting(1.0, "k_f: reflected force per estimated force", bounds=(0.0, 5.0))
+    fade: tuple[float, float] = setting((0.005, 0.015), "estimate age where the force fade starts and reaches zero",
+                                        unit="ms", scale=1e-3, bounds=(0.0, 0.020), cli="--fade-ms", metavar=("START", "END"))
+    force_limit: float = setting(OMNI_FORCE_LIMIT, "largest force reflected to the hand", unit="N",
+                                 bounds=(0.0, OMNI_FORCE_LIMIT), open_low=True, cli_hidden=True)
+    model: str = setting("rigid", "the master's dynamic model (gravity compensation)", choices=("rigid", "paper"),
+                         cli_hidden=True)
 
     def __post_init__(self):
-        if not (0 <= self.fade_start < self.fade_end <= 0.020):
-            raise ValueError("need 0 ≤ fade_start < fade_end ≤ 20 ms")
-        if not 0 < self.force_limit <= OMNI_FORCE_LIMIT:
-            raise ValueError(f"force_limit must be in (0, {OMNI_FORCE_LIMIT}] N")
+        super().__post_init__()
+        if not self.fade[0] < self.fade[1]:
+            raise ConfigError(f"--fade-ms: the fade must start before it ends, got {self.fade[0] * 1e3:g} "
+                              f"and {self.fade[1] * 1e3:g} ms")
+
+    @property
+    def fade_start(self) -> float:
+        """Estimate age where the fade begins, s."""
+        return self.fade[0]
+
+    @property
+    def fade_end(self) -> float:
+        """Estimate age beyond which no force is reflected, s."""
+        return self.fade[1]
 
 
 def fade_factor(age: float, start: float, end: float) -> float:
@@ -201,41 +214,23 @@ class Master:
         }
 
 
-def main(options: ZenohOptions, session_name: str, config: MasterConfig, device_name: str = "sim", seed: int = 0,
-         duration: float | None = None, stats_path: str | None = None, device_config: str | None = None,
-         realtime: bool = True) -> int:
+def main(options: ZenohOptions, session_name: str, config: MasterConfig, loop: LoopOptions = LoopOptions()) -> int:
+    """Run the master until SIGINT/SIGTERM or ``loop.duration`` (s); returns an exit status."""
     from device.backends.hand import HandImpedance
     from device.backends.registry import open_device
     from device.backends.sim import SimConfig
-
     from device.tissue.phantoms import SURFACE_POINT
 
     keys = P.Keys(session_name)
     hand = None
-    if device_name == "sim":
+    if loop.device == "sim":
         start = np.array(SURFACE_POINT) + np.array([0.0, 0.0, 0.02])
         hand = HandImpedance(goal=start)
         q0 = make_model(config.model).kinematics.ik(start)
-        device = open_device("sim", SimConfig(dt=config.dt, mode="realtime", seed=seed + 1, q0=tuple(q0)), environments=[hand])
+        device = open_device("sim", SimConfig(dt=config.dt, mode="realtime", seed=loop.seed + 1, q0=tuple(q0)),
+                             environments=[hand])
     else:
-        device = open_device(device_name, device_config) if device_config else open_device(device_name)
-    serve(options, lambda session: Master(session, keys, device, config, hand=hand), device, duration,
-          stats_path, realtime)
+        device = open_device(loop.device, loop.device_config) if loop.device_config else open_device(loop.device)
+    serve(options, lambda session: Master(session, keys, device, config, hand=hand), device, loop.duration,
+          loop.stats, loop.realtime)
     return 0
-
-
-def add_master_arguments(p: argparse.ArgumentParser) -> None:
-    add_zenoh_arguments(p)
-    add_loop_arguments(p, "master")
-    p.add_argument("--force-gain", type=float, default=1.0, help="k_f: reflected force per estimated force")
-    p.add_argument("--fade-ms", type=float, nargs=2, default=(5.0, 15.0), metavar=("START", "END"),
-                   help="estimate age where the force fade starts and reaches zero, ms (default 5 15)")
-
-
-def run_master(args: argparse.Namespace) -> int:
-    dt = start_loop_process(args)
-    if not 0 <= args.force_gain <= 5:
-        raise ValueError("--force-gain must be in [0, 5]")
-    config = MasterConfig(dt=dt, force_gain=args.force_gain, fade_start=args.fade_ms[0] / 1e3, fade_end=args.fade_ms[1] / 1e3)
-    return main(options_from_args(args), args.session, config, args.device, args.seed, args.duration, args.stats, args.device_config,
-                not args.no_realtime)

@@ -12,7 +12,6 @@ goals at 200 Hz and logs what it felt and what the slave answered.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import signal
@@ -23,10 +22,9 @@ import numpy as np
 import zenoh
 
 from device.errors import PalpateError
-
 from teleop.transport import protocol as P
 from teleop.transport.query import ask
-from teleop.transport.session import ZenohOptions, add_zenoh_arguments, options_from_args, undeclare_all
+from teleop.transport.session import ZenohOptions, undeclare_all
 
 log = logging.getLogger("palpate.operator")
 
@@ -214,16 +212,3 @@ def main(options: ZenohOptions, session_name: str, visits: list[str] | None = No
         with open(report_path, "w") as fh:
             json.dump(result, fh, indent=2)
     return 0 if ok else 3
-
-
-def add_operator_arguments(p: argparse.ArgumentParser) -> None:
-    add_zenoh_arguments(p)
-    p.add_argument("--visits", nargs="+", help="zone labels in order (default: the phantom's zones)")
-    p.add_argument("--duration", type=float, default=120.0, help="stop visiting new zones after this many seconds")
-    p.add_argument("--report", help="write the operator's log (JSON) here")
-    p.add_argument("--log-level", default="INFO")
-
-
-def run_operator(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return main(options_from_args(args), args.session, args.visits, args.duration, args.report)

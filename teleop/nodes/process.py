@@ -13,36 +13,52 @@ import argparse
 import json
 import logging
 import signal
+from dataclasses import dataclass
 from typing import Callable
 
 import zenoh
 
 from device.backends.base import Device
-
+from device.settings import Settings, add_settings, setting, settings_from_args
 from teleop.transport.session import ZenohOptions
 from teleop.transport.timing import prepare_realtime_process
 
 
+@dataclass(frozen=True)
+class LoopOptions(Settings):
+    """The options every control-loop process (master, slave) takes: which device, how fast, how long."""
+
+    device: str = setting("sim", "device backend: sim; can (real drives: give --device-config); can-emulated "
+                          "(slave only: the CAN backend on emulated drives)", metavar="NAME")
+    device_config: str | None = setting(None, "backend configuration file (CAN: docs/can.md)", metavar="FILE")
+    seed: int = setting(0, "seed of the simulation's tissue and noise")
+    rate: float = setting(1000.0, "control rate", unit="Hz", bounds=(100.0, 5000.0))
+    duration: float | None = setting(None, "stop after this many seconds", unit="s", bounds=(0.0, None), open_low=True)
+    stats: str | None = setting(None, "write the process's statistics (JSON) here on exit", metavar="FILE")
+    realtime: bool = setting(True, "ask for SCHED_FIFO priority for the control loop")
+    log_level: str = setting("INFO", "logging level: DEBUG, INFO, WARNING or ERROR")
+
+    @property
+    def dt(self) -> float:
+        """The control period, s."""
+        return 1.0 / self.rate
+
+
 def add_loop_arguments(p: argparse.ArgumentParser, role: str) -> None:
     """Options every control-loop process takes (device, rate, duration, statistics, scheduling, logging)."""
-    p.add_argument("--device", default="sim",
-                   help="sim, can (real drives: give --device-config)" + (" or can-emulated (CAN backend on emulated drives)"
-                                                                          if role == "slave" else "") + " (default sim)")
-    p.add_argument("--device-config", help="backend configuration file (CAN: docs/can.md)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulation's tissue and noise")
-    p.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default 1000)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--stats", help=f"write the {role}'s statistics (JSON) here on exit")
-    p.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO priority for the control loop")
-    p.add_argument("--log-level", default="INFO")
+    add_settings(p.add_argument_group(f"{role} process"), LoopOptions)
+
+
+def loop_options(args: argparse.Namespace) -> LoopOptions:
+    """Configure logging and check the common options; returns them."""
+    loop = settings_from_args(LoopOptions, args)
+    logging.basicConfig(level=loop.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return loop
 
 
 def start_loop_process(args: argparse.Namespace) -> float:
-    """Configure logging and validate the common options; returns the control period, s."""
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    if not 100.0 <= args.rate <= 5000.0:
-        raise ValueError(f"--rate must be within 100-5000 Hz, got {args.rate}")
-    return 1.0 / args.rate
+    """:func:`loop_options`, returning only the control period, s."""
+    return loop_options(args).dt
 
 
 def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], device: Device,

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import signal
 import threading
 
 import zenoh
 
-from teleop.transport.session import ZenohOptions, add_zenoh_arguments
+from teleop.transport.session import ZenohOptions
 
 
 def main(options: ZenohOptions) -> int:
@@ -19,12 +18,3 @@ def main(options: ZenohOptions) -> int:
         print(f"zenoh router {session.zid()} listening on {', '.join(options.listen) or 'the default endpoints'}", flush=True)
         stop.wait()
     return 0
-
-
-def add_router_arguments(p: argparse.ArgumentParser) -> None:
-    add_zenoh_arguments(p)
-
-
-def run_router(args: argparse.Namespace) -> int:
-    options = ZenohOptions("router", tuple(args.listen), tuple(args.connect), args.multicast_scouting, args.zenoh_config)
-    return main(options)

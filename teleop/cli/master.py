@@ -1,0 +1,22 @@
+"""``palpate master``: the master process (haptic device side), docs/teleoperation.md."""
+
+from __future__ import annotations
+
+import argparse
+
+from teleop.cli.options import add_settings, settings_from_args
+from teleop.nodes.master import MasterConfig, main
+from teleop.nodes.process import add_loop_arguments, loop_options
+from teleop.transport.session import add_zenoh_arguments, options_from_args
+
+
+def add_master_arguments(p: argparse.ArgumentParser) -> None:
+    add_zenoh_arguments(p)
+    add_loop_arguments(p, "master")
+    add_settings(p.add_argument_group("force reflection"), MasterConfig)
+
+
+def run_master(args: argparse.Namespace) -> int:
+    loop = loop_options(args)
+    config = settings_from_args(MasterConfig, args, dt=loop.dt)
+    return main(options_from_args(args), args.session, config, loop)
