@@ -35,8 +35,8 @@ import scipy.signal
 
 from device.backends.base import Device
 from device.errors import ConfigError, IdentificationError
-from device.models.kinematics import OmniKinematics
 from device.models.interface import RobotModel
+from device.models.kinematics import OmniKinematics
 
 
 @dataclass(frozen=True)

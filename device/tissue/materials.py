@@ -22,8 +22,8 @@ from importlib import resources
 from pathlib import Path
 
 from device.errors import ConfigError
-from device.tissue.measured import DEFAULT_PROBE_RADIUS, describe_recipe, list_phantom_materials, load_phantom, probe_table
 from device.tissue.laws import Material, TabulatedLaw, law_from_dict
+from device.tissue.measured import DEFAULT_PROBE_RADIUS, describe_recipe, list_phantom_materials, load_phantom, probe_table
 
 #: The paper's Table 1 (means) and Table 2 (standard deviations) in its
 #: printed per-millimetre units: k_l N/mm, b_l N·s/mm, k_nl N/mm³, b_nl N·s/mm.
