@@ -25,7 +25,7 @@ PARAM_SETS = ("table-a1", "sim")
 PARAMS_HELP = ("parameter set of the dynamic model: table-a1 (the paper's Table A1, the authors' physical Omni; "
                "paper model only), sim (calibrated on the simulated Omni; paper model only) or a FILE written by "
                "'palpate calibrate' (either model). Default: the URDF's inertias for the rigid model; for the paper "
-               "model sim in simulation and table-a1 on a real device")
+               "model sim (simulation, offline re-runs), table-a1 for a slave on a real device")
 
 
 def make_model(
