@@ -144,6 +144,12 @@ def _element_type(hint) -> type:
     return str
 
 
+def _is_sequence(hint) -> bool:
+    """``tuple[...]`` or ``list[...]``, possibly ``| None``."""
+    return typing.get_origin(hint) in (tuple, list) or any(_is_sequence(a) for a in typing.get_args(hint)
+                                                            if typing.get_origin(a) is not None or a in (tuple, list))
+
+
 def add_settings(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls, *, only=None, skip=(),
                  defaults: dict[str, Any] | None = None) -> None:
     """Add an option for each setting of the dataclass ``cls``.
@@ -169,6 +175,8 @@ def add_settings(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls,
             kwargs["default"] = tuple(round(v / scale, 12) for v in default) if kind is float else tuple(default)
         elif default is None:
             shown, kwargs["default"] = "", None
+            if _is_sequence(hints[f.name]):
+                kwargs["nargs"] = "+"
         else:
             kwargs["default"] = round(default / scale, 12) if kind is float else default
             shown = f"{kwargs['default']:g}" if kind is float else str(default)

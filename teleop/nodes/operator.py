@@ -17,11 +17,13 @@ import logging
 import signal
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
 from device.errors import PalpateError
+from device.settings import Settings, setting
 from teleop.transport import protocol as P
 from teleop.transport.query import ask
 from teleop.transport.session import ZenohOptions, undeclare_all
@@ -191,8 +193,18 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
     return log_
 
 
-def main(options: ZenohOptions, session_name: str, visits: list[str] | None = None, duration: float = 120.0,
-         report_path: str | None = None) -> int:
+@dataclass(frozen=True)
+class OperatorConfig(Settings):
+    """The scripted operator's plan."""
+
+    visits: tuple[str, ...] | None = setting(None, "zone labels in order (default: the phantom's zones)", metavar="LABEL")
+    duration: float = setting(120.0, "stop visiting new zones after this many seconds", unit="s", bounds=(0.0, None),
+                              open_low=True)
+    report: str | None = setting(None, "write the operator's log (JSON) here", metavar="FILE")
+
+
+def main(options: ZenohOptions, session_name: str, config: OperatorConfig = OperatorConfig()) -> int:
+    """Run the operator's script; returns 0 when every identification succeeded, 3 otherwise."""
     keys = P.Keys(session_name)
     with zenoh.open(options.config()) as session:
         op = Operator(session, keys)
@@ -204,11 +216,11 @@ def main(options: ZenohOptions, session_name: str, visits: list[str] | None = No
         signal.signal(signal.SIGTERM, on_signal)
         op.declare()
         try:
-            result = run_script(op, visits, duration)
+            result = run_script(op, list(config.visits) if config.visits else None, config.duration)
             ok = all(v["reply"].get("ok") for v in result["visits"])
         finally:
             op.close()
-    if report_path:
-        with open(report_path, "w") as fh:
+    if config.report:
+        with open(config.report, "w") as fh:
             json.dump(result, fh, indent=2)
     return 0 if ok else 3
