@@ -1,43 +1,39 @@
-"""``palpate observe``: re-run an observer offline on logged joint data.
+"""Re-running an observer offline on logged joint data: arrays in, arrays out.
 
-Input CSV (docs/data-formats.md): a header row naming at least the columns
-``t,q1,q2,q3,tau1,tau2,tau3`` (s, rad, N·m; any order, extra columns
-ignored), one row per control sample.  ``tau`` on row k is the torque
-commanded at t_k and applied until t_{k+1}; row k is therefore processed as
-``update(q_k, tau_{k-1})`` exactly like the online loop.
+A :class:`JointLog` holds what the slave's loop saw: t_k, the measured q_k
+and the torque τ_k commanded at t_k and applied until t_{k+1}.
+:func:`run_offline` feeds the observer ``update(q_k, τ_{k−1})`` exactly like
+the online loop (the torque of the previous sample is the one that acted
+during the period ending at t_k; the first sample initialises the observer
+with τ = 0), so with the same observer, model and dt it reproduces the online
+estimates to rounding.
 
-Output CSV: the input's seven columns, then
-``qd1,qd2,qd3,tau_e1,tau_e2,tau_e3,v_x,v_y,v_z,f_x,f_y,f_z,flags`` —
-q̂̇ (rad/s), τ̂_e (N·m), v̂ (m/s) and F̂_e (N, the force the tip exerts on the
-environment, base frame), and the integer bitmask of
-:class:`estimation.observers.interface.Flags`.
+Nothing here reads or writes files: the CSV formats and recordings are the
+command line's (:mod:`teleop.cli.observe`, :mod:`teleop.record.adapters`).
 """
 
 from __future__ import annotations
 
-import argparse
-import csv
 import math
-import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from device.errors import DataFormatError
-from device.models.by_name import MODEL_NAMES, make_model
+from device.models.by_name import make_model
+from device.models.interface import RobotModel
 
-from estimation.observers.interface import OBSERVERS, Flags, make_observer
+from estimation.observers.interface import make_observer
 
-IN_COLUMNS = ("t", "q1", "q2", "q3", "tau1", "tau2", "tau3")
-OUT_COLUMNS = IN_COLUMNS + (
+#: names of the 13 columns of :func:`run_offline`'s output: q̂̇ (rad/s), τ̂_e (N·m), v̂ (m/s),
+#: F̂_e (N, the force the tip exerts on the environment, base frame), the Flags bitmask
+ESTIMATE_COLUMNS = (
     "qd1", "qd2", "qd3", "tau_e1", "tau_e2", "tau_e3", "v_x", "v_y", "v_z", "f_x", "f_y", "f_z", "flags",
 )
 
 
 @dataclass
 class JointLog:
-    """t (N,), q (N, 3), tau (N, 3) — tau[k] applied over [t_k, t_k+1]."""
+    """A joint log: t (N,) s, q (N, 3) rad, tau (N, 3) N·m — tau[k] applied over [t_k, t_k+1]."""
 
     t: np.ndarray
     q: np.ndarray
@@ -45,131 +41,41 @@ class JointLog:
 
     @property
     def dt(self) -> float:
+        """Median sample spacing, s (NaN with fewer than 2 samples)."""
         return float(np.median(np.diff(self.t))) if self.t.size > 1 else math.nan
 
 
-def read_joint_csv(path: str | Path) -> JointLog:
-    """Read and validate an input CSV; errors name the file and line."""
-    path = Path(path)
-    try:
-        fh = open(path, newline="", encoding="utf-8")
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: no such file") from None
-    with fh:
-        reader = csv.reader(fh)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise DataFormatError(f"{path}: empty file (expected a header row {','.join(IN_COLUMNS)})") from None
-        except UnicodeDecodeError:
-            raise DataFormatError(f"{path}: not a text CSV file") from None
-        missing = [c for c in IN_COLUMNS if c not in header]
-        if missing:
-            raise DataFormatError(f"{path}:1: header lacks column(s) {', '.join(missing)}; need {','.join(IN_COLUMNS)}")
-        idx = [header.index(c) for c in IN_COLUMNS]
-        rows = []
-        t_prev = -math.inf
-        try:
-            for lineno, row in enumerate(reader, start=2):
-                if not row or all(not c.strip() for c in row):
-                    continue
-                if len(row) != len(header):
-                    raise DataFormatError(f"{path}:{lineno}: {len(row)} columns, the header has {len(header)}")
-                try:
-                    vals = [float(row[i]) for i in idx]
-                except ValueError:
-                    raise DataFormatError(f"{path}:{lineno}: non-numeric value in {','.join(row)!r}") from None
-                bad = [IN_COLUMNS[j] for j, v in enumerate(vals) if not math.isfinite(v)]
-                if bad:
-                    raise DataFormatError(f"{path}:{lineno}: non-finite value in column(s) {', '.join(bad)}")
-                if vals[0] <= t_prev:
-                    raise DataFormatError(f"{path}:{lineno}: time {vals[0]} s does not increase (previous {t_prev} s)")
-                t_prev = vals[0]
-                rows.append(vals)
-        except UnicodeDecodeError:
-            raise DataFormatError(f"{path}: not a text CSV file") from None
-    if len(rows) < 2:
-        raise DataFormatError(f"{path}: needs at least 2 data rows, found {len(rows)}")
-    arr = np.array(rows)
-    return JointLog(arr[:, 0], arr[:, 1:4], arr[:, 4:7])
+def run_offline(log: JointLog, observer: str, model: RobotModel | str = "rigid", dt: float | None = None,
+                **obs_params) -> np.ndarray:
+    """Run an observer over a log, as the online loop does.
 
+    Parameters
+    ----------
+    log : JointLog
+    observer : str
+        A name of :data:`estimation.observers.interface.OBSERVERS`.
+    model : RobotModel or str
+        The robot model H(q), C, g of the observer; a name builds
+        ``make_model(name)`` with that model's default parameters (give a
+        model to choose them: ``palpate observe --params`` does).
+    dt : float, optional
+        Observer step, s (default: ``log.dt``, the median spacing of t).
+    **obs_params
+        Observer parameters (e.g. ``pole=30``).
 
-def write_joint_csv(path: str | Path, log: JointLog) -> Path:
-    """Write a log in the input format (what the online loop records)."""
-    path = Path(path)
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(IN_COLUMNS)
-        for k in range(log.t.size):
-            w.writerow([repr(float(log.t[k]))] + [repr(float(x)) for x in log.q[k]] + [repr(float(x)) for x in log.tau[k]])
-    return path
-
-
-def run_offline(log: JointLog, observer: str, model_name: str = "rigid", dt: float | None = None, params_file=None, **obs_params):
-    """Run an observer over a log; returns (N, 13) outputs in OUT_COLUMNS[7:] order."""
-    model = make_model(model_name, params_file=params_file, for_simulator=params_file is None)
+    Returns
+    -------
+    (N, 13) ndarray
+        Per sample, the columns :data:`ESTIMATE_COLUMNS`: q̂̇, τ̂_e, v̂, F̂_e and the flags.
+    """
+    if isinstance(model, str):
+        model = make_model(model)
     obs = make_observer(observer, model, dt or log.dt, **obs_params)
-    out = np.empty((log.t.size, 13))
+    out = np.empty((log.t.size, len(ESTIMATE_COLUMNS)))
     tau_prev = np.zeros(3)
     for k in range(log.t.size):
-        est = obs.update(log.q[k], tau_prev, log.t[k])
+        est = obs.update(log.q[k], tau_prev, log.t[k])  # update(q_k, τ_{k−1})
         out[k, 0:3], out[k, 3:6], out[k, 6:9], out[k, 9:12] = est.qd, est.tau_e, est.v, est.f
         out[k, 12] = int(est.flags)
         tau_prev = log.tau[k]
     return out
-
-
-def write_estimates_csv(path: str | Path, log: JointLog, out: np.ndarray) -> Path:
-    path = Path(path)
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(OUT_COLUMNS)
-        for k in range(log.t.size):
-            vals = [log.t[k], *log.q[k], *log.tau[k], *out[k, :12]]
-            w.writerow([repr(float(v)) for v in vals] + [str(int(out[k, 12]))])
-    return path
-
-
-def _parse_params(items: list[str] | None) -> dict:
-    params = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
-        try:
-            params[key] = float(value)
-        except ValueError:
-            raise ValueError(f"--set {key}: {value!r} is not a number") from None
-    return params
-
-
-def add_observe_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", help="CSV with t,q1,q2,q3,tau1,tau2,tau3 (docs/data-formats.md), or an MCAP recording")
-    p.add_argument("--observer", default="fto", choices=list(OBSERVERS), help="observer (default fto)")
-    p.add_argument("--model", default="rigid", choices=list(MODEL_NAMES), help="robot model (default rigid)")
-    p.add_argument("--params", help="π file from 'palpate calibrate' for the model (default: the simulated Omni's)")
-    p.add_argument("--dt", type=float, help="sample period, s (default: median spacing of t)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="observer parameter, e.g. pole=30 or alpha=1")
-    p.add_argument("-o", "--output", required=True, help="output CSV")
-
-
-def run_observe(args: argparse.Namespace) -> int:
-    if args.input.endswith(".mcap"):
-        from teleop.record import joint_log_from_recording
-
-        log = joint_log_from_recording(args.input)
-    else:
-        log = read_joint_csv(args.input)
-    dt = args.dt or log.dt
-    if not (dt > 0 and math.isfinite(dt)):
-        raise ValueError(f"--dt must be a positive number of seconds, got {dt}")
-    jitter = float(np.max(np.abs(np.diff(log.t) - dt)))
-    if jitter > 0.5 * dt:
-        print(f"palpate observe: warning: sampling is irregular (max deviation {jitter * 1e3:.2f} ms from "
-              f"dt = {dt * 1e3:.3f} ms); the observer steps with a fixed dt", file=sys.stderr)
-    out = run_offline(log, args.observer, args.model, dt, args.params, **_parse_params(args.set))
-    write_estimates_csv(args.output, log, out)
-    flagged = int(np.count_nonzero(out[:, 12].astype(int) & ~int(Flags.INITIALISING)))
-    print(f"{args.observer} ({args.model} model, dt = {dt * 1e3:.3f} ms): {log.t.size} samples -> {args.output}; "
-          f"{flagged} flagged samples")
-    return 0

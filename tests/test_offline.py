@@ -1,4 +1,4 @@
-"""palpate observe: the documented CSV format, round trip, bad rows."""
+"""palpate observe: the documented CSV format, round trip, bad rows, the model's parameter set (--params)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,10 @@ import pytest
 from device.errors import DataFormatError
 from device.models.by_name import make_model
 from estimation.observers.interface import make_observer
-from estimation.offline import OUT_COLUMNS, JointLog, read_joint_csv, run_offline, write_joint_csv
+from estimation.offline import ESTIMATE_COLUMNS, JointLog, run_offline
 from teleop.experiments.trials import CASES, simulate_trial
 from teleop.cli import main
+from teleop.cli.observe import OUT_COLUMNS, read_joint_csv, write_joint_csv
 
 
 @pytest.fixture(scope="module")
@@ -76,3 +77,62 @@ def test_cli_reports_bad_input_without_a_traceback(tmp_path, capsys):
     assert main(["observe", str(path), "-o", str(tmp_path / "o.csv")]) == 2
     err = capsys.readouterr().err
     assert "bad.csv:3" in err and "Traceback" not in err
+
+
+def _read_estimates(path):
+    with open(path) as fh:
+        rows = list(csv.reader(fh))
+    assert tuple(rows[0]) == OUT_COLUMNS
+    return np.array([[float(x) for x in r] for r in rows[1:]])
+
+
+def test_run_offline_takes_arrays_and_a_model(trial):
+    """A model object or its name give the same estimates; the columns are ESTIMATE_COLUMNS."""
+    log = JointLog(trial.t, trial.q, trial.tau)
+    by_name = run_offline(log, "fto", "rigid", dt=trial.dt)
+    by_model = run_offline(log, "fto", make_model("rigid"), dt=trial.dt)
+    assert by_name.shape == (trial.t.size, len(ESTIMATE_COLUMNS))
+    assert np.array_equal(by_name, by_model)
+
+
+def test_observe_paper_model_defaults_to_the_simulator_parameters(tmp_path, trial, capsys):
+    """--model paper without --params is --params sim (bit-identical output), and the log line says so."""
+    src = write_joint_csv(tmp_path / "in.csv", JointLog(trial.t, trial.q, trial.tau))
+    default, sim = tmp_path / "default.csv", tmp_path / "sim.csv"
+    assert main(["observe", str(src), "--model", "paper", "-o", str(default)]) == 0
+    line = capsys.readouterr().out
+    assert "paper model, parameters sim" in line
+    assert main(["observe", str(src), "--model", "paper", "--params", "sim", "-o", str(sim)]) == 0
+    assert np.array_equal(_read_estimates(default), _read_estimates(sim))
+    expected = run_offline(JointLog(trial.t, trial.q, trial.tau), "fto", make_model("paper", params="sim"), trial.dt)
+    assert np.allclose(_read_estimates(sim)[:, 7:], expected, rtol=1e-9, atol=1e-9)
+
+
+def test_observe_params_table_a1_changes_the_model(tmp_path, trial, capsys):
+    """--params table-a1 runs the paper's Table A1 π: named in the log line, and the force estimate differs."""
+    src = write_joint_csv(tmp_path / "in.csv", JointLog(trial.t, trial.q, trial.tau))
+    a1, sim = tmp_path / "a1.csv", tmp_path / "sim.csv"
+    assert main(["observe", str(src), "--model", "paper", "--params", "table-a1", "-o", str(a1)]) == 0
+    assert "paper model, parameters table-a1" in capsys.readouterr().out
+    assert main(["observe", str(src), "--model", "paper", "--params", "sim", "-o", str(sim)]) == 0
+    f_a1, f_sim = _read_estimates(a1)[:, 16:19], _read_estimates(sim)[:, 16:19]
+    # the two parameter sets describe different arms: on this trial the estimates are ~0.2 N apart (median)
+    assert np.median(np.abs(f_a1 - f_sim)) > 0.05
+
+
+def test_observe_help_states_the_params_default(capsys):
+    with pytest.raises(SystemExit):
+        main(["observe", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "table-a1" in out and "Default: sim for the paper model" in out
+
+
+@pytest.mark.parametrize("model, params, message", [
+    ("rigid", "table-a1", "belongs to the paper model"),
+    ("paper", "no-such-file.json", "neither table-a1 nor sim"),
+])
+def test_observe_rejects_a_wrong_params_choice(tmp_path, trial, capsys, model, params, message):
+    src = write_joint_csv(tmp_path / "in.csv", JointLog(trial.t, trial.q, trial.tau))
+    assert main(["observe", str(src), "--model", model, "--params", params, "-o", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err

@@ -1,4 +1,4 @@
-"""MCAP recording, reading, replay and plots (teleop/recording.py, teleop/plots.py).
+"""MCAP recording, reading, replay and plots (teleop/record/, teleop/cli/record.py, teleop/cli/plot.py).
 
 The live round trip records a session from an emulated slave (the simulated
 Omni on a tissue phantom with the online FTO, publishing SLAVE_STATE with
@@ -26,8 +26,14 @@ import zenoh
 
 from device.errors import DataFormatError
 from teleop.transport import protocol as P
-from teleop import record as R
+from teleop.transport.query import try_ask
 from teleop.transport.session import ZenohOptions, free_port
+from teleop.record.adapters import joint_log_from_recording, palpation_records_from_recording
+from teleop.record.reader import read_recording
+from teleop.record.recorder import record
+from teleop.record.replay import replay
+from teleop.record.schema import ALIVE_STREAM, BINARY_ENCODING, RAW_ENCODING, SCENE_ATTACHMENT, ZONES_STREAM, binary_schema
+from teleop.record.writer import RecordingWriter
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 1e-3
@@ -186,7 +192,7 @@ def test_recording_round_trip_reproduces_the_online_estimates(live_recording):
 
     path, sent, out = live_recording
     assert path.exists() and not path.with_name(path.name + ".part").exists()
-    rec = R.read_recording(path)
+    rec = read_recording(path)
     for name, n in sent["sent"].items():
         s = rec.stream(name)
         assert len(s) == n, f"{name}: recorded {len(s)} of {n} sent"
@@ -197,7 +203,7 @@ def test_recording_round_trip_reproduces_the_online_estimates(live_recording):
     # log time (receive) is after the sender's publish time, same clock on one machine, within a second
     lat = st.log_time - st.publish_time
     assert np.all(lat > 0) and np.all(lat < 1.0)
-    log = R.joint_log_from_recording(path)
+    log = joint_log_from_recording(path)
     assert np.array_equal(log.q, sent["q"]) and np.array_equal(log.tau, sent["tau"])
     offline = run_offline(log, "fto", "rigid", dt=DT)
     est = rec.stream("slave/estimate")
@@ -208,11 +214,11 @@ def test_recording_round_trip_reproduces_the_online_estimates(live_recording):
     assert np.max(np.abs(est.field("f"))) > 0.1, "the emulated press should produce a contact force"
     assert rec.scene is not None and rec.scene["zones"][0]["name"] == "B"
     assert [e["type"] for e in rec.events()] == ["mode", "identification"]
-    (pal,) = R.palpation_records_from_recording(rec)
+    (pal,) = palpation_records_from_recording(rec)
     from teleop.control.palpation import PalpationConfig
 
     assert pal.transient == PalpationConfig().transient  # from the event, or the default when it has none
-    alive = rec.streams.get(R.ALIVE_STREAM)
+    alive = rec.streams.get(ALIVE_STREAM)
     assert alive is not None and any(m["role"] == "recorder" for m in alive.messages)
     stats = json.loads(rec.metadata["palpate.stats"]["channels"])
     assert stats[st.topic]["lost"] == 0 and stats[st.topic]["messages"] == len(st)
@@ -232,7 +238,7 @@ def test_observe_cli_accepts_the_recording(live_recording, tmp_path):
 def test_replay_republishes_with_the_original_timing(live_recording):
     """Replayed at 3x: every message arrives once, in order per stream, in a third of the recorded time (±35 %)."""
     path, sent, _ = live_recording
-    rec = R.read_recording(path)
+    rec = read_recording(path)
     port = free_port()
     session = f"replay{os.getpid()}"
     got: dict[str, list] = {}
@@ -246,7 +252,7 @@ def test_replay_republishes_with_the_original_timing(live_recording):
     with zenoh.open(_conf(listen=[f"tcp/127.0.0.1:{port}"])) as z:
         sub = z.declare_subscriber(f"palpate/{session}/**", on_sample)
         res = {}
-        th = threading.Thread(target=lambda: res.update(s=R.replay(
+        th = threading.Thread(target=lambda: res.update(s=replay(
             _conf(connect=[f"tcp/127.0.0.1:{port}"]), path, session=session, speed=3.0, stop=stop, wait=10.0)))
         th.start()
         th.join(60)
@@ -258,7 +264,7 @@ def test_replay_republishes_with_the_original_timing(live_recording):
     st = rec.stream("slave/state")
     key = f"palpate/{session}/slave/state"
     assert len(got[key]) == len(st)
-    assert summary.messages == sum(len(s) for n, s in rec.streams.items() if n not in (R.ZONES_STREAM, R.ALIVE_STREAM))
+    assert summary.messages == sum(len(s) for n, s in rec.streams.items() if n not in (ZONES_STREAM, ALIVE_STREAM))
     seqs = [P.decode(d).seq for _, d in got[key]]
     assert seqs == sorted(seqs) == list(st.seq)
     rec_span = st.log_time[-1] - st.log_time[0]
@@ -274,13 +280,13 @@ def test_replay_serves_the_recorded_scene(live_recording):
     session = f"scene{os.getpid()}"
     stop = threading.Event()
     with zenoh.open(_conf(listen=[f"tcp/127.0.0.1:{port}"])) as z:
-        th = threading.Thread(target=R.replay, args=(_conf(connect=[f"tcp/127.0.0.1:{port}"]), path),
+        th = threading.Thread(target=replay, args=(_conf(connect=[f"tcp/127.0.0.1:{port}"]), path),
                               kwargs=dict(session=session, speed=0.2, stop=stop), daemon=True)
         th.start()
         doc = None
         deadline = time.monotonic() + 15
         while doc is None and time.monotonic() < deadline:
-            doc = R._query_json(z, P.Keys(session).scene, 0.5)
+            doc = try_ask(z, P.Keys(session).scene, 0.5)
         stop.set()
         th.join(15)
     assert not th.is_alive()
@@ -303,7 +309,7 @@ def _synthetic(path: Path, session: str = "synth", *, k_l: float = 400.0, b_l: f
     """A recording with slave/master/estimate/truth streams and one identification event (known linear law)."""
     rng = rng or np.random.default_rng(0)
     t0 = 1_000_000_000
-    with R.RecordingWriter(path, session) as w:
+    with RecordingWriter(path, session) as w:
         for k in range(300):
             tk = 10.0 + k * DT
             q = np.array([0.0, 0.45, -1.55]) + 1e-3 * np.sin(k / 50.0)
@@ -332,7 +338,7 @@ def _synthetic(path: Path, session: str = "synth", *, k_l: float = 400.0, b_l: f
                   "record": {"t": t.tolist(), "x": (x0 + delta).tolist(), "v": v.tolist(), "f": f.tolist(),
                              "f_desired": np.full(t.size, 0.8).tolist()}}
             w.add(f"palpate/{session}/slave/events", json.dumps(ev).encode(), t0 + 400_000_000)
-        w.add_attachment(R.SCENE_ATTACHMENT, json.dumps({"schema_version": 1, "surface": {"point": [0.18, 0, 0.03],
+        w.add_attachment(SCENE_ATTACHMENT, json.dumps({"schema_version": 1, "surface": {"point": [0.18, 0, 0.03],
                                                                                            "normal": [0, 0, -1]}}).encode())
     return path
 
@@ -340,7 +346,7 @@ def _synthetic(path: Path, session: str = "synth", *, k_l: float = 400.0, b_l: f
 def test_binary_schema_describes_the_wire_layout():
     rng = np.random.default_rng(1)
     for mtype in P.MsgType:
-        schema = R.binary_schema(mtype)
+        schema = binary_schema(mtype)
         lay = schema["x-palpate-layout"]
         values = rng.uniform(-1, 1, P.COUNTS[mtype])
         data = P.encode(mtype, 7, 1.5, values, flags=3)
@@ -359,7 +365,7 @@ def test_binary_schema_describes_the_wire_layout():
 
 def test_writer_channels_encodings_and_loss_detection(tmp_path):
     path = tmp_path / "a.mcap"
-    with R.RecordingWriter(path, "s") as w:
+    with RecordingWriter(path, "s") as w:
         for seq in (0, 1, 2, 5, 5, 6):  # 3, 4 lost; 5 repeated
             w.add("palpate/s/slave/state", P.encode(P.MsgType.SLAVE_STATE, seq, 1.0 + seq * DT, np.zeros(7)),
                   2_000_000_000 + seq * 1_000_000)
@@ -368,19 +374,19 @@ def test_writer_channels_encodings_and_loss_detection(tmp_path):
         w.add("palpate/s/custom/thing", b"\x00\x01", 2_000_000_000)
         assert w.stats["palpate/s/slave/state"].lost == 2 and w.stats["palpate/s/slave/state"].stale == 1
     assert not (tmp_path / "a.mcap.part").exists()
-    rec = R.read_recording(path)
+    rec = read_recording(path)
     s = rec.stream("slave/state")
     assert (len(s), s.lost, s.stale, s.rejected) == (5, 2, 1, 1)
-    assert s.encoding == R.BINARY_ENCODING and list(s.seq) == [0, 1, 2, 5, 6]
+    assert s.encoding == BINARY_ENCODING and list(s.seq) == [0, 1, 2, 5, 6]
     assert np.allclose(s.publish_time, s.t) and s.field("q").shape == (5, 3) and s.field("f_desired").shape == (5,)
     assert rec.streams["slave/events"].encoding == "json" and rec.events("fault")[0]["error"] == "x"
-    assert rec.streams["custom/thing"].encoding == R.RAW_ENCODING
+    assert rec.streams["custom/thing"].encoding == RAW_ENCODING
     assert rec.session == "s" and rec.metadata["palpate"]["key_prefix"] == "palpate/s/"
 
 
 def test_joint_log_follows_the_jointlog_convention(tmp_path):
     path = _synthetic(tmp_path / "s.mcap")
-    log = R.joint_log_from_recording(path)
+    log = joint_log_from_recording(path)
     assert log.t.size == 300 and np.allclose(np.diff(log.t), DT)
     assert np.allclose(log.tau, [0.1, 0.2, 0.3])
 
@@ -390,7 +396,7 @@ def test_palpation_records_feed_identify(tmp_path, capsys):
     from teleop.cli import main
 
     path = _synthetic(tmp_path / "s.mcap", k_l=400.0, rng=np.random.default_rng(3))
-    pals = R.palpation_records_from_recording(path)
+    pals = palpation_records_from_recording(path)
     assert len(pals) == 1
     p = pals[0]
     assert p.name == "left" and p.x0 == pytest.approx(0.012) and p.transient == pytest.approx(0.2)
@@ -410,6 +416,22 @@ def test_plot_of_a_synthetic_recording(tmp_path):
 
     written = plot_recording(_synthetic(tmp_path / "s.mcap"), tmp_path / "figs")
     assert sorted(p.name for p in written) == ["force.png", "identification_00_left.png", "indentation_00_left.png"]
+
+
+def test_reading_loads_no_session_control_or_zenoh_code():
+    """Importing the reading API (teleop.record: schema, writer, reader, adapters) loads none of the live parts.
+
+    The import-linter contract checks the static imports of the schema, writer and reader; this checks what a
+    fresh interpreter actually loads, package __init__ included: zero modules of Zenoh, sessions, queries,
+    processes, control, the command line or classification.
+    """
+    live = ("zenoh", "classification", "teleop.control", "teleop.nodes", "teleop.cli", "teleop.transport.session",
+            "teleop.transport.query")
+    code = ("import sys, teleop.record, teleop.record.reader, teleop.record.adapters; "
+            f"print(' '.join(m for m in sys.modules if any(m == p or m.startswith(p + '.') for p in {live!r})))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == []
 
 
 @pytest.mark.parametrize("kind", ["missing", "part", "empty", "text", "truncated", "corrupt", "foreign"])
@@ -443,7 +465,7 @@ def test_wrong_files_are_clear_errors(tmp_path, kind):
             w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
             w.finish()
     with pytest.raises(DataFormatError) as err:
-        R.read_recording(path)
+        read_recording(path)
     msg = str(err.value)
     assert str(path) in msg and expect in msg, msg
 
@@ -453,7 +475,7 @@ def test_missing_streams_and_cli_errors(tmp_path, capsys):
 
     path = _synthetic(tmp_path / "noslave.mcap", slave=False)
     with pytest.raises(DataFormatError, match=r"no slave/state messages \(it holds: .*slave/estimate"):
-        R.joint_log_from_recording(path)
+        joint_log_from_recording(path)
     assert main(["plot", str(tmp_path / "nope.mcap")]) == 2
     err = capsys.readouterr().err
     assert "palpate plot: error:" in err and "nope.mcap: no such file" in err
@@ -479,7 +501,7 @@ def test_record_in_process_stops_on_event(tmp_path):
         pub = z.declare_publisher(keys.status)
         out = P.Outbox(pub, P.MsgType.STATUS)
         res = {}
-        th = threading.Thread(target=lambda: res.update(s=R.record(_conf(connect=[f"tcp/127.0.0.1:{port}"]), session,
+        th = threading.Thread(target=lambda: res.update(s=record(_conf(connect=[f"tcp/127.0.0.1:{port}"]), session,
                                                                    path, stop=stop, poll_zones=0)))
         th.start()
         deadline = time.monotonic() + 15
@@ -493,7 +515,7 @@ def test_record_in_process_stops_on_event(tmp_path):
         th.join(20)
         qs.undeclare()
     assert not th.is_alive()
-    rec = R.read_recording(path)
+    rec = read_recording(path)
     assert len(rec.stream("slave/status")) == 20 and rec.scene == scene
     assert res["s"].scene and res["s"].lost == 0
 
@@ -514,7 +536,7 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
     rec_path = tmp_path / "loopback.mcap"
     report = loopback(duration=40, seed=2, record=str(rec_path), launch_file=str(lf), stream=open(tmp_path / "log.txt", "w"))
     assert report["status"] == 0 and report["zones"][0]["ok"], (tmp_path / "log.txt").read_text()[-2000:]
-    rec = R.read_recording(rec_path)
+    rec = read_recording(rec_path)
     st, est = rec.stream("slave/state"), rec.stream("slave/estimate")
     assert st.lost == 0 and est.lost == 0 and len(st) > 5000
     config = next((e for e in rec.events() if e["type"] == "config"), None)   # missed if the recorder joined late

@@ -1,3 +1,105 @@
-"""``palpate record`` and ``palpate replay``."""
+"""``palpate record`` and ``palpate replay``: the command lines of :mod:`teleop.record` (docs/recording.md).
 
-from teleop.record import add_record_arguments, add_replay_arguments, run_record, run_replay  # noqa: F401
+``palpate record -o FILE.mcap`` runs :func:`teleop.record.recorder.record`
+until Ctrl-C, SIGTERM or ``--duration``; ``palpate replay FILE.mcap`` runs
+:func:`teleop.record.replay.replay`.  Both stop cleanly on SIGINT/SIGTERM:
+the recorder finishes and renames its file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+
+from device.errors import ConfigError
+
+from teleop.transport.session import add_zenoh_arguments, options_from_args
+from teleop.record.recorder import record
+from teleop.record.replay import replay
+
+
+class _StopOnSignals:
+    """Set an event on SIGINT/SIGTERM while active (restores the previous handlers)."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self.stop = stop
+        self.saved = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.saved[sig] = signal.signal(sig, lambda *_: self.stop.set())
+        return self
+
+    def __exit__(self, *_):
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+
+
+def add_record_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-o", "--output", required=True, metavar="FILE.mcap", help="MCAP file to write")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)")
+    p.add_argument("--poll-zones", type=float, default=1.0, metavar="HZ",
+                   help="rate of slave/zones queries recorded (default 1 Hz; 0: once at the end)")
+    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"], help="chunk compression (default zstd)")
+    add_zenoh_arguments(p)
+
+
+def run_record(args: argparse.Namespace) -> int:
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if not (args.poll_zones >= 0 and math.isfinite(args.poll_zones)):
+        raise ConfigError(f"--poll-zones must be ≥ 0 Hz, got {args.poll_zones}")
+    conf = options_from_args(args).config()
+    stop = threading.Event()
+
+    def ready(writer) -> None:
+        print(f"recording palpate/{args.session}/** to {writer.path} (Ctrl-C to stop)", flush=True)
+
+    with _StopOnSignals(stop):
+        summary = record(conf, args.session, args.output, duration=args.duration, stop=stop,
+                         poll_zones=args.poll_zones, compression=args.compression, on_ready=ready)
+    print(f"wrote {summary.path}: {summary.messages} messages in {summary.duration:.1f} s"
+          f"{', scene attached' if summary.scene else ''}")
+    for topic, c in sorted(summary.channels.items()):
+        extra = f", {c['lost']} lost" if c["lost"] else ""
+        extra += f", {c['stale']} stale" if c["stale"] else ""
+        extra += f", {c['malformed']} malformed" if c["malformed"] else ""
+        print(f"  {topic}: {c['messages']} ({c['encoding']}{extra})")
+    if summary.lost:
+        print(f"palpate record: warning: {summary.lost} samples were lost between the senders and the recorder "
+              f"(sequence gaps)", file=sys.stderr)
+    return 0
+
+
+
+def add_replay_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", metavar="FILE.mcap", help="recording written by 'palpate record'")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X", help="time scale: 2 replays twice as fast (default 1)")
+    p.add_argument("--wait", type=float, default=0.0, metavar="S",
+                   help="wait up to S seconds for a subscriber (e.g. 'palpate view') before starting (default 0)")
+    add_zenoh_arguments(p)
+    # --session defaults to the recorded session; add_zenoh_arguments' default 'default' is overridden here
+    p.set_defaults(session=None)
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    if not (args.speed > 0 and math.isfinite(args.speed)):
+        raise ConfigError(f"--speed must be a positive number, got {args.speed}")
+    conf = options_from_args(args).config()
+    stop = threading.Event()
+
+    def ready(rec) -> None:
+        n = sum(len(s) for s in rec.streams.values())
+        print(f"replaying {rec.path} ({n} messages) as session {args.session or rec.session or 'default'} "
+              f"at {args.speed:g}x (Ctrl-C to stop)", flush=True)
+
+    with _StopOnSignals(stop):
+        summary = replay(conf, args.recording, session=args.session, speed=args.speed, stop=stop,
+                         wait=args.wait, on_ready=ready)
+    print(f"published {summary.messages} messages in {summary.duration:.1f} s"
+          f"{f' ({summary.late} more than 5 ms late)' if summary.late else ''}")
+    return 0

@@ -1,4 +1,4 @@
-"""``palpate plot``: PNG figures of a recording (docs/recording.md).
+"""The figures of ``palpate plot`` (docs/recording.md; the command line is :mod:`teleop.cli.plot`).
 
 * ``force.png`` — normal forces along the contact normal n vs time: desired
   (``slave/state`` f_desired, where non-zero), estimated (nᵀF̂_e,
@@ -23,13 +23,15 @@ experiment report).
 
 from __future__ import annotations
 
-import argparse
 import re
 from pathlib import Path
 
 import numpy as np
 
 from device.errors import DataFormatError
+
+from teleop.record.adapters import palpation_records_from_recording
+from teleop.record.reader import read_recording
 
 #: plot at most this many points per trace (long recordings are decimated by a stride)
 MAX_POINTS = 20_000
@@ -115,8 +117,6 @@ def palpation_plots(rec, out_dir: Path, normal) -> list[Path]:
     """Indentation and identification-fit figures, one pair per identification event."""
     from estimation.plots import identification_fit_figure, indentation_figure
 
-    from teleop.record import palpation_records_from_recording
-
     written = []
     truth = rec.streams.get("sim/truth") if rec.has("sim/truth") else None
     for p in palpation_records_from_recording(rec):
@@ -145,8 +145,6 @@ def plot_recording(path, out_dir) -> list[Path]:
 
     Raises DataFormatError when the recording holds nothing to plot.
     """
-    from teleop.record import read_recording
-
     rec = read_recording(path)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -162,17 +160,3 @@ def plot_recording(path, out_dir) -> list[Path]:
                               f"event (it holds: {held})")
     return written
 
-
-def add_plot_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("recording", metavar="RECORDING", help="MCAP file written by 'palpate record'")
-    p.add_argument("-o", "--output", metavar="DIR", help="output folder (default: <recording>_plots next to the file)")
-
-
-def run_plot(args: argparse.Namespace) -> int:
-    rec = Path(args.recording)
-    out = Path(args.output) if args.output else rec.with_name(rec.stem + "_plots")
-    written = plot_recording(rec, out)
-    print(f"{len(written)} figures in {out}/:")
-    for w in written:
-        print(f"  {w.name}")
-    return 0

@@ -1,0 +1,232 @@
+"""Writing session samples to an MCAP file with palpate's channels and schemas (docs/recording.md).
+
+Times: the MCAP ``log_time`` is the receive time on the recorder's
+CLOCK_MONOTONIC, ns; ``publish_time`` is the sender timestamp of the binary
+message header (the sender's CLOCK_MONOTONIC, the same clock on one
+machine), ns, or the receive time for JSON and raw payloads; ``sequence`` is
+the sender's sequence number (binary) or a per-channel counter.  Gaps in
+``sequence`` are samples lost between sender and recorder: the writer counts
+them per channel (:class:`ChannelStats`) and stores them in the
+``palpate.stats`` metadata record.
+
+The file is written as ``FILE.part`` and renamed to ``FILE`` only once it is
+complete (:meth:`RecordingWriter.close`), so a ``FILE`` is never truncated.
+No Zenoh here: :mod:`teleop.record.recorder` feeds the writer.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from device.errors import ConfigError
+
+from teleop.transport import protocol as P
+from teleop.record.schema import (
+    ALIVE_STREAM,
+    BINARY_ENCODING,
+    JSON_ENCODING,
+    JSON_SCHEMAS,
+    JSON_STREAMS,
+    PROFILE,
+    RAW_ENCODING,
+    SCHEMA_ENCODING,
+    STREAM_TYPES,
+    ZONES_STREAM,
+    binary_schema,
+    peek_header,
+    relative_name,
+)
+
+
+def _palpate_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("palpate")
+    except Exception:  # not installed (source tree)
+        return "unknown"
+
+
+
+@dataclass
+class ChannelStats:
+    """What the writer saw on one channel."""
+
+    topic: str
+    encoding: str
+    messages: int = 0
+    lost: int = 0          # sender sequence gaps
+    stale: int = 0         # sequence not increasing (reordered or duplicated)
+    malformed: int = 0     # binary channel payloads without a valid palpate header (kept raw)
+    _last_seq: int | None = None
+
+    def to_dict(self) -> dict:
+        return {"topic": self.topic, "encoding": self.encoding, "messages": self.messages, "lost": self.lost,
+                "stale": self.stale, "malformed": self.malformed}
+
+
+class RecordingWriter:
+    """Writes session samples to an MCAP file with palpate's channels and schemas.
+
+    Not thread-safe: one thread writes (the recorder's main loop).  The file
+    is written as ``path + ".part"`` and renamed to ``path`` by
+    :meth:`close`.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (``.mcap``).
+    session : str
+        Session name; topics are ``palpate/<session>/...``.
+    compression : "zstd" | "lz4" | "none"
+    metadata : dict of str, optional
+        Extra entries of the ``palpate`` metadata record.
+    """
+
+    def __init__(self, path, session: str, compression: str = "zstd", metadata: dict | None = None) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.keys = P.Keys(session)  # validates the name
+        self.session = session
+        self.path = Path(path)
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        if compression not in comp:
+            raise ConfigError(f"compression must be one of {', '.join(comp)}, got {compression!r}")
+        if self.path.is_dir():
+            raise ConfigError(f"{self.path} is a directory; give a file name such as session.mcap")
+        if not self.path.parent.exists():
+            raise ConfigError(f"{self.path.parent} does not exist: create the folder or choose another output")
+        self.part = self.path.with_name(self.path.name + ".part")
+        self._fh = open(self.part, "wb")
+        self._writer = Writer(self._fh, compression=comp[compression])
+        self._writer.start(profile=PROFILE, library=f"palpate {_palpate_version()}")
+        self._schemas: dict[object, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self.stats: dict[str, ChannelStats] = {}
+        self.closed = False
+        self.started_monotonic_ns = time.monotonic_ns()
+        self.started_unix_ns = time.time_ns()
+        meta = {
+            "session": session,
+            "key_prefix": f"palpate/{session}/",
+            "protocol_version": str(P.VERSION),
+            "palpate_version": _palpate_version(),
+            "host": socket.gethostname(),
+            "log_time": "receive time, recorder's CLOCK_MONOTONIC, ns",
+            "publish_time": "binary: sender timestamp (sender's CLOCK_MONOTONIC), ns; json/raw: receive time",
+            "started_monotonic_ns": str(self.started_monotonic_ns),
+            "started_unix_ns": str(self.started_unix_ns),
+        }
+        meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
+        self._writer.add_metadata("palpate", meta)
+
+    # ------------------------------------------------------------ channels
+    def _schema_id(self, key) -> int:
+        if key in self._schemas:
+            return self._schemas[key]
+        if isinstance(key, P.MsgType):
+            name, doc = f"palpate.{key.name}", binary_schema(key)
+        else:
+            name, doc = f"palpate.{key.replace('/', '.')}", JSON_SCHEMAS[key]
+        sid = self._writer.register_schema(name, SCHEMA_ENCODING, json.dumps(doc, indent=1).encode())
+        self._schemas[key] = sid
+        return sid
+
+    def _channel(self, topic: str, data: bytes) -> tuple[int, str]:
+        ch = self._channels.get(topic)
+        if ch is not None:
+            return ch
+        rel = relative_name(topic, self.session)
+        mtype = STREAM_TYPES.get(rel)
+        if mtype is None and rel not in JSON_STREAMS:
+            head = peek_header(data)
+            mtype = head[0] if head else None
+        if mtype is not None:
+            encoding, sid = BINARY_ENCODING, self._schema_id(mtype)
+            meta = {"stream": rel, "message_type": mtype.name}
+        elif rel in JSON_STREAMS:
+            encoding, sid, meta = JSON_ENCODING, self._schema_id(rel), {"stream": rel}
+        else:
+            encoding, sid, meta = RAW_ENCODING, 0, {"stream": rel}
+        if rel in (ZONES_STREAM, ALIVE_STREAM):
+            meta["origin"] = "recorder"
+        cid = self._writer.register_channel(topic, encoding, sid, meta)
+        self._channels[topic] = (cid, encoding)
+        self.stats[topic] = ChannelStats(topic, encoding)
+        return cid, encoding
+
+    # ------------------------------------------------------------ writing
+    def add(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        """Write one received sample (raw payload) on the channel of ``topic``."""
+        cid, encoding = self._channel(topic, data)
+        st = self.stats[topic]
+        publish, seq = log_time_ns, st.messages % 2**32
+        if encoding == BINARY_ENCODING:
+            head = peek_header(data)
+            if head is None:
+                st.malformed += 1
+            else:
+                _, seq, t = head
+                publish = max(0, int(round(t * 1e9)))
+                if st._last_seq is not None:
+                    ahead = (seq - st._last_seq) % 2**32
+                    if ahead == 0 or ahead > 2**31:
+                        st.stale += 1
+                    else:
+                        st.lost += ahead - 1
+                if st._last_seq is None or 0 < (seq - st._last_seq) % 2**32 <= 2**31:
+                    st._last_seq = seq
+        self._writer.add_message(cid, log_time=int(log_time_ns), data=bytes(data), publish_time=publish, sequence=seq)
+        st.messages += 1
+
+    def add_json(self, stream: str, doc, log_time_ns: int) -> None:
+        """Write a JSON document on the recorder's pseudo-stream ``stream`` (e.g. ``slave/zones``)."""
+        self.add(f"palpate/{self.session}/{stream}", json.dumps(doc).encode(), log_time_ns)
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/json",
+                       log_time_ns: int | None = None) -> None:
+        t = time.monotonic_ns() if log_time_ns is None else int(log_time_ns)
+        self._writer.add_attachment(create_time=time.time_ns(), log_time=t, name=name, media_type=media_type,
+                                    data=bytes(data))
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def close(self) -> Path:
+        """Write the statistics and the summary, close the file and rename it to its final name."""
+        if self.closed:
+            return self.path
+        self.closed = True
+        try:
+            self._writer.add_metadata("palpate.stats", {
+                "stopped_monotonic_ns": str(time.monotonic_ns()),
+                "channels": json.dumps({t: s.to_dict() for t, s in self.stats.items()}),
+            })
+            self._writer.finish()
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        finally:
+            self._fh.close()
+        os.replace(self.part, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Close without renaming (the ``.part`` file stays for inspection)."""
+        if not self.closed:
+            self.closed = True
+            self._fh.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *_):
+        if exc_type is None or exc_type is KeyboardInterrupt:
+            self.close()
+        else:
+            self.abort()
+
