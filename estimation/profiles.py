@@ -6,7 +6,7 @@ import math
 
 
 def paper_profile(t: float) -> float:
-    """Eq 22, N: F_d(t) = 0.9 − 0.3 cos(π t) + 0.2 sin(0.3 π t).
+    """Eq 22 (docs/method.md, eq 22), N: F_d(t) = 0.9 − 0.3 cos(π t) + 0.2 sin(0.3 π t).
 
     Two frequencies (0.5 Hz and 0.15 Hz) excite both parameters of each
     model; the force stays within about 0.40–1.39 N.

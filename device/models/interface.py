@@ -1,6 +1,6 @@
 """The dynamic-model interface used by every observer and controller.
 
-A model describes the arm's joint-space dynamics (eq 1)::
+A model describes the arm's joint-space dynamics (eq 1, docs/method.md, eq 1–2)::
 
     H(q) q̈ + C(q, q̇) q̇ + τ_f(q̇) + g(q) = τ − τ_e,      τ_e = Jᵀ(q) F_e
 

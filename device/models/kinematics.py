@@ -4,7 +4,7 @@ Conventions (docs/conventions.md): base frame at the centre of the base
 plate, z up, x forward (towards the operator) at q1 = 0.  q1 is the waist
 angle about z, q2 the shoulder angle measured from the horizontal (positive
 raises the upper arm), q3 the elbow angle relative to the upper arm (negative
-folds the forearm down).  With r = l1 c2 + l2 c23 (METHOD.md section 7)::
+folds the forearm down).  With r = l1 c2 + l2 c23 (docs/method.md, kinematics)::
 
     p(q) = [c1 r,  s1 r,  h + l1 s2 + l2 s23]
 

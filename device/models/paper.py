@@ -1,4 +1,4 @@
-"""The paper's 3-DOF Omni model, exactly as printed in its Appendix A.
+"""The paper's 3-DOF Omni model, exactly as printed in its Appendix A (docs/method.md, Appendix A).
 
 c_i = cos q_i, s_i = sin q_i, c23 = cos(q2 + q3), s23 = sin(q2 + q3)::
 
@@ -8,8 +8,8 @@ c_i = cos q_i, s_i = sin q_i, c23 = cos(q2 + q3), s23 = sin(q2 + q3)::
     g = [0, g (c2 π7 + c23 π8), g c23 π8]
     τ_f = [π4 q̇1, π5 q̇2, π6 q̇3]
 
-C is derived from the Christoffel symbols of this H (signs restored in
-METHOD.md section 7).  The model is *lumped*, not a rigid body: with the
+C is derived from the Christoffel symbols of this H (signs restored:
+docs/method.md, Appendix A).  The model is *lumped*, not a rigid body: with the
 paper's Table A1 values (π2² > π1 π3) the lower 2×2 block of H is positive
 definite only for cos² q3 < π1 π3 / π2² (|q3| within about 30.9°–149.1°), and
 H11 can vanish.  :meth:`PaperOmniModel.H_and_inv` reports that with a flag;

@@ -1,4 +1,4 @@
-"""Rigid-body Omni model computed by Pinocchio from a URDF.
+"""Rigid-body Omni model computed by Pinocchio from a URDF (docs/method.md, the rigid-body model).
 
 H(q) is Pinocchio's CRBA, C(q, q̇) its Coriolis matrix (built from the
 Christoffel symbols, so Ḣ − 2C is skew-symmetric), g(q) its generalized

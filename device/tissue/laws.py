@@ -9,7 +9,7 @@ otherwise, so the tissue pushes and never pulls.  The force the tissue
 applies on the tip is −n F_n (plus optional tangential drag); the force the
 tip exerts on the tissue, F_e of eq 1, is its opposite.
 
-Material laws (SI units: δ in m, δ̇ in m/s, F in N):
+Material laws (SI units: δ in m, δ̇ in m/s, F in N; docs/method.md, eq 3–4):
 
 * :class:`LinearLaw`        F = k δ + b δ̇                  (eq 3, Kelvin–Voigt)
 * :class:`CubicLaw`         F = k3 δ³ + b δ̇                (eq 4)

@@ -1,4 +1,4 @@
-"""The finite-time observer (FTO) of eqs 8–11 and its linear special case, the ESO.
+"""The finite-time observer (FTO) of eqs 8–11 and its linear special case, the ESO (docs/method.md, eq 8–11).
 
 With ⌈z⌋^a = |z|^a sign(z) per joint, q̃1 = q1 − q̂1 and exponents
 α1 = α, α2 = 2α − 1, α3 = 3α − 2 (α = 3/4 gives 3/4, 1/2, 1/4)::
@@ -8,7 +8,8 @@ With ⌈z⌋^a = |z|^a sign(z) per joint, q̃1 = q1 − q̂1 and exponents
     ζ̂̇  = K3 ⌈q̃1⌋^α3                                                   (10)
     τ̂_e = −H(q1) ζ̂                                                    (11)
 
-ζ̂ converges to −H⁻¹ τ_e, so (11) carries the sign METHOD.md restores.
+ζ̂ converges to −H⁻¹ τ_e, so (11) carries a minus sign the printed paper lost
+(docs/method.md, eq 8–11 and Readings).
 α = 1 is the linear extended-state observer (ESO) the authors tune with;
 the default gains K1 = 60, K2 = 1200, K3 = 8000 are the coefficients of
 (s + 20)³, a triple pole at −20 rad/s in the linear case.

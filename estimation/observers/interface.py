@@ -6,7 +6,7 @@ Every observer (FTO, ESO, Kalman, momentum) has the same call::
     est = obs.update(q, tau)        # q: measured at this sample, tau: applied over the last period
 
 and returns an :class:`Estimate` with q̂, q̂̇, τ̂_e, the tip velocity
-v̂ = J(q) q̂̇ and the contact force F̂_e = J(q)⁻ᵀ τ̂_e (eqs 12–14; the force
+v̂ = J(q) q̂̇ and the contact force F̂_e = J(q)⁻ᵀ τ̂_e (eqs 13–14, docs/method.md; the force
 the tip exerts on the environment, base frame), plus :class:`Flags` saying
 when the numbers must not be trusted (singular Jacobian, inertia matrix not
 positive definite, non-finite input, divergence).  Inputs are joint
