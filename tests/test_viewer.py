@@ -1,4 +1,4 @@
-"""The meshcat viewer (teleop/viewer.py): geometry, scene building, the live Zenoh loop, and a real browser.
+"""The meshcat viewer (teleop/viewer/): geometry, the Pinocchio-drawn arms, the scene, the live Zenoh loop, a real browser.
 
 The browser test starts the viewer's meshcat server with a known state (a
 posed arm and a force arrow), loads the page in headless Chromium driven
@@ -23,13 +23,15 @@ import tempfile
 import threading
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from device.models.kinematics import OmniKinematics
-from teleop.transport import protocol as P
 from teleop import viewer as V
+from teleop.transport import protocol as P
+
 Q_POSE = np.array([0.3, 0.5, -1.4])
 
 
@@ -86,33 +88,76 @@ def _apply(M, p):
     return (M @ np.r_[p, 1.0])[:3]
 
 
+def _world(vis, path):
+    """A node's transform composed with its parents' under palpate/ (meshcat composes down the tree)."""
+    parts = path.split("/")
+    M = np.eye(4)
+    for i in range(2, len(parts) + 1):
+        M = M @ vis.transforms.get("/".join(parts[:i]), np.eye(4))
+    return M
+
+
+#: the URDF's forearm visual (device/data/omni3.urdf: origin 0.066 m, length 0.1325 m) ends this short of the tip, m
+FOREARM_SHORT = 0.00025
+
+
 # ---------------------------------------------------------------- pure geometry
-def test_links_follow_the_kinematics():
-    """Each drawn link's unit cylinder ends exactly on the joints of fk (1e-12 m), radii as in the URDF."""
-    arm = V.ArmGeometry.from_urdf()
-    assert (arm.upper_radius, arm.fore_radius, arm.base_radius) == (0.006, 0.005, 0.07)
+def test_pinocchio_places_the_urdf_links_on_the_kinematics():
+    """Pinocchio's MeshcatVisualizer puts the URDF's cylinders on the joints of the closed-form fk.
+
+    Tip sphere on fk(q) within 1e-9 m; upper arm from shoulder to elbow within 1e-7 m (the URDF's rpy is
+    1.5707963, not π/2); forearm from elbow to tip within FOREARM_SHORT + 1e-7 m; radii as in the URDF.
+    """
+    vis = FakeVis()
+    sc = V.Scene(vis)
+    sc.build()
+    slave = sc.arms.slave
+    radius = lambda link: vis.objects[slave.path(link)][0].radiusTop  # cylinder radius, m
+    assert (radius("upper_arm"), radius("lower_arm"), radius("base_link")) == (0.006, 0.005, 0.07)
+    kin = sc.arms.model.kinematics
+    g = kin.geometry
     rng = np.random.default_rng(0)
-    kin = arm.kinematics
     for _ in range(20):
         q = rng.uniform(kin.limits.lower, kin.limits.upper)
-        _, shoulder, elbow, tip = arm.points(q)
-        assert np.allclose(tip, kin.fk(q), atol=1e-12)
-        assert np.linalg.norm(elbow - shoulder) == pytest.approx(kin.geometry.l1)
-        L = V.link_transforms(arm, q)
-        for name, a, b, r in (("upper_arm", shoulder, elbow, arm.upper_radius), ("forearm", elbow, tip, arm.fore_radius)):
-            M = L[name]
-            assert np.allclose(_apply(M, [0, -0.5, 0]), a, atol=1e-12) and np.allclose(_apply(M, [0, 0.5, 0]), b, atol=1e-12)
-            radial = M[:3, :3] @ np.array([1.0, 0, 0])
-            assert np.linalg.norm(radial) == pytest.approx(r) and abs(radial @ (b - a)) < 1e-12
-        assert np.allclose(L["tip"][:3, 3], tip)
+        sc.update(slave_q=q)
+        tip = kin.fk(q)
+        shoulder = np.array([0.0, 0.0, g.h])
+        elbow = shoulder + g.l1 * np.array([np.cos(q[0]) * np.cos(q[1]), np.sin(q[0]) * np.cos(q[1]), np.sin(q[1])])
+        assert np.allclose(vis.transforms[slave.path("tip")][:3, 3], tip, atol=1e-9, rtol=0)
+        for link, a, b, length, slack in (("upper_arm", shoulder, elbow, g.l1, 1e-7),
+                                          ("lower_arm", elbow, tip, 0.1325, FOREARM_SHORT + 1e-7)):
+            M = vis.transforms[slave.path(link)]   # Pinocchio's cylinders have their axis along the node's z
+            assert np.linalg.norm(_apply(M, [0, 0, -length / 2]) - a) < slack
+            assert np.linalg.norm(_apply(M, [0, 0, length / 2]) - b) < slack
+        assert sc.frame(slave_q=q)[slave.path("lower_arm").removeprefix("palpate/")] == pytest.approx(
+            vis.transforms[slave.path("lower_arm")], abs=1e-15), "frame() must be what display(q) sent"
 
 
 def test_master_ghost_is_mapped_into_the_slave_frame():
-    arm = V.ArmGeometry.from_urdf()
-    M = V.mapping_matrix([0.01, 0.02, 0.0], 0.5)
+    """The ghost sits under palpate/master, placed by p_slave = offset + scale · p_master (1e-12 m), 1.5× wider."""
+    vis = FakeVis()
+    sc = V.Scene(vis)
+    sc.build()
+    master = sc.arms.master
+    assert vis.props[(master.path("base_link"), "visible")] is False   # identity map: it would tint the slave's
+    sc.set_scene(SCENE)
+    assert vis.props[(master.path("base_link"), "visible")] is True
+    assert np.allclose(vis.transforms["palpate/master"], V.mapping_matrix([0.01, 0.02, 0.0], 0.5))
     q = np.array([0.1, 0.6, -1.2])
-    L = V.link_transforms(arm, q, M)
-    assert np.allclose(_apply(L["forearm"], [0, 0.5, 0]), [0.01, 0.02, 0.0] + 0.5 * arm.kinematics.fk(q), atol=1e-12)
+    sc.update(slave_q=Q_POSE, master_q=q)
+    tip = _world(vis, master.path("tip"))[:3, 3]
+    assert np.allclose(tip, [0.01, 0.02, 0.0] + 0.5 * sc.arms.model.kinematics.fk(q), atol=1e-12)
+    radial = lambda arm: np.linalg.norm(vis.transforms[arm.path("lower_arm")][:3, 0])
+    assert radial(master) == pytest.approx(1.5 * radial(sc.arms.slave))
+    assert vis.objects[master.path("lower_arm")][1].opacity == pytest.approx(0.25)
+
+
+def test_the_package_exports_resolve():
+    """Every public name of teleop.viewer (imported on first use) resolves, and no other."""
+    assert sorted(V.__all__) == sorted(V._EXPORTS)
+    assert all(getattr(V, name) is not None for name in V.__all__)
+    with pytest.raises(AttributeError, match="link_transforms"):
+        V.link_transforms  # noqa: B018
 
 
 def test_arrow_head_touches_the_point_and_length_is_scaled():
@@ -135,16 +180,17 @@ def test_scene_update_draws_and_only_sends_changes():
     sc = V.Scene(vis)
     sc.build()
     base = "palpate"
-    assert f"{base}/slave/forearm" in vis.objects and f"{base}/force/estimated/head" in vis.objects
+    tip_path = sc.arms.slave.path("tip")
+    assert sc.arms.slave.path("lower_arm") in vis.objects and f"{base}/force/estimated/head" in vis.objects
     assert vis.props[(f"{base}/force/estimated", "visible")] is False
     assert vis.props[(f"{base}/master", "visible")] is False
     kin = OmniKinematics()
-    out = sc.update(slave_q=Q_POSE, f_est=[0, 0, -1.0])
+    sc.update(slave_q=Q_POSE, f_est=[0, 0, -1.0])
     tip = kin.fk(Q_POSE)
-    assert np.allclose(_apply(vis.transforms[f"{base}/slave/forearm"], [0, 0.5, 0]), tip)
+    assert np.allclose(vis.transforms[tip_path][:3, 3], tip, atol=1e-9)
     assert vis.props[(f"{base}/force/estimated", "visible")] is True
     assert np.allclose(_apply(vis.transforms[f"{base}/force/estimated/head"], [0, 0.5, 0]), tip)
-    assert out["force/true"] is None
+    assert sc.frame(slave_q=Q_POSE, f_est=[0, 0, -1.0])["force/true"] is None
     n = vis.calls
     sc.update(slave_q=Q_POSE, f_est=[0, 0, -1.0])
     assert vis.calls == n, "an unchanged frame must send nothing"
@@ -159,8 +205,8 @@ def test_scene_zones_and_classification_colours():
     sc.build()
     sc.set_scene(SCENE)
     assert np.allclose(sc.mapping, V.mapping_matrix([0.01, 0.02, 0.0], 0.5))
-    geo, mat = vis.objects["palpate/tissue/zones/B"]
-    assert mat.color == V._hex([0.35, 0.45, 0.85])
+    _, mat = vis.objects["palpate/tissue/zones/B"]
+    assert mat.color == V.hex_color([0.35, 0.45, 0.85])
     assert np.allclose(vis.transforms["palpate/tissue/zones/B"][:3, 3], [0.18, 0.0, 0.03 + 0.0005])
     top = _apply(vis.transforms["palpate/tissue/surface"], [0, 0, sc.style.surface_thickness / 2])  # top face centre
     assert top[2] == pytest.approx(0.03)
@@ -171,8 +217,8 @@ def test_scene_zones_and_classification_colours():
         {"id": "zone-3", "label": "?", "position": [0.2, 0.0, 0.03], "class": "unknown", "probabilities": {}},
     ]}
     sc.update(slave_q=Q_POSE, zones=listing)
-    ring = lambda z: vis.objects[f"palpate/classes/{z}/ring"][1].color  # noqa: E731
-    assert ring("zone-1") == V._hex([0.95, 0.85, 0.35])      # a scene material: its colour
+    ring = lambda z: vis.objects[f"palpate/classes/{z}/ring"][1].color
+    assert ring("zone-1") == V.hex_color([0.95, 0.85, 0.35])  # a scene material: its colour
     assert ring("zone-2") == V.class_color("EF30_0T")        # not in the scene: fixed palette colour
     assert ring("zone-2") in V.CLASS_PALETTE
     assert ring("zone-3") == 0x333333
@@ -184,6 +230,33 @@ def test_scene_zones_and_classification_colours():
     assert "palpate/classes/zone-2" in vis.deleted and "palpate/classes/zone-3" in vis.deleted
     with pytest.raises(ValueError, match="schema_version 1"):
         sc.set_scene({"zones": []})
+
+
+def test_a_scene_without_a_surface_point_uses_the_default_one():
+    """No "surface" in the sim/scene reply: the slab's top face is on DEFAULT_SURFACE_POINT (1e-12 m)."""
+    from device.tissue.laws import DEFAULT_SURFACE_POINT
+
+    vis = FakeVis()
+    sc = V.Scene(vis)
+    sc.set_scene({"schema_version": 1, "zones": []})
+    top = _apply(vis.transforms["palpate/tissue/surface"], [0, 0, sc.style.surface_thickness / 2])
+    assert np.allclose(top, DEFAULT_SURFACE_POINT, atol=1e-12)
+
+
+def test_session_feed_drops_stale_forces_but_keeps_the_last_pose():
+    """A force older than STALE_AFTER is not drawn; the arm keeps its last q however old."""
+    from teleop.viewer.state import STALE_AFTER, SessionFeed
+
+    feed = SessionFeed("stale")
+    feed.inboxes["slave/state"].on_bytes(P.encode(P.MsgType.SLAVE_STATE, 1, 0.0, np.r_[Q_POSE, np.zeros(4)]))
+    feed.inboxes["slave/estimate"].on_bytes(
+        P.encode(P.MsgType.ESTIMATE, 1, 0.0, np.r_[0.0, 0.0, -1.2, np.zeros(9), 0, 0, Q_POSE, np.zeros(3)]))
+    _, rx = feed.inboxes["slave/estimate"].latest()
+    now = feed.snapshot(rx + 0.5 * STALE_AFTER)
+    assert np.allclose(now.slave_q, Q_POSE) and np.allclose(now.f_est, [0, 0, -1.2]) and now.master_q is None
+    later = feed.snapshot(rx + 2 * STALE_AFTER)
+    assert np.allclose(later.slave_q, Q_POSE) and later.f_est is None
+    assert feed.received() == {"slave/state": 1, "master/state": 0, "slave/estimate": 1, "sim/truth": 0}
 
 
 # ---------------------------------------------------------------- the live loop over Zenoh
@@ -236,9 +309,9 @@ def test_live_viewer_follows_a_session():
     assert 25 <= s.frames <= 55, f"{s.frames} frames in ~2.5 s at 20 Hz"
     assert s.received["slave/state"] > 100
     tip = kin.fk(Q_POSE)
-    assert np.allclose(_apply(vis.transforms["palpate/slave/forearm"], [0, 0.5, 0]), tip)
-    assert np.allclose(_apply(vis.transforms["palpate/master/forearm"], [0, 0.5, 0]),
-                       np.array([0.01, 0.02, 0.0]) + 0.5 * kin.fk(q_m))
+    assert np.allclose(vis.transforms["palpate/slave/visuals/tip_0"][:3, 3], tip, atol=1e-9)
+    assert np.allclose(_world(vis, "palpate/master/visuals/tip_0")[:3, 3],
+                       np.array([0.01, 0.02, 0.0]) + 0.5 * kin.fk(q_m), atol=1e-9)
     assert vis.props[("palpate/force/estimated", "visible")] and vis.props[("palpate/force/true", "visible")]
     assert "palpate/tissue/zones/A" in vis.objects and "palpate/classes/zone-1/ring" in vis.objects
 
@@ -246,7 +319,6 @@ def test_live_viewer_follows_a_session():
 def test_view_cli_prints_the_url_and_cleans_up():
     """`palpate view --duration` serves the page, then exits 0 and takes its meshcat server down."""
     import sys
-    from pathlib import Path
 
     from teleop.transport.session import free_port
 
@@ -259,7 +331,7 @@ def test_view_cli_prints_the_url_and_cleans_up():
         assert url.startswith("http://127.0.0.1:") and url.endswith("/static/"), url
         page = urllib.request.urlopen(url, timeout=5).read().decode()
         assert "MeshCat.Viewer" in page
-        out, err = proc.communicate(timeout=30)
+        _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -443,7 +515,7 @@ def test_browser_shows_the_arm_and_the_force_arrow(tmp_path):
              "--window-size=800,600", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, start_new_session=True)
         port_file = os.path.join(profile, "DevToolsActivePort")
-        port = _wait(lambda: os.path.exists(port_file) and open(port_file).read().split()[0], 15, "Chromium's DevTools port")
+        port = _wait(lambda: os.path.exists(port_file) and Path(port_file).read_text().split()[0], 15, "Chromium's DevTools port")
         pages = _wait(lambda: [t for t in json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=2))
                                if t.get("type") == "page"], 10, "a page target")
         dt = _DevTools(pages[0]["webSocketDebuggerUrl"])
@@ -451,13 +523,14 @@ def test_browser_shows_the_arm_and_the_force_arrow(tmp_path):
         dt.call("Page.navigate", url=server.web_url)
         webgl = _wait(lambda: dt.js("typeof viewer !== 'undefined' && !!viewer.renderer.getContext()"), 15, "the meshcat viewer")
         assert webgl, "the meshcat page has no WebGL context"
-        expect = V.link_transforms(scene.arm, Q_POSE)["forearm"]
+        forearm = scene.arms.slave.path("lower_arm")
+        expect = scene.arms.slave.placements(Q_POSE)[forearm]
 
         def placed(path, M):  # the page's node holds a mesh and exactly the transform sent (column-major)
             n = _node(dt, path)
             return bool(n and n["mesh"] and np.allclose(np.array(n["matrix"]).reshape(4, 4).T, M, atol=1e-6))
 
-        _wait(lambda: placed("palpate/slave/forearm", expect), 10, "the posed arm in the page's scene tree")
+        _wait(lambda: placed(forearm, expect), 10, "the posed arm in the page's scene tree")
         frame = "new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r(true))))"
         dt.js(frame)
         before = dt.screenshot()
