@@ -9,13 +9,17 @@ library
     :class:`TissueLibrary`: per-class statistics with provenance, JSON I/O.
 zones
     :func:`compare_zones`: do two palpated zones differ?
-phantoms
-    Loading of phantom compression curves / palpate recordings and the
-    phantom identification–classification check.
+registry
+    :class:`~classification.registry.ZoneRegistry`: the zones palpated so
+    far — identify a press, classify it, its novelty, compare it with the
+    previous and the labelled zones, the zone entry.  Import it from
+    ``classification.registry`` (it loads the identification code).
 plots
     Confusion matrices and parameter distributions (matplotlib, Agg).
-cli
-    ``palpate identify | train | classify | phantoms`` subcommands.
+
+The phantom study is in teleop.experiments.phantoms and the
+``palpate identify | train | classify | phantoms`` commands in
+teleop.cli.classification.
 """
 
 from classification.bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier

@@ -1,4 +1,4 @@
-"""The zone worker: identification, classification and zone comparison in a child process."""
+"""The zone worker: the zone registry (classification.registry, tested in-process in test_registry.py) in a child process."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def worker():
 def test_identifies_classifies_and_compares_zones(worker):
     rng = np.random.default_rng(11)
     reply, data, event = worker.identify(spring_press(300.0, 2.0, 0.03, rng), "A", [0.2, 0.0, 0.05], 1.0, [0.0, 0.0, -1.0])
-    assert reply["ok"] and json.loads(data) == reply
+    assert reply["ok"] and reply["schema_version"] == 1 and json.loads(data) == reply
     zone = reply["zone"]
     assert zone["id"] == "zone-1" and zone["label"] == "A" and zone["differs_from_previous"] is None
     assert zone["linear"]["params"]["k_l"] == pytest.approx(300.0, rel=0.01)     # N/m
@@ -46,7 +46,7 @@ def test_identifies_classifies_and_compares_zones(worker):
     assert z2["id"] == "zone-2" and z2["differs_from_previous"]["zone"] == "zone-1"
     assert "A" in z2["compared_with_named"]                       # compared with every labelled zone
     doc = worker.compare("A", "zone-2")                           # by label or by id
-    assert doc["a"] == "zone-1" and doc["b"] == "zone-2"
+    assert doc["schema_version"] == 1 and doc["a"] == "zone-1" and doc["b"] == "zone-2"
     with pytest.raises(KeyError, match="unknown zone 'nowhere'"):
         worker.compare("A", "nowhere")
 
@@ -55,7 +55,8 @@ def test_an_aborted_palpation_is_a_clear_error_reply_and_a_fault_event(worker):
     rng = np.random.default_rng(12)
     reply, data, event = worker.identify(spring_press(300.0, 2.0, 0.03, rng, ok=False), None, [0, 0, 0], 3.0, [0, 0, -1])
     assert not reply["ok"] and "palpation aborted: test abort" in reply["error"]
-    assert json.loads(event)["type"] == "fault"
+    assert reply["palpation"]["abort_reason"] == "test abort" and json.loads(data) == reply
+    assert json.loads(event)["type"] == "fault" and json.loads(event)["schema_version"] == 1
 
 
 def test_a_bad_library_fails_at_start_and_a_closed_worker_says_so(tmp_path):

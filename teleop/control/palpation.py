@@ -4,38 +4,41 @@ A state machine stepped once per control period by whoever owns the loop
 (the experiment runner in lockstep, the slave process in real time)::
 
     routine = Palpation(model, dt, PalpationConfig())
-    routine.start(t, q, est)
+    routine.start(t, q)
     while not routine.finished:
         est = observer.update(q, tau_prev)
         tau = routine.step(t, q, est)          # write tau to the device
     result = routine.result()                  # data + abort reason, if any
     ident = identify_palpation(result)         # both models, off the control loop
 
-Phases:
+Phases (defaults of :class:`PalpationConfig` in brackets):
 
 1. APPROACH — a Cartesian PD setpoint moves from the start along n at
-   ``approach_speed``.  Contact is detected when the *estimated* normal force
-   nᵀF̂_e exceeds ``contact_threshold`` (0.1 N, about five times the FTO's
-   RMS noise with quantised encoders in free motion) on ``contact_debounce``
-   consecutive samples; x0 is the normal position at the first of them.
-   No contact within ``approach_max`` → abort.
+   ``approach_speed`` (5 mm/s).  Contact is detected when the *estimated*
+   normal force nᵀF̂_e exceeds ``contact_threshold`` (0.05 N; the FTO's
+   free-motion noise with quantised encoders is about 15 mN RMS, so the
+   threshold is about 3σ above it) on ``contact_debounce`` (5) consecutive
+   samples; x0 is the normal position at the first of them.  No contact
+   within ``approach_max`` (20 mm) of travel → abort.
 2. PRESS — eq 18 tracks F_d(t − t_contact) (eq 22 by default) for
-   ``duration`` s, holding the lateral position where contact happened.
-   The first ``transient`` s are kept in the record but not identified.
-3. RETRACT — a PD setpoint moves to ``retract_distance`` (5 mm) beyond the
-   start point, away from the tissue, at ``retract_speed``.
+   ``duration`` (3 s), holding the lateral position where contact happened.
+   The first ``transient`` (1 s) is kept in the record but not identified.
+3. RETRACT — a PD setpoint moves at ``retract_speed`` (10 mm/s) to
+   ``retract_distance`` (5 mm) beyond the start point, away from the
+   tissue; the routine is finished when the tip is within 0.5 mm of it.
 
 Safety, checked every cycle during APPROACH and PRESS; any breach aborts
 and retracts, and the reason is reported:
 
-* estimated normal force above ``force_limit`` (1.5 N by default),
+* estimated normal force above ``force_limit`` (1.5 N),
 * estimated force magnitude above the device's 3.3 N,
-* indentation x − x0 beyond ``max_indentation`` (the tissue gave way or moved off),
-* a surface stiffer than ``max_stiffness`` (2.5 N/mm, three times the stiffest
-  phantom in the library): more than half the force limit at an indentation
-  below F / max_stiffness.  On such a surface the estimate, smooth at the
-  observer's bandwidth, hides contact-force chatter that the encoders cannot
-  resolve (tens of newtons in simulation on a 1e6 N/m fixture),
+* indentation x − x0 beyond ``max_indentation`` (8 mm: the tissue gave way or moved off),
+* a surface stiffer than ``max_stiffness`` (2.5 N/mm, over three times the
+  stiffest phantom in the library, 0.74 N/mm): more than half the force
+  limit (0.75 N) at an indentation below F / max_stiffness.  On such a
+  surface the estimate, smooth at the observer's bandwidth, hides
+  contact-force chatter that the encoders cannot resolve (tens of newtons
+  in simulation on a 1e6 N/m fixture),
 * an unreliable estimate (flags DIVERGED, NONFINITE_INPUT, SINGULAR_J).
 
 Independently of any estimate, the commanded normal force is clamped to
@@ -52,7 +55,7 @@ from typing import Callable
 import numpy as np
 
 from device.backends.base import OMNI_FORCE_LIMIT
-from device.errors import ConfigError
+from device.errors import ConfigError, IdentificationError
 from device.models.interface import RobotModel
 from estimation.observers.interface import Estimate, Flags
 from estimation.profiles import paper_profile
@@ -320,6 +323,9 @@ class Palpation:
 def identify_palpation(result: PalpationResult, x0: str | float = "contact", force: np.ndarray | None = None) -> dict:
     """Identify the linear and cubic models (eqs 15–17) from a palpation record.
 
+    The record's arrays go to :func:`estimation.identification.identify_press`,
+    with the detected contact point and the transient to discard.
+
     Parameters
     ----------
     result : PalpationResult
@@ -342,16 +348,10 @@ def identify_palpation(result: PalpationResult, x0: str | float = "contact", for
     dict with "linear" and "cubic" :class:`estimation.identification.IdentificationResult`.
     Raises IdentificationError when the data cannot identify them.
     """
-    from device.errors import IdentificationError
-    from estimation.identification import identify
+    from estimation.identification import identify_press   # here: scipy.optimize is not for the control processes
 
     if not result.ok:
         raise IdentificationError(f"the palpation did not complete: {result.abort_reason}")
     r = result.record
     f = r["f"] if force is None else np.asarray(force, dtype=float)
-    kw = dict(t=r["t"], discard=result.transient)
-    if x0 == "linear-fit":
-        lin = identify(r["x"], r["v"], f, "linear", x0="fit", **kw)
-        return {"linear": lin, "cubic": identify(r["x"], r["v"], f, "cubic", x0=lin.x0, **kw)}
-    x0_arg = result.x0 if x0 == "contact" else x0
-    return {name: identify(r["x"], r["v"], f, name, x0=x0_arg, **kw) for name in ("linear", "cubic")}
+    return identify_press(r["t"], r["x"], r["v"], f, contact_x0=result.x0, discard=result.transient, x0=x0)

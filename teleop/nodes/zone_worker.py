@@ -1,9 +1,9 @@
-"""The slave's zone registry, run in a child process so the control loop never shares its GIL with it.
+"""The slave's zone worker: a :class:`classification.registry.ZoneRegistry` in a child process.
 
-:class:`ZoneRegistry` holds the zones explored so far: each identification
-(both models, from :func:`teleop.control.palpation.identify_palpation`), its class
-from the tissue library's Gaussian naive Bayes classifier, and its
-comparison with the previous zone and with every labelled one.
+The registry (classification.registry) holds the zones explored so far:
+each identification (both models), its class from the tissue library's
+Gaussian naive Bayes classifier, and its comparison with the previous zone
+and with every labelled one.  This module is only the plumbing around it.
 
 :class:`ZoneWorker` runs a ZoneRegistry in a child process (spawned, at
 normal scheduling priority, below the real-time loops) and talks to it over
@@ -22,115 +22,40 @@ import logging
 import multiprocessing
 import threading
 import time
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from device.errors import IdentificationError, PalpateError
+
+from teleop.transport.query import error_doc, reply_doc
+
+if TYPE_CHECKING:
+    from classification.registry import ZoneRegistry
+    from teleop.control.palpation import PalpationResult
 
 log = logging.getLogger("palpate.zones")
 
 
-class ZoneRegistry:
-    """The zones explored so far: identification results, classes and comparisons.
-
-    Used by one thread (the zone worker process serves its requests in turn).
-    """
-
-    def __init__(self, library_path: str | None = None) -> None:
-        from importlib import resources
-
-        from classification.library import TissueLibrary
-
-        path = library_path or str(resources.files("classification") / "data" / "tissue_library.json")
-        self.library = TissueLibrary.load(path)
-        self.library_path = path
-        self.features = [f for f in ("k_l", "k_nl") if f in self.library.feature_names]
-        self.classifier = self.library.to_classifier(kind="naive", features=self.features, unknown_threshold=1e-3)
-        self.zones: list[dict] = []
-        self._results: dict[str, tuple] = {}
-
-    def add(self, ident: dict, label: str | None, position, palpation_summary: dict, t: float) -> dict:
-        """Register an identification (dict of IdentificationResult) and build the reply."""
-        from classification.zones import compare_zones
-
-        lin, cub = ident["linear"], ident["cubic"]
-        x = np.array([[lin.theta[0] if f == "k_l" else cub.theta[0] for f in self.features]])
-        proba = self.classifier.predict_proba(x)[0]
-        cls = str(self.classifier.predict(x)[0])          # "unknown" when no class explains the estimate
-        likely = str(self.classifier.classes_[int(np.argmax(proba))])
-        novelty = float(np.max(self.classifier.novelty_pvalue(x)))
-        zid = f"zone-{len(self.zones) + 1}"
-        label = label or zid
-        trial = [(lin, cub)]   # one trial whose two models are merged by parameter name
-        previous = self.zones[-1] if self.zones else None
-        differs_prev = None
-        if previous is not None:
-            cmp = compare_zones(trial, self._results[previous["id"]], library=self.library, parameters=self.features)
-            differs_prev = {"zone": previous["id"], "label": previous["label"], **cmp.to_dict()}
-        named = {}  # every earlier zone the operator gave a label to
-        for z in self.zones:
-            if z["label"] != z["id"]:
-                cmp = compare_zones(trial, self._results[z["id"]], library=self.library, parameters=self.features)
-                named.setdefault(z["label"], []).append({"zone": z["id"], **cmp.to_dict()})
-        entry = {
-            "id": zid,
-            "label": label,
-            "t": t,
-            "position": [float(v) for v in position],
-            "class": cls,
-            "most_likely": likely,
-            "novelty_p_value": novelty,
-            "probabilities": {str(c): float(p) for c, p in zip(self.classifier.classes_, proba)},
-            "linear": _fit_dict(lin),
-            "cubic": _fit_dict(cub),
-            "differs_from_previous": differs_prev,
-            "compared_with_named": named,
-            "palpation": palpation_summary,
-        }
-        self.zones.append(entry)
-        self._results[zid] = trial
-        return entry
-
-    def compare(self, a: str, b: str) -> dict:
-        from classification.zones import compare_zones
-
-        ids = {z["id"]: z for z in self.zones} | {z["label"]: z for z in self.zones}
-        if a not in ids or b not in ids:
-            raise KeyError(f"unknown zone {a if a not in ids else b!r}; known: {sorted(ids)}")
-        za, zb = ids[a], ids[b]
-        cmp = compare_zones(self._results[za["id"]], self._results[zb["id"]], library=self.library, parameters=self.features)
-        stat = compare_zones(self._results[za["id"]], self._results[zb["id"]], parameters=self.features)
-        return {"schema_version": 1, "a": za["id"], "b": zb["id"], "library": cmp.to_dict(), "statistical": stat.to_dict()}
-
-
-def _fit_dict(r) -> dict:
-    return {
-        "params": {n: float(v) for n, v in zip(r.parameter_names, r.theta)},
-        "stderr": {n: float(v) for n, v in zip(r.parameter_names, r.stderr)},
-        "table_units": {k: float(v) for k, v in r.as_table_units().items()},
-        "r2": float(r.r2),
-        "residual_rms_N": float(r.residual_rms),
-        "x0_m": None if r.x0 is None else float(r.x0),
-    }
-
-
-def _identify(registry: ZoneRegistry, result, label: str | None, position, t: float, normal: list) -> tuple[dict, bytes, bytes]:
+def _identify(registry: ZoneRegistry, result: PalpationResult, label: str | None, position, t: float,
+              normal: list) -> tuple[dict, bytes, bytes]:
     """Identify, classify and register one palpation: (reply, reply JSON, event JSON)."""
-    from teleop.control.palpation import identify_palpation
-
     try:
         if not result.ok:
             raise IdentificationError(f"palpation aborted: {result.abort_reason}")
-        ident = identify_palpation(result)
-        entry = registry.add(ident, label, position, result.summary(), t)
-        reply = {"schema_version": 1, "ok": True, "zone": entry}
-        event = {"schema_version": 1, "type": "identification", "t": time.monotonic(), "zone": entry, "normal": normal,
-                 "x0": result.x0, "transient": result.transient, "t_contact": result.t_contact,
-                 "t_contact_clock": "slave device time (s)", "record": {k: v.tolist() for k, v in result.record.items()}}
+        entry = registry.add_press(result.record, result.x0, result.transient, label, position, result.summary(), t)
+        reply = reply_doc(ok=True, zone=entry)
+        event = reply_doc(type="identification", t=time.monotonic(), zone=entry, normal=normal,
+                          x0=result.x0, transient=result.transient, t_contact=result.t_contact,
+                          t_contact_clock="slave device time (s)",
+                          record={k: v.tolist() for k, v in result.record.items()})
     except (PalpateError, ValueError) as exc:
-        reply = {"schema_version": 1, "ok": False, "error": str(exc), "palpation": result.summary()}
-        event = {"schema_version": 1, "type": "fault", "t": time.monotonic(), "error": str(exc)}
+        reply = error_doc(str(exc), palpation=result.summary())
+        event = reply_doc(type="fault", t=time.monotonic(), error=str(exc))
     return reply, json.dumps(reply).encode(), json.dumps(event).encode()
+
+
+def _compare(registry: ZoneRegistry, a: str, b: str) -> dict:
+    """The zones comparison reply: :meth:`classification.registry.ZoneRegistry.compare` (KeyError for an unknown zone)."""
+    return reply_doc(**registry.compare(a, b))
 
 
 def serve_zones(conn, library_path: str | None) -> None:
@@ -142,6 +67,8 @@ def serve_zones(conn, library_path: str | None) -> None:
     except (AttributeError, OSError):
         pass
     try:
+        from classification.registry import ZoneRegistry   # here, not in the parent: the slave never needs it
+
         registry = ZoneRegistry(library_path)
     except Exception as exc:  # a bad library: the parent raises it
         conn.send(("error", exc))
@@ -156,7 +83,7 @@ def serve_zones(conn, library_path: str | None) -> None:
             conn.send(("ok", None))
             return
         try:
-            value = _identify(registry, *args) if op == "identify" else registry.compare(*args)
+            value = _identify(registry, *args) if op == "identify" else _compare(registry, *args)
             conn.send(("ok", value))
         except Exception as exc:
             conn.send(("error", exc))
@@ -191,7 +118,7 @@ def _normal_scheduling():
 
 
 class ZoneWorker:
-    """A :class:`ZoneRegistry` in a child process; each call is a pipe round trip (thread-safe).
+    """A :class:`classification.registry.ZoneRegistry` in a child process; each call is a pipe round trip (thread-safe).
 
     Parameters
     ----------
@@ -237,7 +164,8 @@ class ZoneWorker:
         return self._call("identify", result, label, [float(v) for v in position], float(t), [float(v) for v in normal])
 
     def compare(self, a: str, b: str) -> dict:
-        """:meth:`ZoneRegistry.compare` (KeyError for an unknown zone)."""
+        """Compare two zones by id or label: the reply document of
+        :meth:`classification.registry.ZoneRegistry.compare` (KeyError for an unknown zone)."""
         return self._call("compare", a, b)
 
     def close(self, timeout: float = 2.0) -> None:
