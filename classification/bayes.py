@@ -1,4 +1,4 @@
-"""Gaussian Bayes classifiers of tissue parameters (the paper's eqs 19–21).
+"""Gaussian Bayes classifiers of tissue parameters (the paper's eqs 19–21, docs/method.md, eq 19–21).
 
 Each class c_j gets a Gaussian class-conditional density from repeated
 trials (mean μ_j, standard deviation σ_j of each feature a_i),

@@ -8,7 +8,7 @@ pressing record (plain arrays) into a zone entry:
 2. classify the stiffnesses (k_l, k_nl) with the tissue library's Gaussian
    naive Bayes classifier (eqs 19–21, :mod:`classification.bayes`):
    posterior probabilities, the maximum-posterior class ("unknown" when no
-   class explains the estimate, density below 1e-3 of its peak), and the
+   class explains the estimate: predictive p-value below 1e-3), and the
    novelty p-value;
 3. compare the zone with the previous one and with every zone the operator
    labelled (:func:`classification.zones.compare_zones`, library rule).
@@ -33,7 +33,7 @@ from classification.zones import compare_zones
 
 __all__ = ["STIFFNESS_FEATURES", "UNKNOWN_THRESHOLD", "ZoneRegistry", "classification_fields", "default_library_path", "fit_summary"]
 
-#: Relative class density below which a zone is "unknown" (the classifier's ``unknown_threshold``).
+#: Predictive p-value of the best class below which a zone is "unknown" (the classifier's ``unknown_threshold``).
 UNKNOWN_THRESHOLD = 1e-3
 #: Library features the registry classifies on, when the library has them (N/m, N/m³).
 STIFFNESS_FEATURES = ("k_l", "k_nl")

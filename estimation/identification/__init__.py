@@ -1,6 +1,6 @@
 """Least-squares identification of tissue models linear in their parameters.
 
-The paper's eqs 15–17 (docs/method.md, "Identification"; user guide
+The paper's eqs 15–17 (docs/method.md, eq 15–17; user guide
 docs/identification.md): stack one regressor row per sample,
 
     Y θ = f,        θ̂ = (Yᵀ Y)⁻¹ Yᵀ f                                    (17)

@@ -1,6 +1,6 @@
 """Batch least squares (eq 17), its standard errors, and the excitation checks.
 
-Stack one regressor row per fitted sample (docs/method.md, "Identification"):
+Stack one regressor row per fitted sample (docs/method.md, eq 17):
 
     Y θ = f,        θ̂ = (Yᵀ Y)⁻¹ Yᵀ f                                    (17)
 

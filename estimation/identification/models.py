@@ -1,6 +1,6 @@
 """Tissue models linear in their parameters, ``f = Y(δ, v) θ``, and their regressors.
 
-The paper's eqs 15 and 16 (docs/method.md, "Identification"): the linear
+The paper's eqs 15 and 16 (docs/method.md, eq 15–16): the linear
 (Kelvin–Voigt) model has the regressor row ``[δ, v]``, the cubic one
 ``[δ³, v]``, where ``δ = x − x0`` is the indentation (m) and ``v`` the tip
 velocity (m/s).  Any model linear in its parameters is identified the same

@@ -1,7 +1,7 @@
 """Recursive least squares with exponential forgetting λ.
 
 :class:`RecursiveLeastSquares` and the pure :func:`rls_update` implement the
-textbook recursion (docs/method.md, "Identification"); with λ = 1 and a
+textbook recursion (docs/method.md, eq 17); with λ = 1 and a
 diffuse prior it converges to the batch solution (17)
 (:func:`~estimation.identification.least_squares`).
 """
