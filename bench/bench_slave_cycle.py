@@ -1,7 +1,7 @@
 """The slave's cycle compute (decode, FTO, control, encode) without Zenoh or other processes.
 
 The live slave's code (teleop.nodes.slave.Slave: deferred master inbox, observer
-update, mode law, encode of the two stream messages), fed with encoded
+update, the mode machine's law (teleop.control.modes), encode of the two stream messages), fed with encoded
 master states, on the simulated Omni in lockstep, through the modes a
 session spends its time in: TELEOP above the phantom, then an identify
 request that runs the whole palpation (approach, press, retract) and the
@@ -22,13 +22,13 @@ import argparse
 import time
 
 import numpy as np
-
 from common import machine
-from device.models.by_name import make_model
+
 from device.backends.sim import SimConfig, SimulatedOmni
-from teleop.transport import protocol as P
+from device.models.by_name import make_model
 from device.tissue.phantoms import get_phantom
 from teleop.nodes.slave import Slave, SlaveConfig
+from teleop.transport import protocol as P
 
 
 class NullPublisher:
@@ -154,7 +154,8 @@ def main() -> None:
             print(line(mode, t))
         print(line("all", [x for t in times.values() for x in t]))
         print(f"  of which decode: p50 {decode['p50']:.1f} µs  p99 {decode['p99']:.1f}; "
-              f"identifications {slave.stats['identifications']}, aborted {slave.stats['aborted_palpations']}")
+              f"identifications {slave.stats['identifications']}, "
+              f"aborted {slave.machine.stats['aborted_palpations'] + slave.stats['failed_identifications']}")
 
 
 if __name__ == "__main__":

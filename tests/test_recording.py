@@ -267,9 +267,12 @@ def test_replay_republishes_with_the_original_timing(live_recording):
     assert summary.messages == sum(len(s) for n, s in rec.streams.items() if n not in (ZONES_STREAM, ALIVE_STREAM))
     seqs = [P.decode(d).seq for _, d in got[key]]
     assert seqs == sorted(seqs) == list(st.seq)
-    rec_span = st.log_time[-1] - st.log_time[0]
+    # the pacing, measured between the 10th and the 90th percentile samples: the first ones can arrive
+    # bunched while the link comes up, which says nothing about the replay's timing
+    i, j = len(st) // 10, len(st) - 1 - len(st) // 10
+    rec_span = st.log_time[j] - st.log_time[i]
     rx = [t for t, _ in got[key]]
-    assert abs((rx[-1] - rx[0]) - rec_span / 3.0) <= 0.35 * rec_span / 3.0
+    assert abs((rx[j] - rx[i]) - rec_span / 3.0) <= 0.35 * rec_span / 3.0
     events = [json.loads(d) for _, d in got[f"palpate/{session}/slave/events"]]
     assert [e["type"] for e in events] == ["mode", "identification"]
 

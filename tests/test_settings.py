@@ -11,6 +11,7 @@ from device.errors import ConfigError
 from device.settings import Settings, add_settings, setting, settings_from_args
 from teleop.nodes.master import MasterConfig
 from teleop.nodes.operator import OperatorConfig
+from teleop.control.modes import SlaveConfig
 from teleop.nodes.process import LoopOptions
 
 
@@ -32,7 +33,7 @@ def parse(cls, argv):
     return settings_from_args(cls, p.parse_args(argv))
 
 
-@pytest.mark.parametrize("cls", [Demo, MasterConfig, LoopOptions, OperatorConfig])
+@pytest.mark.parametrize("cls", [Demo, MasterConfig, LoopOptions, OperatorConfig, SlaveConfig])
 def test_no_options_give_the_dataclass_defaults(cls):
     assert parse(cls, []) == cls()
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from teleop.control.watchdog import Watchdog
+from teleop.control.watchdog import TripKind, Watchdog
 
 
 def run(wd: Watchdog, rx_times, until: float, gaps=lambda t: 0, dt: float = 1e-3):
@@ -20,12 +20,12 @@ def test_arms_only_after_a_healthy_stream_and_trips_within_timeout_plus_confirm(
     wd = Watchdog(timeout=0.015, confirm=0.002, arm_after=0.5)
     silence_at = 1.0
     tripped = run(wd, lambda t: min(t, silence_at), until=2.0)
-    assert wd.tripped and "no sample" in wd.reason
+    assert wd.tripped and wd.kind is TripKind.SILENT and "no sample" in wd.reason
     # sampled at 1 kHz: the first check past 15 ms is at 16 ms, confirmed 2 ms later: 18 ms, within 20 ms
     assert 0.015 + 0.002 - 1e-9 <= tripped - silence_at <= 0.015 + 0.002 + 0.002 + 1e-9
     wd2 = Watchdog(arm_after=0.5)
     assert run(wd2, lambda t: t if t < 0.3 else 0.3, until=1.0) is None   # silent before arming: no trip
-    assert not wd2.armed
+    assert not wd2.armed and wd2.kind is TripKind.NONE
 
 
 def test_a_hiccup_of_the_receiver_is_not_taken_for_silence():
@@ -42,8 +42,8 @@ def test_a_hiccup_of_the_receiver_is_not_taken_for_silence():
 def test_lost_samples_trip_and_trips_are_latched_until_rearm():
     wd = Watchdog(max_gap=20, arm_after=0.1)
     tripped = run(wd, lambda t: t, until=1.0, gaps=lambda t: 0 if t < 0.5 else 25)
-    assert tripped is not None and "lost" in wd.reason
+    assert tripped is not None and wd.kind is TripKind.SAMPLES_LOST and "25 samples lost" in wd.reason
     assert not wd.check(tripped + 0.1, tripped + 0.1, 25)   # fresh samples do not clear it
     wd.rearm(2.0, 25)
-    assert wd.check(2.001, 2.001, 25) and not wd.tripped and wd.trips == 1
+    assert wd.check(2.001, 2.001, 25) and not wd.tripped and wd.trips == 1 and wd.kind is TripKind.NONE and wd.reason == ""
     assert not math.isnan(wd.timeout)

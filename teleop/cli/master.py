@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from teleop.cli.options import add_settings, settings_from_args
-from teleop.nodes.master import MasterConfig, main
+from teleop.nodes.master import MasterConfig, MasterProcess, main
 from teleop.nodes.process import add_loop_arguments, loop_options
 from teleop.transport.session import add_zenoh_arguments, options_from_args
 
@@ -18,5 +18,5 @@ def add_master_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_master(args: argparse.Namespace) -> int:
     loop = loop_options(args)
-    config = settings_from_args(MasterConfig, args, dt=loop.dt)
-    return main(options_from_args(args), args.session, config, loop)
+    master = settings_from_args(MasterConfig, args, dt=loop.dt)
+    return main(MasterProcess(master=master, loop=loop, zenoh=options_from_args(args), session=args.session))

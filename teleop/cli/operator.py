@@ -6,7 +6,7 @@ import argparse
 import logging
 
 from teleop.cli.options import add_settings, settings_from_args
-from teleop.nodes.operator import OperatorConfig, main
+from teleop.nodes.operator import OperatorConfig, OperatorProcess, main
 from teleop.transport.session import add_zenoh_arguments, options_from_args
 
 
@@ -18,4 +18,4 @@ def add_operator_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_operator(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return main(options_from_args(args), args.session, settings_from_args(OperatorConfig, args))
+    return main(OperatorProcess(settings_from_args(OperatorConfig, args), options_from_args(args), args.session))

@@ -16,8 +16,12 @@ observer; nothing here sees a sensor or the simulator's truth.
 
 Safety clamps that do not depend on the estimate's quality: the commanded
 normal force is clipped to [−limit, limit] (default 1.5 N, the palpation
-limit), the whole commanded tip force to the device's absolute 3.3 N, and the
-integrator is clamped (anti-windup) so it cannot demand more than the limit.
+limit), the whole commanded tip force to the device's absolute 3.3 N
+(teleop.control.tracking.clamp_force_floats), and the integrator is clamped
+(anti-windup) so it cannot demand more than the limit.
+
+The Cartesian PD of the approach and retract is the one tracking law,
+teleop.control.tracking.CartesianPD.
 """
 
 from __future__ import annotations
@@ -30,6 +34,9 @@ import numpy as np
 from device.backends.base import OMNI_FORCE_LIMIT
 from device.errors import ConfigError
 from device.models.interface import RobotModel
+
+# the clamps and the Jᵀ map are shared with the tracking law; CartesianPD is re-exported for its users
+from teleop.control.tracking import CartesianPD, clamp_force, clamp_force_floats, jacobian_transpose_torque  # noqa: F401
 
 
 @dataclass(frozen=True)
@@ -65,44 +72,6 @@ class ForceControlConfig:
             raise ConfigError(
                 f"need 0 < force_limit ({self.force_limit}) ≤ absolute_limit ({self.absolute_limit}) ≤ {OMNI_FORCE_LIMIT} N"
             )
-
-
-def clamp_force(f: np.ndarray, n: np.ndarray, normal_limit: float, absolute_limit: float) -> np.ndarray:
-    """Clip the normal component to ±normal_limit and the norm to absolute_limit (N); f, n: (3,)."""
-    f, _ = clamp_force_floats(np.asarray(f, dtype=float).tolist(), np.asarray(n, dtype=float).tolist(), normal_limit, absolute_limit)
-    return np.array(f)
-
-
-def clamp_force_floats(f, n, normal_limit: float, absolute_limit: float) -> tuple[tuple[float, float, float], bool]:
-    """:func:`clamp_force` on three floats (the control loops' form): (clamped f, whether it changed)."""
-    f0, f1, f2 = f
-    n0, n1, n2 = n
-    fn = n0 * f0 + n1 * f1 + n2 * f2                       # normal component nᵀf
-    clamped = False
-    if abs(fn) > normal_limit:
-        d = math.copysign(normal_limit, fn) - fn           # f ← f + n (±limit − nᵀf)
-        f0, f1, f2 = f0 + n0 * d, f1 + n1 * d, f2 + n2 * d
-        clamped = True
-    norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-    if norm > absolute_limit:
-        s = absolute_limit / norm                          # f ← f · limit / ‖f‖
-        f0, f1, f2 = f0 * s, f1 * s, f2 * s
-        clamped = True
-    return (f0, f1, f2), clamped
-
-
-def jacobian_transpose_torque(J, f, g=None) -> np.ndarray:
-    """τ = Jᵀ f (+ g), N·m, (3,).
-
-    ``J``: three row sequences (as :meth:`device.models.kinematics.OmniKinematics.fk_and_J_floats`
-    returns), m/rad; ``f``: three floats, N; ``g``: gravity torque, three floats or None.
-    """
-    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J
-    f0, f1, f2 = f
-    g0, g1, g2 = (0.0, 0.0, 0.0) if g is None else g
-    return np.array([g0 + j00 * f0 + j10 * f1 + j20 * f2,
-                     g1 + j01 * f0 + j11 * f1 + j21 * f2,
-                     g2 + j02 * f0 + j12 * f1 + j22 * f2])
 
 
 class ForceController:
@@ -164,30 +133,3 @@ class ForceController:
                                       c.force_limit, c.absolute_limit)
         g = self.model.g(q).tolist() if c.gravity_compensation else None
         return jacobian_transpose_torque(J, f_cmd, g), np.array(f_cmd)
-
-
-class CartesianPD:
-    """τ = g(q) + Jᵀ [K (p_d − p) + D (v_d − v̂)] with the force clamped (approach, retract, tracking)."""
-
-    def __init__(self, model: RobotModel, stiffness: float = 200.0, damping: float = 3.0, absolute_limit: float = OMNI_FORCE_LIMIT):
-        if not (stiffness >= 0 and damping >= 0 and 0 < absolute_limit <= OMNI_FORCE_LIMIT):
-            raise ConfigError("CartesianPD needs stiffness ≥ 0, damping ≥ 0 and 0 < absolute_limit ≤ 3.3 N")
-        self.model = model
-        self.k, self.d, self.limit = float(stiffness), float(damping), float(absolute_limit)
-
-    def torque(self, q, v_hat, p_desired, v_desired=None) -> tuple[np.ndarray, np.ndarray]:
-        """(τ, F): joint torque N·m and the commanded tip force N (norm clamped).
-
-        ``p_desired``, ``v_desired`` (optional): three floats or (3,) arrays, m and m/s.
-        """
-        p, J = self.model.kinematics.fk_and_J_floats(q)
-        d0, d1, d2 = p_desired.tolist() if isinstance(p_desired, np.ndarray) else p_desired
-        w0, w1, w2 = (0.0, 0.0, 0.0) if v_desired is None else (v_desired.tolist() if isinstance(v_desired, np.ndarray) else v_desired)
-        v0, v1, v2 = v_hat.tolist()
-        k, d = self.k, self.d
-        f0, f1, f2 = k * (d0 - p[0]) + d * (w0 - v0), k * (d1 - p[1]) + d * (w1 - v1), k * (d2 - p[2]) + d * (w2 - v2)
-        norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-        if norm > self.limit:
-            s = self.limit / norm
-            f0, f1, f2 = f0 * s, f1 * s, f2 * s
-        return jacobian_transpose_torque(J, (f0, f1, f2), self.model.g(q).tolist()), np.array([f0, f1, f2])

@@ -14,17 +14,30 @@ silence is therefore acted on after timeout + confirm (+ one loop period,
 + up to one more when the loop stamps a sample as it takes it from a
 polled subscriber): 14 + 2 + 2 = 18 ms by default.  Only ``rearm()`` clears
 a trip.
+
+Why it tripped is :attr:`Watchdog.kind` (a :class:`TripKind`: the peer went
+silent, or samples were lost), for the caller to act on; :attr:`Watchdog.reason`
+is the same in words, with the measured figures, for events and logs.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 
 
+class TripKind(enum.Enum):
+    """Why the watchdog tripped."""
+
+    NONE = "none"                   # healthy (or not armed yet)
+    SILENT = "silent"               # no sample for longer than the timeout, confirmed
+    SAMPLES_LOST = "samples lost"   # more than max_gap samples lost between two checks
+
+
 @dataclass
 class Watchdog:
-    """Latched watchdog (times in s, monotonic clock).
+    """Latched watchdog (times in s, on the clock of the receive times; the caller passes ``now``).
 
     Attributes
     ----------
@@ -36,6 +49,10 @@ class Watchdog:
     arm_after : the link counts as established, and the watchdog arms, once
         samples have kept arriving (each younger than ``timeout``) for this
         long — so a peer's start-up hiccups do not trip it
+    confirm : a silence must still be there this long after it was first
+        seen before it trips (module docstring)
+    kind, reason : why the watchdog tripped (:class:`TripKind`) and the same
+        in words (``""`` while healthy)
     """
 
     timeout: float = 0.014
@@ -45,6 +62,7 @@ class Watchdog:
 
     def __post_init__(self):
         self.tripped = False
+        self.kind = TripKind.NONE
         self.reason = ""
         self.trips = 0
         self._last_gaps = 0
@@ -56,11 +74,13 @@ class Watchdog:
         """Start watching (first sample seen, or explicit re-arm)."""
         self.armed = True
         self.tripped = False
+        self.kind = TripKind.NONE
         self.reason = ""
         self._suspect = None
         self._last_gaps = gaps
 
     def rearm(self, now: float, gaps: int = 0) -> None:
+        """Clear a trip and watch again (``gaps``: the inbox's running count of lost samples now)."""
         self.arm(now, gaps)
 
     def check(self, now: float, rx_time: float, gaps: int) -> bool:
@@ -80,7 +100,7 @@ class Watchdog:
             if self._suspect is None:
                 self._suspect = now
             if now - self._suspect >= self.confirm:
-                self._trip(f"no sample for {age * 1e3:.1f} ms (timeout {self.timeout * 1e3:.0f} ms, "
+                self._trip(TripKind.SILENT, f"no sample for {age * 1e3:.1f} ms (timeout {self.timeout * 1e3:.0f} ms, "
                            f"confirmed after {self.confirm * 1e3:.0f} ms)")
                 return False
             return True
@@ -88,11 +108,12 @@ class Watchdog:
         lost = gaps - self._last_gaps
         self._last_gaps = gaps
         if lost > self.max_gap:
-            self._trip(f"{lost} samples lost at once (limit {self.max_gap})")
+            self._trip(TripKind.SAMPLES_LOST, f"{lost} samples lost at once (limit {self.max_gap})")
             return False
         return True
 
-    def _trip(self, reason: str) -> None:
+    def _trip(self, kind: TripKind, reason: str) -> None:
         self.tripped = True
+        self.kind = kind
         self.reason = reason
         self.trips += 1

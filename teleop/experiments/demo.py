@@ -1,8 +1,10 @@
 """``palpate sim-demo``: the simulated Omni presses one tissue zone and reports.
 
-A deliberately simple controller: Cartesian PD towards a setpoint with
-gravity compensation, τ = g(q) + Jᵀ(K (p_d − p) − D v̂), v̂ from a filtered
-difference of the quantised joint positions.  The setpoint moves above the
+A deliberately simple controller: the tracking law of teleop.control.tracking,
+Cartesian PD towards a setpoint with gravity compensation,
+τ = g(q) + Jᵀ(K (p_d − p) − D v̂), applied unclamped (the demo shows what the
+tissue does under a commanded depth), with v̂ = J q̂̇ and q̂̇ from a filtered
+difference of the quantised joint positions (no observer).  The setpoint moves above the
 zone, descends at constant speed to a set depth below the nominal surface,
 holds, and lifts off.  The peak contact force and indentation printed at the
 end come from the simulator's ground truth (reporting only: the controller
@@ -17,10 +19,11 @@ import time
 
 import numpy as np
 
-from device.tissue.materials import get_material, list_materials
 from device.backends.sim import SimConfig, SimulatedOmni
 from device.tissue.laws import TissueSurface, Zone
+from device.tissue.materials import get_material, list_materials
 from estimation.observers.differentiator import FilteredDifferentiator
+from teleop.control.tracking import cartesian_pd
 
 
 def press(
@@ -66,9 +69,10 @@ def press(
                 p_d = a + (b - a) * s
                 st = sim.read()
                 qd_hat = diff.update(st.q)
-                p, J = kin.fk_and_J(st.q)
-                f = stiffness * (p_d - p) - damping * (J @ qd_hat)
-                tau = plant.g(st.q) + J.T @ f
+                p, J = kin.fk_and_J_floats(st.q)
+                v_hat = np.asarray(J) @ qd_hat                                   # v̂ = J q̂̇
+                tau, _, _ = cartesian_pd(p, J, plant.g(st.q).tolist(), v_hat, p_d, stiffness, damping,
+                                         absolute_limit=None)                    # g + Jᵀ (K (p_d − p) − D v̂)
                 applied = sim.write(tau)
                 max_torque = np.maximum(max_torque, np.abs(applied))
                 truth = sim.ground_truth()

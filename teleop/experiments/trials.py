@@ -6,10 +6,14 @@ the measured joint positions, the applied torques and — for scoring only —
 the simulator's ground truth.  Each observer is then run on the recording
 (:func:`run_observer`).
 
-Reference controller: gravity compensation plus, along the surface normal n,
-the feedforward force n F_d(t) of eq 22 (or force pulses), plus a lateral PD
-and light normal damping on a model-free velocity estimate.  The tip starts
-2 mm above the surface, so every trial contains a contact onset.
+Reference controller, on a model-free velocity estimate v̂ = J q̂̇: before
+and between presses, the tracking law of teleop.control.tracking (Cartesian
+PD + gravity, τ = g(q) + Jᵀ(K (p_ref − p) − D v̂), unclamped); while pressing,
+gravity compensation plus, along the surface normal n, the feedforward force
+n F_d(t) of eq 22 (or force pulses) with light normal damping, and the PD in
+the tangent plane only (a different law on purpose: the normal force is
+open-loop, so every observer is scored on the same commanded force).  The
+tip starts 2 mm above the surface, so every trial contains a contact onset.
 """
 
 from __future__ import annotations
@@ -19,15 +23,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from device.tissue.materials import PAPER_SILICONES, get_material
+from device.backends.sim import SimConfig, SimulatedOmni
 from device.models.interface import RobotModel
 from device.models.rigid import RigidOmniModel
-from device.backends.sim import SimConfig, SimulatedOmni
 from device.tissue.laws import TissueSurface, Zone
-
+from device.tissue.materials import PAPER_SILICONES, get_material
 from estimation.observers.differentiator import FilteredDifferentiator
 from estimation.observers.interface import Observer
 from estimation.profiles import paper_profile
+from teleop.control.tracking import cartesian_pd
 
 SURFACE_POINT = (0.18, 0.0, 0.03)
 #: reference controller: lateral stiffness N/m, lateral damping N·s/m, normal damping N·s/m,
@@ -153,9 +157,11 @@ def simulate_trial(case: Case, seed: int, duration: float = 3.5, dt: float = 1e-
             lat_ref = p_above + (P_lat @ np.array([0.0, 1.0, 0.0])) * case.lateral_speed * max(0.0, t - t_on - 0.5)
             if pressing:
                 f_cmd = n * fd + P_lat @ (k_lat * (lat_ref - p) - d_lat * v_hat) - d_n * n * (n @ v_hat)
+                tau = plant.g(st.q) + J.T @ f_cmd
             else:
-                f_cmd = k_lat * (lat_ref - p) - d_lat * v_hat
-            applied = sim.write(plant.g(st.q) + J.T @ f_cmd)
+                tau, _, _ = cartesian_pd(p.tolist(), J.tolist(), plant.g(st.q).tolist(), v_hat, lat_ref, k_lat, d_lat,
+                                         absolute_limit=None)          # g + Jᵀ (K (p_ref − p) − D v̂)
+            applied = sim.write(tau)
             truth = sim.ground_truth()
             rec["q"][k], rec["tau"][k] = st.q, applied
             rec["qd"][k], rec["v"][k], rec["f"][k] = truth.qd, truth.v, truth.force_on_env

@@ -28,7 +28,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import zenoh
@@ -214,23 +214,34 @@ class Master:
         }
 
 
-def main(options: ZenohOptions, session_name: str, config: MasterConfig, loop: LoopOptions = LoopOptions()) -> int:
-    """Run the master until SIGINT/SIGTERM or ``loop.duration`` (s); returns an exit status."""
+@dataclass(frozen=True)
+class MasterProcess(Settings):
+    """Everything ``palpate master`` runs with: the master's settings and the process's options."""
+
+    master: MasterConfig = field(default_factory=MasterConfig)
+    loop: LoopOptions = field(default_factory=LoopOptions)
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    session: str = "default"
+
+
+def main(config: MasterProcess) -> int:
+    """Run the master until SIGINT/SIGTERM or ``config.loop.duration`` (s); returns an exit status."""
     from device.backends.hand import HandImpedance
     from device.backends.registry import open_device
     from device.backends.sim import SimConfig
     from device.tissue.phantoms import SURFACE_POINT
 
-    keys = P.Keys(session_name)
+    master, loop = config.master, config.loop
+    keys = P.Keys(config.session)
     hand = None
     if loop.device == "sim":
         start = np.array(SURFACE_POINT) + np.array([0.0, 0.0, 0.02])
         hand = HandImpedance(goal=start)
-        q0 = make_model(config.model).kinematics.ik(start)
-        device = open_device("sim", SimConfig(dt=config.dt, mode="realtime", seed=loop.seed + 1, q0=tuple(q0)),
+        q0 = make_model(master.model).kinematics.ik(start)
+        device = open_device("sim", SimConfig(dt=master.dt, mode="realtime", seed=loop.seed + 1, q0=tuple(q0)),
                              environments=[hand])
     else:
         device = open_device(loop.device, loop.device_config) if loop.device_config else open_device(loop.device)
-    serve(options, lambda session: Master(session, keys, device, config, hand=hand), device, loop.duration,
+    serve(config.zenoh, lambda session: Master(session, keys, device, master, hand=hand), device, loop.duration,
           loop.stats, loop.realtime)
     return 0

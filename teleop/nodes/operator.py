@@ -17,7 +17,7 @@ import logging
 import signal
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
@@ -203,10 +203,20 @@ class OperatorConfig(Settings):
     report: str | None = setting(None, "write the operator's log (JSON) here", metavar="FILE")
 
 
-def main(options: ZenohOptions, session_name: str, config: OperatorConfig = OperatorConfig()) -> int:
+@dataclass(frozen=True)
+class OperatorProcess(Settings):
+    """Everything ``palpate operator`` runs with: the script and the Zenoh options."""
+
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    session: str = "default"
+
+
+def main(process: OperatorProcess) -> int:
     """Run the operator's script; returns 0 when every identification succeeded, 3 otherwise."""
-    keys = P.Keys(session_name)
-    with zenoh.open(options.config()) as session:
+    config = process.operator
+    keys = P.Keys(process.session)
+    with zenoh.open(process.zenoh.config()) as session:
         op = Operator(session, keys)
 
         def on_signal(signum, frame):

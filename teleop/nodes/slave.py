@@ -1,36 +1,26 @@
-"""The slave process: track the master, estimate the contact force, palpate on demand.
+"""The slave process: the Zenoh wiring around the slave's mode machine.
 
 Every control period (1 kHz by default, absolute deadlines)::
 
     q, t   = device.read()
     est    = observer.update(q, τ_applied(previous cycle))       FTO on positions and torques only
-    master = newest accepted MASTER_STATE (watchdog on age and gaps)
-    τ      = mode law (below), clamped; device.write(τ) → τ_applied
+    master = newest accepted MASTER_STATE (taken from Zenoh's ring, decoded here)
+    τ      = machine.step(now, t, q, est, q_master, rx, gaps)     teleop.control.modes
+    device.write(τ) → τ_applied
     publish SLAVE_STATE (q, τ_applied, F_d), ESTIMATE (F̂_e, v̂, τ̂_e, q̂̇, echo of the master sample used)
 
-Modes (published in STATUS):
-
-* TELEOP — Cartesian (or joint) tracking of the mapped master position,
-  τ = g(q) + Jᵀ [K (p_d − p) − D v̂], with the commanded force clamped to
-  the palpation limit along the tissue normal and to 3.3 N in total.
-* PALPATING — the identify query's palpation routine at the current place
-  (teleop.control.palpation); the master is not followed.
-* RESYNC — the setpoint ramps from where the slave is to the mapped master
-  position at ``resync_speed``, then TELEOP: no jump after a palpation or a
-  re-arm.
-* SAFE_HOLD — latched when the watchdog trips (master silent for
-  ``watchdog_timeout``: killed, frozen or cut off; or too many samples lost):
-  hold the position where it tripped, same clamps.  Leaves only on an
-  explicit ``rearm`` query, and only through RESYNC with a live master.
-
-The clamps act on the command the slave computes; they do not depend on
-the network.  A non-finite torque is replaced by gravity compensation and
-reported (fault BAD_COMMAND).
+The modes (STARTING, TELEOP, PALPATING, RESYNC, SAFE_HOLD, STOPPED), the
+tracking law, the clamps and the watchdog live in
+:class:`teleop.control.modes.ModeMachine`, which has no Zenoh and no clock
+of its own; this module declares the subscriber, publishers and queryables
+(identify, zones, rearm, scene), turns queries into the machine's requests
+and its transitions into ``slave/events``, hands finished palpations to the
+zone worker process (a thread waits on it, off the loop), publishes STATUS
+and keeps the statistics.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -42,90 +32,92 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import zenoh
 
-from device.backends.base import OMNI_FORCE_LIMIT, Device
+from device.backends.base import Device
 from device.errors import DeviceError, PalpateError
-from device.models.by_name import make_model
-from estimation.observers.interface import Flags, make_observer
-
-from teleop.transport import protocol as P
-from teleop.control.force_control import clamp_force_floats, jacobian_transpose_torque
-from teleop.control.palpation import Palpation, PalpationConfig
-from teleop.transport.session import ZenohOptions, add_zenoh_arguments, options_from_args, undeclare_all
-from teleop.nodes.process import add_loop_arguments, serve, start_loop_process
-from teleop.transport.timing import RateLoop, Samples
-from teleop.control.watchdog import Watchdog
+from device.models.by_name import describe, make_model
+from device.settings import Settings, setting
+from estimation.observers.interface import make_observer
+from teleop.control.modes import ESTIMATE_FAULTS, Fault, Mode, ModeMachine, SlaveConfig  # noqa: F401 (re-exported)
+from teleop.nodes.process import LoopOptions, serve
 from teleop.nodes.zone_worker import ZoneWorker
+from teleop.transport import protocol as P
+from teleop.transport.query import answer, error_doc, reply_doc
+from teleop.transport.session import ZenohOptions, undeclare_all
+from teleop.transport.timing import RateLoop, Samples
 
 log = logging.getLogger("palpate.slave")
 
 #: master samples Zenoh keeps for the loop (64 ms at 1 kHz; the watchdog trips on far less silence)
 MASTER_RING = 64
-#: observer flags that make the slave report an ESTIMATE fault
-ESTIMATE_FAULTS = Flags.DIVERGED | Flags.NONFINITE_INPUT
 #: the simulator's truth is published (and scored) every this many cycles (100 Hz at 1 kHz)
 TRUTH_DECIMATION = 10
 
 
 @dataclass(frozen=True)
-class SlaveConfig:
-    """Slave parameters (SI)."""
+class SlaveProcess(Settings):
+    """Everything ``palpate slave`` runs with: the slave's settings and the process's options.
 
-    dt: float = 1e-3
-    model: str = "rigid"
-    observer: str = "fto"
-    mapping: str = "cartesian"          # or "joint"
-    scale: float = 1.0                  # p_slave = offset + scale · p_master
-    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    stiffness: float = 300.0            # N/m, tracking
-    damping: float = 5.0                # N·s/m
-    normal: tuple[float, float, float] = (0.0, 0.0, -1.0)   # tissue normal, into the tissue
-    force_limit: float = 1.5            # N along the normal
-    resync_speed: float = 0.02          # m/s
-    watchdog_timeout: float = 0.014     # s; + 2 ms confirmation + two periods: safe-hold by 18 ms of silence
-    max_gap: int = 20                   # samples
-    status_period: float = 0.05         # s
-    library: str | None = None          # tissue library JSON (default: the shipped one)
-    palpation: PalpationConfig = field(default_factory=PalpationConfig)
+    ``phantom`` is the only option of its own (the simulated tissue); the
+    others are the shared ones (teleop.nodes.process.LoopOptions, Zenoh).
+    """
+
+    phantom: str = setting("three-zones", "simulated phantom (sim and can-emulated devices only)",
+                           metavar="NAME")
+    slave: SlaveConfig = field(default_factory=SlaveConfig)
+    loop: LoopOptions = field(default_factory=LoopOptions)
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    session: str = "default"
 
 
 class Slave:
-    """The slave's loop and its Zenoh interface (see module docstring)."""
+    """The slave's loop and its Zenoh interface (module docstring).
 
-    def __init__(self, session: zenoh.Session, keys: P.Keys, device: Device, config: SlaveConfig,
+    ``session`` may be None (no declarations: the bench and in-process tests
+    set the publishers and the master source themselves).
+    """
+
+    def __init__(self, session: zenoh.Session | None, keys: P.Keys, device: Device, config: SlaveConfig,
                  sim=None, scene: dict | None = None) -> None:
         self.session, self.keys, self.device, self.config = session, keys, device, config
         self.sim = sim                      # the simulator, for TRUTH only (scoring); never read by the control law
         self.scene = scene
-        self.model = make_model(config.model, for_simulator=sim is not None)
+        self.model = make_model(config.model, params=config.params, for_simulator=sim is not None)
+        log.info("%s, observer %s, dt = %.3f ms", describe(self.model), config.observer, config.dt * 1e3)
         self.observer = make_observer(config.observer, self.model, config.dt)
-        n = np.asarray(config.normal, dtype=float)
-        self.n = n / np.linalg.norm(n)
-        self._n = tuple(self.n.tolist())
-        self.pal_config = replace(config.palpation, normal=tuple(self.n), force_limit=config.force_limit)
+        self.machine = ModeMachine(self.model, config, on_mode=self._on_mode, on_palpation=self._identify_in_worker,
+                                   on_palpation_aborted=lambda query, error: self.results.put((query, error_doc(error))))
+        self.n = self.machine.n
         self.zones = ZoneWorker(config.library)   # identification and classification, in a child process
         self.zone_entries: list[dict] = []        # the registry's entries, as its replies brought them
         self.master_in = P.Inbox(P.MsgType.MASTER_STATE, "master state")
         self.master_source = None    # the master-state subscriber; polled (and decoded) by the loop each cycle
-        self.watchdog = Watchdog(config.watchdog_timeout, config.max_gap)
-        self.mode = P.Mode.STARTING
-        self.faults = P.Fault.NONE
         self.requests: queue.Queue = queue.Queue()
         self.results: queue.Queue = queue.Queue()
-        self.routine: Palpation | None = None
-        self.pending_query = None
-        self.pending_label = None
-        self.hold_point = None
-        self.resync_from = None
-        self.f_desired = 0.0
-        self.stats = {"cycles": 0, "watchdog_trips": 0, "safe_hold_reasons": [], "bad_commands": 0,
-                      "force_clamped_cycles": 0, "identifications": 0, "aborted_palpations": 0, "mode_changes": []}
+        self.stats = {"cycles": 0, "identifications": 0, "failed_identifications": 0, "mode_changes": []}
         self.compute = Samples()     # decode, observer, control law, encode, per cycle
-        self.compute_by_mode = {m: Samples(20_000) for m in P.Mode}
+        self.compute_by_mode = {m: Samples(20_000) for m in Mode}
         self.publish = Samples()     # zenoh put of the two stream messages
         self.master_in.decode_timer = Samples()
         self.truth_err = [0, 0.0]  # count and Σ ((F̂_e − F_true)·n)², scoring only
         self.master_used: P.Message | None = None   # the master sample the last cycle's law used
         self._stop = threading.Event()
+
+    # the machine's state, read by the loop, the bench and the tests
+    @property
+    def mode(self) -> Mode:
+        return self.machine.mode
+
+    @property
+    def faults(self) -> Fault:
+        return self.machine.faults
+
+    @property
+    def watchdog(self):
+        return self.machine.watchdog
+
+    @property
+    def f_desired(self) -> float:
+        return self.machine.f_desired
 
     # ---------------------------------------------------------------- zenoh interface
     def declare(self):
@@ -135,11 +127,12 @@ class Slave:
         # samples, which the inbox counts as lost (sequence gaps)
         self.master_source = s.declare_subscriber(k.master_state, zenoh.handlers.RingChannel(MASTER_RING))
         self._subs = [self.master_source]
-        self.pub_state = P.Outbox(s.declare_publisher(k.slave_state, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.SLAVE_STATE)
-        self.pub_est = P.Outbox(s.declare_publisher(k.estimate, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.ESTIMATE)
+        drop = zenoh.CongestionControl.DROP
+        self.pub_state = P.Outbox(s.declare_publisher(k.slave_state, congestion_control=drop), P.MsgType.SLAVE_STATE)
+        self.pub_est = P.Outbox(s.declare_publisher(k.estimate, congestion_control=drop), P.MsgType.ESTIMATE)
         self.pub_status = P.Outbox(s.declare_publisher(k.status), P.MsgType.STATUS)
         self.pub_events = s.declare_publisher(k.events)
-        self.pub_truth = P.Outbox(s.declare_publisher(k.truth, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.TRUTH) if self.sim else None
+        self.pub_truth = P.Outbox(s.declare_publisher(k.truth, congestion_control=drop), P.MsgType.TRUTH) if self.sim else None
         self._qs = [
             s.declare_queryable(k.identify, self._on_identify),
             s.declare_queryable(k.zones, self._on_zones),
@@ -151,7 +144,8 @@ class Slave:
 
     def announce(self) -> None:
         """A config event: what an offline re-run needs to reproduce this slave's estimates."""
-        self.event("config", dt=self.config.dt, model=self.model.name, model_params=self.model.params.tolist(),
+        self.event("config", dt=self.config.dt, model=self.model.name, model_param_set=self.model.param_set,
+                   model_params=self.model.params.tolist(),
                    observer=self.observer.name, observer_params=self.observer.params(), normal=self.n.tolist(),
                    force_limit=self.config.force_limit, library=self.zones.library_path)
 
@@ -160,6 +154,7 @@ class Slave:
         undeclare_all(*getattr(self, "_subs", []), *getattr(self, "_qs", []), getattr(self, "_token", None))
         self.zones.close()
 
+    # queries that touch the mode machine are queued for the loop; the others are answered here
     def _on_identify(self, query) -> None:
         params = dict(query.parameters) if query.parameters else {}
         self.requests.put(("identify", query, params))
@@ -170,177 +165,82 @@ class Slave:
     def _on_zones(self, query) -> None:
         params = dict(query.parameters) if query.parameters else {}
         try:
-            if "a" in params and "b" in params:
-                doc = self.zones.compare(params["a"], params["b"])
-            else:
-                doc = self.zone_listing()
-            query.reply(query.key_expr, json.dumps(doc).encode())
+            doc = self.zones.compare(params["a"], params["b"]) if "a" in params and "b" in params else self.zone_listing()
         except (KeyError, PalpateError, ValueError) as exc:
-            query.reply_err(json.dumps({"schema_version": 1, "error": str(exc)}).encode())
-        query.drop()
+            answer(query, error_doc(str(exc)), error=True)
+            return
+        answer(query, doc)
 
     def _on_scene(self, query) -> None:
-        query.reply(query.key_expr, json.dumps(self.scene).encode())
-        query.drop()
+        answer(query, self.scene)
 
     def event(self, kind: str, **payload) -> None:
-        doc = {"schema_version": 1, "type": kind, "t": P.now(), **payload}
+        """Publish a ``slave/events`` document of type ``kind``."""
         try:
-            self.pub_events.put(json.dumps(doc).encode())
+            self.pub_events.put(json.dumps(reply_doc(type=kind, t=P.now(), **payload)).encode())
         except Exception as exc:  # events are for observers; never break the loop
             log.warning("could not publish an event: %s", exc)
 
-    # ---------------------------------------------------------------- modes
-    def set_mode(self, mode: P.Mode, why: str = "", **details) -> None:
-        """Change mode; the ``mode`` event carries ``why`` and any ``details``."""
-        if mode != self.mode:
-            log.info("mode %s -> %s %s", self.mode.name, mode.name, f"({why})" if why else "")
-            self.stats["mode_changes"].append({"t": P.now(), "from": self.mode.name, "to": mode.name, "why": why})
-            self.mode = mode
-            self.event("mode", mode=mode.name, why=why, **details)
-
-    def mapped_master(self, msg: P.Message) -> tuple[float, float, float]:
-        """The slave's target for a master state: p_d = offset + scale · fk(q_m) (cartesian) or fk(q_m) (joint), m."""
-        c = self.config
-        p = self.model.kinematics.fk_floats(msg.values[:3])
-        if c.mapping == "joint":
-            return p
-        (o0, o1, o2), s = c.offset, c.scale
-        return (o0 + s * p[0], o1 + s * p[1], o2 + s * p[2])
-
-    def track(self, q, est, p_d) -> np.ndarray:
-        """Cartesian PD + gravity with the network-independent clamps:
-        τ = g(q) + Jᵀ clamp(K (p_d − p) − D v̂), p_d: 3 floats or (3,), m."""
-        c = self.config
-        p, J = self.model.kinematics.fk_and_J_floats(q)
-        K, D = c.stiffness, c.damping
-        pd0, pd1, pd2 = p_d.tolist() if isinstance(p_d, np.ndarray) else p_d
-        v0, v1, v2 = est.v.tolist()
-        f = (K * (pd0 - p[0]) - D * v0, K * (pd1 - p[1]) - D * v1, K * (pd2 - p[2]) - D * v2)
-        f, clamped = clamp_force_floats(f, self._n, c.force_limit, OMNI_FORCE_LIMIT)
-        if clamped:
-            self.stats["force_clamped_cycles"] += 1
-        return jacobian_transpose_torque(J, f, self.model.g(q).tolist())     # g + Jᵀ f
+    def _on_mode(self, old: Mode, new: Mode, why: str, details: dict) -> None:
+        """The machine changed mode: log it, count it, publish the ``mode`` event."""
+        log.info("mode %s -> %s %s", old.name, new.name, f"({why})" if why else "")
+        self.stats["mode_changes"].append({"t": P.now(), "from": old.name, "to": new.name, "why": why})
+        if new is Mode.SAFE_HOLD:   # the last master sample's sender time: the silence on the master's clock
+            last = self.master_used
+            details = {**details, "last_master_sample_t": None if last is None else last.t}
+        self.event("mode", mode=new.name, why=why, **details)
 
     # ---------------------------------------------------------------- loop
     def handle_requests(self, t: float, q: np.ndarray) -> None:
+        """Serve the queued identify and rearm queries (in the loop, between two cycles)."""
         while True:
             try:
                 kind, query, params = self.requests.get_nowait()
             except queue.Empty:
                 return
             if kind == "rearm":
-                msg, rx = self.master_in.latest()
-                if self.mode != P.Mode.SAFE_HOLD:
-                    reply = {"schema_version": 1, "ok": True, "message": f"not in safe-hold (mode {self.mode.name})"}
-                elif msg is None or time.monotonic() - rx > self.config.watchdog_timeout:
-                    reply = {"schema_version": 1, "ok": False, "message": "the master is not publishing: cannot re-sync"}
-                else:
-                    self.watchdog.rearm(time.monotonic(), self.master_in.stats.gaps)
-                    self.faults &= ~(P.Fault.MASTER_SILENT | P.Fault.SEQUENCE_GAP)
-                    self.start_resync(q)
-                    reply = {"schema_version": 1, "ok": True, "message": "re-armed: re-syncing to the master"}
-                query.reply(query.key_expr, json.dumps(reply).encode())
-                query.drop()
+                _, rx = self.master_in.latest()
+                ok, message = self.machine.rearm(time.monotonic(), q, rx, self.master_in.stats.gaps)
+                answer(query, reply_doc(ok=True, message=message) if ok else error_doc(message, message=message))
             elif kind == "identify":
-                if self.mode != P.Mode.TELEOP or self.pending_query is not None:
-                    err = {"schema_version": 1, "ok": False,
-                           "error": f"cannot identify now: mode {self.mode.name}" + (" (an identification is running)" if self.pending_query else "")}
-                    query.reply(query.key_expr, json.dumps(err).encode())
-                    query.drop()
-                    continue
-                self.pending_query = query
-                self.pending_label = params.get("label")
-                self.routine = Palpation(self.model, self.config.dt, self.pal_config)
-                self.routine.start(t, q)
-                self.set_mode(P.Mode.PALPATING, f"identify {self.pending_label or ''}".strip())
-
-    def start_resync(self, q) -> None:
-        self.resync_from = (time.monotonic(), self.model.kinematics.fk_floats(q))
-        self.set_mode(P.Mode.RESYNC, "towards the master")
-
-    def trip(self, reason: str, fault: P.Fault) -> None:
-        self.faults |= fault
-        self.stats["watchdog_trips"] += 1
-        self.stats["safe_hold_reasons"].append(reason)
-        if self.routine is not None:  # the palpation stops where it is; safe-hold holds there
-            self.routine = None
-            if self.pending_query is not None:
-                self.results.put((self.pending_query, {"schema_version": 1, "ok": False, "error": f"safe-hold: {reason}"}))
-                self.stats["aborted_palpations"] += 1
-        last = self.master_used   # its sender time: the silence on the master's clock (one machine: the same clock)
-        self.set_mode(P.Mode.SAFE_HOLD, reason, last_master_sample_t=None if last is None else last.t)
+                refusal = self.machine.identify(t, q, query, params.get("label"))
+                if refusal is not None:
+                    answer(query, error_doc(refusal))
 
     def cycle(self, st, est) -> np.ndarray:
-        """The control law of the current mode; returns τ (not yet applied)."""
-        t, q = st.t, st.q
+        """Take the master samples that arrived and step the mode machine; returns τ (not yet applied)."""
         now = time.monotonic()
         if self.master_source is not None:
             self.master_in.poll(self.master_source)
         msg, rx = self.master_in.latest()
         self.master_used = msg
-        healthy = self.watchdog.check(now, rx, self.master_in.stats.gaps)
-        if not healthy and self.mode not in (P.Mode.SAFE_HOLD, P.Mode.STOPPED):
-            fault = P.Fault.SEQUENCE_GAP if "lost" in self.watchdog.reason else P.Fault.MASTER_SILENT
-            self.hold_point = self.model.fk(q)
-            self.trip(self.watchdog.reason, fault)
-        if self.mode == P.Mode.STARTING:
-            if msg is not None and self.watchdog.armed:
-                self.start_resync(q)
-            else:
-                self.f_desired = 0.0
-                return self.track(q, est, self.model.kinematics.fk_floats(q))   # hold until the master's stream is established
-        self.f_desired = 0.0
-        if self.mode == P.Mode.SAFE_HOLD:
-            if self.hold_point is None:
-                self.hold_point = self.model.fk(q)
-            return self.track(q, est, self.hold_point)
-        if self.mode == P.Mode.PALPATING:
-            tau = self.routine.step(t, q, est)
-            if self.routine.phase.value == "press" and self.routine.record.f_desired:
-                self.f_desired = self.routine.record.f_desired[-1]
-            if self.routine.finished:
-                self.finish_palpation(t, q)
-                self.start_resync(q)
-            return tau
-        target = self.mapped_master(msg) if msg is not None else self.model.kinematics.fk_floats(q)
-        if self.mode == P.Mode.RESYNC:
-            t0, (a0, a1, a2) = self.resync_from
-            d0, d1, d2 = target[0] - a0, target[1] - a1, target[2] - a2
-            dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            s = min(1.0, self.config.resync_speed * (now - t0) / dist) if dist > 1e-9 else 1.0
-            if s >= 1.0:
-                self.set_mode(P.Mode.TELEOP, "re-synced")
-            return self.track(q, est, (a0 + d0 * s, a1 + d1 * s, a2 + d2 * s))   # ramp from p0 towards the master
-        return self.track(q, est, target)  # TELEOP
+        return self.machine.step(now, st.t, st.q, est, None if msg is None else msg.values[:3], rx,
+                                 self.master_in.stats.gaps)
 
     def zone_listing(self) -> dict:
         """The zones query's reply: every zone identified so far."""
-        return {"schema_version": 1, "library": self.zones.library_path, "zones": list(self.zone_entries)}
+        return reply_doc(library=self.zones.library_path, zones=list(self.zone_entries))
 
-    def finish_palpation(self, t: float, q: np.ndarray) -> None:
-        """Hand the record to the zone worker process (identification is off the control loop and its GIL).
+    def _identify_in_worker(self, query, label, result, position, t: float) -> None:
+        """Hand a finished palpation to the zone worker process (identification is off the loop and its GIL).
 
         A thread waits for the answer (blocked on the pipe, without the GIL),
         publishes the event and queues the reply for :meth:`deliver_results`.
         """
-        result = self.routine.result()
-        query, label = self.pending_query, self.pending_label
-        position = result.contact_point if result.contact_point is not None else self.model.fk(q)
-        self.routine = None
+        normal = self.n.tolist()
 
         def work():
             try:
-                reply, data, event = self.zones.identify(result, label, position, t, self.n.tolist())
+                reply, data, event = self.zones.identify(result, label, position, t, normal)
             except PalpateError as exc:   # the worker process died
                 log.error("identification failed: %s", exc)
-                reply = {"schema_version": 1, "ok": False, "error": str(exc), "palpation": result.summary()}
+                reply = error_doc(str(exc), palpation=result.summary())
                 data, event = json.dumps(reply).encode(), None
             if reply["ok"]:
                 self.zone_entries.append(reply["zone"])
                 self.stats["identifications"] += 1
             else:
-                self.stats["aborted_palpations"] += 1
+                self.stats["failed_identifications"] += 1
             if event is not None:
                 try:
                     self.pub_events.put(event)
@@ -351,18 +251,17 @@ class Slave:
         threading.Thread(target=work, name="identify", daemon=True).start()
 
     def deliver_results(self) -> None:
+        """Send the identify replies that are ready (identification done, or a palpation stopped by safe-hold)."""
         while True:
             try:
                 query, reply = self.results.get_nowait()
             except queue.Empty:
                 return
             try:
-                query.reply(query.key_expr, reply if isinstance(reply, bytes) else json.dumps(reply).encode())
+                answer(query, reply)
             except Exception as exc:  # the asker may have gone
                 log.warning("could not reply to identify: %s", exc)
-            finally:
-                query.drop()
-            self.pending_query = None
+            self.machine.answered()
 
     def run(self, duration: float | None = None) -> None:
         import gc
@@ -371,7 +270,7 @@ class Slave:
         # warm up the cycle's code paths (lazy imports, first calls) before the first deadline
         st = self.device.read()
         est = self.observer.update(st.q, np.zeros(3), st.t)
-        self.track(st.q, est, self.model.fk(st.q))
+        self.machine.track(st.q, est, self.model.kinematics.fk_floats(st.q))
         self.observer.reset()
         self.announce()
         gc.collect()
@@ -381,26 +280,21 @@ class Slave:
         next_status = 0.0
         t_end = None if duration is None else time.monotonic() + duration
         last_echo = (0, 0.0)
+        machine = self.machine
         while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
             loop.wait()
             try:
                 st = self.device.read()
             except DeviceError as exc:
-                self.faults |= P.Fault.DEVICE
+                machine.faults |= Fault.DEVICE
                 self.event("fault", error=str(exc))
                 log.error("device fault: %s", exc)
                 break
             c0 = time.perf_counter()
             est = self.observer.update(st.q, tau_prev, st.t)
-            if est.flags and est.flags & ESTIMATE_FAULTS:
-                self.faults |= P.Fault.ESTIMATE
             if not self.requests.empty():
                 self.handle_requests(st.t, st.q)
-            tau = self.cycle(st, est)          # takes and decodes the master samples that arrived
-            if not math.isfinite(sum(tau.tolist())):
-                self.faults |= P.Fault.BAD_COMMAND
-                self.stats["bad_commands"] += 1
-                tau = self.model.g(st.q)
+            tau = self.cycle(st, est)          # takes and decodes the master samples that arrived; always finite
             msg = self.master_used
             if msg is not None:
                 last_echo = (msg.seq, msg.t)
@@ -408,18 +302,19 @@ class Slave:
             try:
                 tau_prev = self.device.write(tau)
             except DeviceError as exc:
-                self.faults |= P.Fault.DEVICE
+                machine.faults |= Fault.DEVICE
                 log.error("device fault: %s", exc)
                 break
             c1 = time.perf_counter()
             zeta = est.zeta.tolist() if est.zeta is not None else [0.0, 0.0, 0.0]
-            data_state, _, _ = self.pub_state.prepare([*st.q.tolist(), *tau_prev.tolist(), self.f_desired])
+            data_state, _, _ = self.pub_state.prepare([*st.q.tolist(), *tau_prev.tolist(), machine.f_desired])
             data_est, _, _ = self.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(),
-                                                   last_echo[0], last_echo[1], *est.q.tolist(), *zeta], flags=int(est.flags) & 0xFFFF)
+                                                   last_echo[0], last_echo[1], *est.q.tolist(), *zeta],
+                                                  flags=int(est.flags) & 0xFFFF)
             c2 = time.perf_counter()
             compute += c2 - c1                       # decode, FTO, control, encode (decode also timed alone in the inbox)
             self.compute.add(compute)
-            self.compute_by_mode[self.mode].add(compute)
+            self.compute_by_mode[machine.mode].add(compute)
             self.pub_state.put(data_state)
             self.pub_est.put(data_est)
             self.publish.add(time.perf_counter() - c2)
@@ -435,24 +330,29 @@ class Slave:
             now = time.monotonic()
             if now >= next_status:
                 next_status = now + c.status_period
-                self.pub_status.send([float(self.mode), float(self.faults), self.stats["watchdog_trips"],
-                                      self.master_in.stats.rejected, loop.overruns, len(self.zone_entries)], flags=int(self.mode))
+                self.pub_status.send([float(machine.mode), float(machine.faults), machine.stats["watchdog_trips"],
+                                      self.master_in.stats.rejected, loop.overruns, len(self.zone_entries)],
+                                     flags=int(machine.mode))
             self.stats["cycles"] += 1
         self.stats["overruns"] = loop.overruns
         self.stats["rebases"] = loop.rebases
         self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
-        self.set_mode(P.Mode.STOPPED, "loop ended")
+        machine.stop("loop ended")
 
     def stop(self) -> None:
         self._stop.set()
 
     def report(self) -> dict:
+        """The statistics written with ``--stats`` (JSON)."""
         n_err, sq_err = self.truth_err
+        stats = {**self.stats, **self.machine.stats}
+        # a palpation stopped by safe-hold, or one whose identification failed
+        stats["aborted_palpations"] = self.machine.stats["aborted_palpations"] + stats.pop("failed_identifications")
         return {
             "role": "slave",
-            **self.stats,
+            **stats,
             "final_mode": self.mode.name,
-            "faults": P.Fault(self.faults).name if self.faults else "NONE",
+            "faults": Fault(self.faults).name if self.faults else "NONE",
             "master_inbox": asdict(self.master_in.stats),
             "sent": {"state": self.pub_state.sent, "estimate": self.pub_est.sent, "status": self.pub_status.sent},
             "cycle_compute_us": self.compute.summary(),
@@ -465,24 +365,23 @@ class Slave:
 
 
 # ---------------------------------------------------------------- process entry
-def main(options: ZenohOptions, session_name: str, config: SlaveConfig, device_name: str = "sim", phantom: str = "three-zones",
-         seed: int = 0, duration: float | None = None, stats_path: str | None = None, device_config: str | None = None,
-         realtime: bool = True) -> int:
-    """Run the slave until SIGINT/SIGTERM or ``duration`` (s); returns an exit status."""
+def main(config: SlaveProcess) -> int:
+    """Run the slave until SIGINT/SIGTERM or ``config.loop.duration`` (s); returns an exit status."""
     from device.backends.registry import open_device
     from device.backends.sim import SimConfig
-
     from device.tissue.phantoms import get_phantom
 
-    keys = P.Keys(session_name)
+    slave_config, loop = config.slave, config.loop
+    keys = P.Keys(config.session)
     sim = None
     scene = None
-    if device_name in ("sim", "can-emulated"):
-        ph = get_phantom(phantom)
-        surface = ph.surface(seed)
-        q0 = tuple(make_model(config.model).kinematics.ik(surface.point_at(0.0, 0.0, -0.02)))
-        if device_name == "sim":
-            device = open_device("sim", SimConfig(dt=config.dt, mode="realtime", seed=seed, q0=q0), environments=[surface])
+    if loop.device in ("sim", "can-emulated"):
+        ph = get_phantom(config.phantom)
+        surface = ph.surface(loop.seed)
+        q0 = tuple(make_model(slave_config.model).kinematics.ik(surface.point_at(0.0, 0.0, -0.02)))
+        if loop.device == "sim":
+            device = open_device("sim", SimConfig(dt=slave_config.dt, mode="realtime", seed=loop.seed, q0=q0),
+                                 environments=[surface])
             sim = device
         else:
             # the CAN backend against emulated MIT-mode drives on a python-can virtual bus; the drives'
@@ -490,42 +389,13 @@ def main(options: ZenohOptions, session_name: str, config: SlaveConfig, device_n
             from device.backends.can.emulator import emulated_omni
             from device.backends.sim import SimulatedOmni
 
-            sim = SimulatedOmni(SimConfig(dt=config.dt, seed=seed, q0=q0, dac_bits=None, encoder_resolution=(0.0, 0.0, 0.0)),
-                                environments=[surface])
+            sim = SimulatedOmni(SimConfig(dt=slave_config.dt, seed=loop.seed, q0=q0, dac_bits=None,
+                                          encoder_resolution=(0.0, 0.0, 0.0)), environments=[surface])
             device, _emulator = emulated_omni(sim=sim, threaded=False)
-        scene = ph.scene(surface, config.offset, config.scale)
-        config = replace(config, normal=tuple(surface.n))
+        scene = ph.scene(surface, slave_config.offset, slave_config.scale)
+        slave_config = replace(slave_config, normal=tuple(surface.n))
     else:
-        device = open_device(device_name, device_config) if device_config else open_device(device_name)
-    slave = serve(options, lambda session: Slave(session, keys, device, config, sim=sim, scene=scene),
-                  device, duration, stats_path, realtime)
-    return 0 if not (slave.faults & P.Fault.DEVICE) else 1
-
-
-def add_slave_arguments(p: argparse.ArgumentParser) -> None:
-    add_zenoh_arguments(p)
-    add_loop_arguments(p, "slave")
-    p.add_argument("--phantom", default="three-zones", help="simulated phantom (sim device only)")
-    p.add_argument("--model", default="rigid", choices=["rigid", "paper"])
-    p.add_argument("--observer", default="fto", choices=["fto", "eso", "kalman", "ekf", "momentum"])
-    p.add_argument("--mapping", default="cartesian", choices=["cartesian", "joint"])
-    p.add_argument("--scale", type=float, default=1.0, help="motion scaling master -> slave (cartesian)")
-    p.add_argument("--offset", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"), help="m")
-    p.add_argument("--force-limit", type=float, default=1.5, help="N along the tissue normal (≤ 3.3)")
-    p.add_argument("--watchdog-ms", type=float, default=14.0,
-                   help="master silence that triggers safe-hold, ms (≤ 16: with the 2 ms confirmation and up to two periods, within 20 ms)")
-    p.add_argument("--library", help="tissue library JSON (default: the one shipped with palpate)")
-
-
-def run_slave(args: argparse.Namespace) -> int:
-    dt = start_loop_process(args)
-    if not 1.0 <= args.watchdog_ms <= 16.0:
-        raise ValueError("--watchdog-ms must be within 1-16 ms (safe-hold within 20 ms of master silence)")
-    if not 0 < args.force_limit <= OMNI_FORCE_LIMIT:
-        raise ValueError(f"--force-limit must be in (0, {OMNI_FORCE_LIMIT}] N")
-    config = SlaveConfig(
-        dt=dt, model=args.model, observer=args.observer, mapping=args.mapping, scale=args.scale,
-        offset=tuple(args.offset), force_limit=args.force_limit, watchdog_timeout=args.watchdog_ms / 1e3, library=args.library,
-    )
-    return main(options_from_args(args), args.session, config, args.device, args.phantom, args.seed, args.duration, args.stats,
-                args.device_config, not args.no_realtime)
+        device = open_device(loop.device, loop.device_config) if loop.device_config else open_device(loop.device)
+    slave = serve(config.zenoh, lambda session: Slave(session, keys, device, slave_config, sim=sim, scene=scene),
+                  device, loop.duration, loop.stats, loop.realtime)
+    return 0 if not (slave.faults & Fault.DEVICE) else 1
