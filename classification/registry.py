@@ -1,4 +1,4 @@
-"""The zone registry: every zone palpated so far, identified, classified and compared.
+"""The zone registry: every zone palpated so far, identified, classified and compared (docs/method.md, eq 15–21).
 
 A *zone* is one completed palpation.  :class:`ZoneRegistry` turns its
 pressing record (plain arrays) into a zone entry:

@@ -1,4 +1,4 @@
-"""Both paper models from one force-controlled pressing record (eqs 15 and 16, one contact point).
+"""Both paper models from one force-controlled pressing record (eqs 15 and 16, docs/method.md; one contact point).
 
 A palpation (teleop.control.palpation) presses the tissue along its normal
 and records, per control period, the time since contact t (s), the normal

@@ -1,4 +1,4 @@
-"""``identify``: one record in, one fitted tissue model out (eqs 15–17), step by step.
+"""``identify``: one record in, one fitted tissue model out (eqs 15–17, docs/method.md), step by step.
 
 :func:`identify` runs these steps, each a function of this module:
 

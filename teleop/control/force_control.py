@@ -1,4 +1,4 @@
-"""Force control on the estimated contact force (eq 18) with a lateral position hold.
+"""Force control on the estimated contact force (eq 18, docs/method.md) with a lateral position hold.
 
 Along the surface normal n (into the tissue)::
 

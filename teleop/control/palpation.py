@@ -1,5 +1,7 @@
 """The palpation routine: approach, force-controlled pressing, retract — then identification.
 
+The press tracks eq 22 with eq 18 on the estimated force (docs/method.md, eq 18 and eq 22).
+
 A state machine stepped once per control period by whoever owns the loop
 (the experiment runner in lockstep, the slave process in real time)::
 

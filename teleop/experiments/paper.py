@@ -1,4 +1,4 @@
-"""``palpate experiment``: the paper's protocol on the simulated Omni.
+"""``palpate experiment``: the paper's protocol on the simulated Omni (docs/method.md, the experiment).
 
 For each material, N training and N test palpations (default 32 + 32) on a
 fresh per-trial draw of the material (seeded), each one: start 2 mm above
