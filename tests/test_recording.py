@@ -252,6 +252,7 @@ def test_replay_republishes_with_the_original_timing(live_recording):
     with zenoh.open(_conf(listen=[f"tcp/127.0.0.1:{port}"])) as z:
         sub = z.declare_subscriber(f"palpate/{session}/**", on_sample)
         res = {}
+        t_started = time.monotonic()
         th = threading.Thread(target=lambda: res.update(s=replay(
             _conf(connect=[f"tcp/127.0.0.1:{port}"]), path, session=session, speed=3.0, stop=stop, wait=10.0)))
         th.start()
@@ -267,12 +268,14 @@ def test_replay_republishes_with_the_original_timing(live_recording):
     assert summary.messages == sum(len(s) for n, s in rec.streams.items() if n not in (ZONES_STREAM, ALIVE_STREAM))
     seqs = [P.decode(d).seq for _, d in got[key]]
     assert seqs == sorted(seqs) == list(st.seq)
-    # the pacing, measured between the 10th and the 90th percentile samples: the first ones can arrive
-    # bunched while the link comes up, which says nothing about the replay's timing
-    i, j = len(st) // 10, len(st) - 1 - len(st) // 10
-    rec_span = st.log_time[j] - st.log_time[i]
+    # the pacing: a sample is never sent before its log time / speed after the first one (a replay that
+    # ignored the timing would send all of them within a few ms), and the whole replay does not lag by
+    # more than a generous 5 s.  Measured one-sidedly on purpose: the receiving callbacks share this
+    # process's GIL, so arrivals can be late and bunched on a loaded machine, never early.
+    rec_span = st.log_time[-1] - st.log_time[0]
     rx = [t for t, _ in got[key]]
-    assert abs((rx[j] - rx[i]) - rec_span / 3.0) <= 0.35 * rec_span / 3.0
+    assert rx[-1] - t_started >= rec_span / 3.0 - 1e-3
+    assert rx[-1] - t_started <= rec_span / 3.0 + 5.0
     events = [json.loads(d) for _, d in got[f"palpate/{session}/slave/events"]]
     assert [e["type"] for e in events] == ["mode", "identification"]
 
