@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from device.calibration import excitation_trajectory, fit_parameters, run_excitation
-from device.models.by_name import MODEL_NAMES, make_model
 from device.backends.registry import available_backends, open_device
 from device.backends.sim import SimConfig
+from device.calibration import excitation_trajectory, fit_parameters, run_excitation
+from device.models.by_name import MODEL_NAMES, make_model
 
 
 def add_calibrate_arguments(p: argparse.ArgumentParser) -> None:

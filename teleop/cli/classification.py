@@ -119,9 +119,8 @@ def _identify_inputs(args: argparse.Namespace, load_recording) -> list:
         if args.palpation is not None:
             raise ConfigError("--palpation applies to .mcap session recordings only")
         return [(load_recording(args.csv), None, None)]
-    from teleop.record import palpation_records_from_recording
-
     from teleop.experiments.phantoms import Recording
+    from teleop.record import palpation_records_from_recording
 
     pals = palpation_records_from_recording(args.csv)
     if not pals:
@@ -138,7 +137,6 @@ def _identify_inputs(args: argparse.Namespace, load_recording) -> list:
 def run_identify(args: argparse.Namespace) -> int:
     """Run ``palpate identify``; returns the exit code."""
     from estimation.identification import get_model, identify
-
     from teleop.experiments.phantoms import load_recording
 
     try:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from device.models.by_name import MODEL_NAMES, PARAMS_HELP
 from device.tissue.materials import PAPER_SILICONES, PAPER_TABLE1
-from teleop.experiments.paper import _fmt, calibrate_silicones, experiment
+from teleop.experiments.paper import calibrate_silicones, experiment, format_value
 
 
 def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,7 +46,7 @@ def run_experiment(args: argparse.Namespace) -> int:
     print(f"{a['n_ok']}/{a['n_trials']} trials completed in {doc['wall_time_s']:.1f} s; report: {Path(args.out) / 'report.md'}")
     print("Table 1 (means, per mm)      " + "  ".join(f"{m}: k_l {a['table1'][m]['k_l']:.4f} k_nl {a['table1'][m]['k_nl']:.4f}" for m in doc["materials"]))
     for cname, vals in a["tables345"].items():
-        print(f"{cname:14s} % correct: " + "  ".join(f"{m} {_fmt(v, 4)}" for m, v in vals.items()))
+        print(f"{cname:14s} % correct: " + "  ".join(f"{m} {format_value(v, 4)}" for m, v in vals.items()))
     if a["aborted"]:
         print(f"{len(a['aborted'])} trial(s) aborted; reasons in the report")
     return 0

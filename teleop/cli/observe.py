@@ -35,7 +35,6 @@ from device.errors import DataFormatError
 from device.models.by_name import MODEL_NAMES, PARAM_SETS, describe, make_model
 from estimation.observers.interface import OBSERVERS, Flags
 from estimation.offline import ESTIMATE_COLUMNS, JointLog, run_offline
-
 from teleop.record.adapters import joint_log_from_recording
 
 IN_COLUMNS = ("t", "q1", "q2", "q3", "tau1", "tau2", "tau3")

@@ -15,10 +15,9 @@ import sys
 import threading
 
 from device.errors import ConfigError
-
-from teleop.transport.session import add_zenoh_arguments, options_from_args
 from teleop.record.recorder import record
 from teleop.record.replay import replay
+from teleop.transport.session import add_zenoh_arguments, options_from_args
 
 
 class _StopOnSignals:

@@ -274,7 +274,8 @@ def build_library(results: list[dict], materials: list[str], provenance_note: st
 
 
 # ---------------------------------------------------------------- report
-def _fmt(x: float | None, digits: int = 4) -> str:
+def format_value(x: float | None, digits: int = 4) -> str:
+    """``x`` with ``digits`` significant digits for the report; an en dash for a missing value."""
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "–"
     return f"{x:.{digits}g}"
@@ -310,11 +311,11 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
         L.append(f"| {m} | {law['kind']} | {params} | {var} |")
     L += ["", "## Table 1 — means (simulation | paper)", "", "| material | k_l | b_l | k_nl | b_nl |", "|---|---|---|---|---|"]
     for m in materials:
-        row = [f"{_fmt(a['table1'][m][p])} \\| {_fmt(PAPER_TABLE1.get(m, {}).get(p))}" for p in PARAMS]
+        row = [f"{format_value(a['table1'][m][p])} \\| {format_value(PAPER_TABLE1.get(m, {}).get(p))}" for p in PARAMS]
         L.append(f"| {PAPER_LABELS.get(m, m)} | " + " | ".join(row) + " |")
     L += ["", "## Table 2 — standard deviations (simulation | paper)", "", "| material | k_l | b_l | k_nl | b_nl |", "|---|---|---|---|---|"]
     for m in materials:
-        row = [f"{_fmt(a['table2'][m][p])} \\| {_fmt(PAPER_TABLE2.get(m, {}).get(p))}" for p in PARAMS]
+        row = [f"{format_value(a['table2'][m][p])} \\| {format_value(PAPER_TABLE2.get(m, {}).get(p))}" for p in PARAMS]
         L.append(f"| {PAPER_LABELS.get(m, m)} | " + " | ".join(row) + " |")
     if paper:
         L += ["", "Relative difference of the means from Table 1 (the calibration target is within 10 % for k_l and k_nl; "
@@ -329,14 +330,14 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
     for i, (cname, vals) in enumerate(a["tables345"].items()):
         L += ["", f"## Table {3 + i} — {cname}, percent correct (simulation | paper)", "",
               "| " + " | ".join(PAPER_LABELS.get(m, m) for m in materials) + " |", "|" + "---|" * len(materials)]
-        L.append("| " + " | ".join(f"{_fmt(vals[m], 4)} \\| {_fmt(PAPER_TABLES_345[cname].get(m), 4)}" for m in materials) + " |")
+        L.append("| " + " | ".join(f"{format_value(vals[m], 4)} \\| {format_value(PAPER_TABLES_345[cname].get(m), 4)}" for m in materials) + " |")
     L += ["", "## Estimated vs true-force identification (paired t-tests, all completed trials)", "",
           "| material | parameter | mean difference (table units) | t | p | significant at 0.05 |", "|---|---|---|---|---|---|"]
     for m in materials:
         for p in PARAMS:
             tt = a["ttests"][m][p]
-            L.append(f"| {PAPER_LABELS.get(m, m)} | {p} | {_fmt(tt['mean_difference_table_units'], 3)} | {_fmt(tt['t'], 3)} | "
-                     f"{_fmt(tt['p'], 3)} | {'yes' if tt['significant_at_0.05'] else 'no'} |")
+            L.append(f"| {PAPER_LABELS.get(m, m)} | {p} | {format_value(tt['mean_difference_table_units'], 3)} | {format_value(tt['t'], 3)} | "
+                     f"{format_value(tt['p'], 3)} | {'yes' if tt['significant_at_0.05'] else 'no'} |")
     L += ["", "## Force estimation and tracking (identified window)", "", "| material | RMS estimation error (N) | RMS tracking error (N) |", "|---|---|---|"]
     for m in materials:
         qd = a["quality"][m]
