@@ -8,10 +8,11 @@ from dataclasses import dataclass
 import pytest
 
 from device.errors import ConfigError
-from device.settings import Settings, add_settings, setting, settings_from_args
+from device.settings import Settings, setting
+from teleop.cli.options import add_settings, settings_from_args
+from teleop.control.modes import SlaveConfig
 from teleop.nodes.master import MasterConfig
 from teleop.nodes.operator import OperatorConfig
-from teleop.control.modes import SlaveConfig
 from teleop.nodes.process import LoopOptions
 
 

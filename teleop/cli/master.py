@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from teleop.cli.options import add_settings, settings_from_args
+from teleop.cli.options import add_loop_arguments, add_settings, loop_options, settings_from_args
 from teleop.nodes.master import MasterConfig, MasterProcess, main
-from teleop.nodes.process import add_loop_arguments, loop_options
 from teleop.transport.session import add_zenoh_arguments, options_from_args
 
 

@@ -9,9 +9,7 @@ undone and its statistics written.
 
 from __future__ import annotations
 
-import argparse
 import json
-import logging
 import signal
 from dataclasses import dataclass
 from typing import Callable
@@ -19,7 +17,7 @@ from typing import Callable
 import zenoh
 
 from device.backends.base import Device
-from device.settings import Settings, add_settings, setting, settings_from_args
+from device.settings import Settings, setting
 from teleop.transport.session import ZenohOptions
 from teleop.transport.timing import prepare_realtime_process
 
@@ -42,23 +40,6 @@ class LoopOptions(Settings):
     def dt(self) -> float:
         """The control period, s."""
         return 1.0 / self.rate
-
-
-def add_loop_arguments(p: argparse.ArgumentParser, role: str) -> None:
-    """Options every control-loop process takes (device, rate, duration, statistics, scheduling, logging)."""
-    add_settings(p.add_argument_group(f"{role} process"), LoopOptions)
-
-
-def loop_options(args: argparse.Namespace) -> LoopOptions:
-    """Configure logging and check the common options; returns them."""
-    loop = settings_from_args(LoopOptions, args)
-    logging.basicConfig(level=loop.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return loop
-
-
-def start_loop_process(args: argparse.Namespace) -> float:
-    """:func:`loop_options`, returning only the control period, s."""
-    return loop_options(args).dt
 
 
 def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], device: Device,
