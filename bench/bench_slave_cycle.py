@@ -13,6 +13,12 @@ Two passes of the same session: a hot loop (as fast as the CPU allows) and
 paced at 1 kHz by sleeping (cold caches after each sleep, as in the live
 loop).  Percentiles per mode and overall.
 
+Then the control part alone, in TELEOP (``Slave.cycle``: poll and decode
+of the master sample, watchdog, mode machine, tracking law and clamps),
+against its baseline in the same run: the bare tracking law
+(``CartesianPD.step``, the arithmetic floor).  Min and median of 7 × 5000
+calls; the ratio is what the wiring around the law costs.
+
 Run: python bench/bench_slave_cycle.py [--teleop-cycles 2000]
 """
 
@@ -135,6 +141,43 @@ def session(teleop_cycles: int, paced: bool) -> tuple[dict[str, list], Slave]:
     return times, slave
 
 
+def control_part(reps: int = 7, calls: int = 5000) -> tuple[list[float], list[float]]:
+    """Per-call µs of Slave.cycle in TELEOP and of the bare law on the same state, ``reps`` times."""
+    surface = get_phantom("three-zones").surface(0)
+    model = make_model("rigid")
+    q0 = model.kinematics.ik(surface.point_at(0.0, 0.0, -0.002))
+    sim = SimulatedOmni(SimConfig(q0=tuple(q0)), environments=[surface])
+    slave = Slave(None, P.Keys("bench"), sim, SlaveConfig(normal=tuple(surface.n)), sim=sim)
+    slave.watchdog.arm_after = 0.0
+    slave.watchdog.timeout = slave.watchdog.confirm = 1e9
+    master_out = P.Outbox(NullPublisher(), P.MsgType.MASTER_STATE)
+    slave.master_source = ring = Ring()
+    master = [*q0.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    cycle_us, law_us = [], []
+    with sim:
+        st = sim.read()
+        est = slave.observer.update(st.q, np.zeros(3), st.t)
+        for _ in range(3000):      # through STARTING and RESYNC
+            ring.samples.append(Sample(master_out.prepare(master)[0]))
+            slave.cycle(st, est)
+        if slave.mode is not P.Mode.TELEOP:
+            raise RuntimeError(f"the slave did not reach TELEOP (mode {slave.mode.name})")
+        law, p_d = slave.machine.law, slave.model.kinematics.fk_floats(q0)
+        for _ in range(reps):
+            samples = [Sample(master_out.prepare(master)[0]) for _ in range(calls)]
+            t0 = time.perf_counter()
+            for smp in samples:
+                ring.samples.append(smp)
+                slave.cycle(st, est)
+            cycle_us.append((time.perf_counter() - t0) / calls * 1e6)
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                law.step(st.q, est.v, p_d)
+            law_us.append((time.perf_counter() - t0) / calls * 1e6)
+    slave.zones.close()
+    return cycle_us, law_us
+
+
 def line(name: str, t: list) -> str:
     a = np.asarray(t) * 1e6
     p50, p90, p99 = np.percentile(a, [50, 90, 99])
@@ -156,6 +199,12 @@ def main() -> None:
         print(f"  of which decode: p50 {decode['p50']:.1f} µs  p99 {decode['p99']:.1f}; "
               f"identifications {slave.stats['identifications']}, "
               f"aborted {slave.machine.stats['aborted_palpations'] + slave.stats['failed_identifications']}")
+    cycle_us, law_us = control_part()
+    c, b = min(cycle_us), min(law_us)
+    print("control part in TELEOP (poll, decode, watchdog, mode machine, law, clamps) vs the bare law:")
+    print(f"  Slave.cycle     min {c:6.2f} µs  median {sorted(cycle_us)[len(cycle_us) // 2]:6.2f}")
+    print(f"  CartesianPD.step min {b:6.2f} µs  median {sorted(law_us)[len(law_us) // 2]:6.2f}  (baseline)")
+    print(f"  ratio {c / b:.2f}")
 
 
 if __name__ == "__main__":
