@@ -239,7 +239,8 @@ class ModeMachine:
         reason = wd.reason
         self.faults |= TRIP_FAULT.get(wd.kind, Fault.MASTER_SILENT)
         self.stats["watchdog_trips"] += 1
-        self.stats["safe_hold_reasons"].append(reason)
+        if len(self.stats["safe_hold_reasons"]) < 100:   # bounded: every trip is counted and published anyway
+            self.stats["safe_hold_reasons"].append(reason)
         self.hold_point = self.model.kinematics.fk_floats(q)
         if self.routine is not None:   # the palpation stops where it is; safe-hold holds there
             self.routine = None

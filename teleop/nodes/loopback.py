@@ -7,13 +7,15 @@ summary; ``--report FILE.json`` writes everything: per zone the ground-truth
 material, the estimated parameters, the class and whether it differs from
 the previous zone; teleoperation statistics (round trip from master publish
 to reflected-force arrival, p50/p99; messages sent, received, rejected;
-watchdog trips; loop overruns; RMS error of the reflected force against the
+watchdog trips; loop overruns; CPU used by the master and the slave (cores,
+every thread); RMS error of the reflected force against the
 simulator's true contact force).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 import time
@@ -90,9 +92,23 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
         "estimate_vs_true_force_in_contact_rms_N": (slave.get("estimate_vs_truth_in_contact_N") or {}).get("rms"),
         "force_clamped_cycles": slave.get("force_clamped_cycles"),
         "max_reflected_force_N": master.get("max_reflected_N"),
+        "cpu_cores": cpu_report(master, slave),
     }
     return {"schema_version": 1, "seed": seed, "status": status, "wall_time_s": wall, "zones": zones, "teleop": teleop,
             "processes": parts}
+
+
+def cpu_report(master: dict, slave: dict) -> dict:
+    """Cores used per second of session (every thread of each process, from getrusage and /proc)."""
+    out = {}
+    for role, stats in (("master", master), ("slave", slave)):
+        cpu = stats.get("cpu") or {}
+        if "cores" in cpu:
+            out[role] = {"total": cpu["cores"], "loop_thread": cpu["loop_thread_cores"],
+                         "other_threads": cpu["other_threads_cores"]}
+    if len(out) == 2:
+        out["master_plus_slave"] = out["master"]["total"] + out["slave"]["total"]
+    return out
 
 
 def print_summary(report: dict, stream=sys.stdout) -> None:
@@ -126,6 +142,12 @@ def print_summary(report: dict, stream=sys.stdout) -> None:
     w(f"watchdog trips {t['watchdog_trips']}, loop overruns master {t['loop_overruns']['master']} / slave "
       f"{t['loop_overruns']['slave']} of {t['loop_cycles']['master']} / {t['loop_cycles']['slave']} cycles; "
       f"reflected vs true contact force RMS {'–' if rms is None else f'{rms:.3f} N'}\n")
+    cpu = t.get("cpu_cores") or {}
+    if "master_plus_slave" in cpu:
+        m_, s_ = cpu["master"], cpu["slave"]
+        w(f"CPU: master {m_['total']:.2f} cores (loop {m_['loop_thread']:.2f}, Zenoh and others "
+          f"{m_['other_threads']:.2f}), slave {s_['total']:.2f} (loop {s_['loop_thread']:.2f}, others "
+          f"{s_['other_threads']:.2f}); master + slave {cpu['master_plus_slave']:.2f} of {os.cpu_count()} cores\n")
     n_ok = sum(z["ok"] for z in report["zones"])
     n_right = sum(z["correct"] for z in report["zones"])
     w(f"{n_ok}/{len(report['zones'])} zones identified, {n_right} classified as their true material; "

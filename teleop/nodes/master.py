@@ -41,9 +41,12 @@ from estimation.observers.differentiator import FilteredDifferentiator
 from teleop.nodes.process import LoopOptions, serve
 from teleop.transport import protocol as P
 from teleop.transport.session import ZenohOptions, undeclare_all
-from teleop.transport.timing import RateLoop, Samples
+from teleop.transport.timing import RateLoop, Samples, StageTimes
 
 log = logging.getLogger("palpate.master")
+
+#: estimates Zenoh keeps for the loop between two polls (the loop takes them every period)
+ESTIMATE_RING = 16
 
 
 @dataclass(frozen=True)
@@ -98,29 +101,50 @@ class Master:
         self.rtt = Samples()
         self.e2e = Samples()
         self.compute = Samples()
-        self.refl_err = []  # reflected force vs k_f · true contact force (scoring, simulation)
+        #: where each period goes (newest cycles): device read (with the simulator's physics), poll and decode of
+        #: the streams, control (velocity, fade, clamp, g + Jᵀ F), device write, encode, publish, bookkeeping
+        self.stages = StageTimes(("read", "poll", "control", "write", "encode", "publish", "bookkeeping"))
+        self.refl_err = [0, 0.0]  # count and Σ |F_m − (−k_f F_true)|² (scoring, simulation): constant memory
         self.stats = {"cycles": 0, "fade_cycles": 0, "zero_force_cycles": 0, "clamped_cycles": 0, "max_reflected_N": 0.0}
         self._stop = threading.Event()
         self._last_est_seq = None
+        self._sources = []
 
     def declare(self):
         s, k = self.session, self.keys
-        self._subs = [
-            s.declare_subscriber(k.estimate, self.est_in.on_sample),
-            s.declare_subscriber(k.status, self.status_in.on_sample),
-            s.declare_subscriber(k.truth, self.truth_in.on_sample),
+        # ring channels, not callbacks: the samples wait in Zenoh's (Rust) queue and the loop takes them
+        # each cycle, so no Python code runs on Zenoh's threads and no other thread of this process ever
+        # holds the GIL the real-time loop needs (docs/performance.md, "Who ran instead")
+        ring = zenoh.handlers.RingChannel
+        self._sources = [
+            (self.est_in, s.declare_subscriber(k.estimate, ring(ESTIMATE_RING))),
+            (self.status_in, s.declare_subscriber(k.status, ring(4))),
+            (self.truth_in, s.declare_subscriber(k.truth, ring(4))),
         ]
         if self.hand is not None:
             self.hand_in.subscribe(self._on_hand)
-            self._subs.append(s.declare_subscriber(k.hand, self.hand_in.on_sample))
+            self._sources.append((self.hand_in, s.declare_subscriber(k.hand, ring(4))))
+        self._subs = [sub for _, sub in self._sources]
         self.pub = P.Outbox(s.declare_publisher(k.master_state, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.MASTER_STATE)
         self._token = s.liveliness().declare_token(k.alive("master"))
 
+    def poll(self) -> None:
+        """Take the samples that arrived on every stream (in the loop; the hand goal is applied here)."""
+        for inbox, sub in self._sources:
+            inbox.poll(sub)
+
     def undeclare(self):
         undeclare_all(*getattr(self, "_subs", []), getattr(self, "_token", None))
+        self._sources = []
 
     def _on_hand(self, msg: P.Message) -> None:
-        self.hand.set(msg.field("p_goal"), float(msg.field("stiffness")[0]), float(msg.field("damping")[0]), bool(msg.field("grip")[0] > 0.5))
+        """A new hand goal (called by the loop's poll): a goal the hand refuses is counted, never raised."""
+        try:
+            self.hand.set(msg.field("p_goal"), float(msg.field("stiffness")[0]), float(msg.field("damping")[0]),
+                          bool(msg.field("grip")[0] > 0.5))
+        except ConfigError as exc:
+            self.stats["rejected_hand_goals"] = self.stats.get("rejected_hand_goals", 0) + 1
+            log.warning("ignored a hand goal: %s", exc)
 
     def reflected_force(self, now: float) -> tuple[np.ndarray, P.Message | None]:
         c = self.config
@@ -153,26 +177,33 @@ class Master:
         gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
         loop = RateLoop(c.dt)
         t_end = None if duration is None else time.monotonic() + duration
+        stages = self.stages
+        perf = time.perf_counter
         while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
             loop.wait()
+            m0 = perf()
             try:
                 st = self.device.read()
             except DeviceError as exc:
                 log.error("device fault: %s", exc)
                 break
-            c0 = time.perf_counter()
+            c0 = m1 = perf()
+            self.poll()
+            m2 = perf()
             qd = self.diff.update(st.q)
             now = time.monotonic()
             f, est = self.reflected_force(now)
             J = self.model.J(st.q)
             tau = self.model.g(st.q) + J.T @ f
-            compute = time.perf_counter() - c0
+            m3 = perf()
+            compute = m3 - c0
             try:
                 self.device.write(tau)
             except DeviceError as exc:
                 log.error("device fault: %s", exc)
                 break
             t_apply = time.monotonic()
+            m4 = perf()
             if est is not None and est.seq != self._last_est_seq:
                 self._last_est_seq = est.seq
                 echo_t = float(est.field("echo_t")[0])
@@ -180,17 +211,23 @@ class Master:
                     self.e2e.add(t_apply - echo_t)     # master publish -> reflected force applied
                     _, rx = self.est_in.latest()
                     self.rtt.add(rx - echo_t)          # master publish -> estimate arrival
-            c1 = time.perf_counter()
-            self.pub.send([*st.q.tolist(), *qd.tolist(), *f.tolist()])
-            self.compute.add(compute + time.perf_counter() - c1)
+            c1 = perf()
+            data, _, _ = self.pub.prepare([*st.q.tolist(), *qd.tolist(), *f.tolist()])
+            m5 = perf()
+            self.pub.put(data)
+            m6 = perf()
+            self.compute.add(compute + m5 - c1)
             norm = float(np.linalg.norm(f))
             self.stats["max_reflected_N"] = max(self.stats["max_reflected_N"], norm)
             truth, rx_t = self.truth_in.latest()
             if truth is not None and now - rx_t < 0.01:
                 ft = truth.field("f_true")
                 if np.linalg.norm(ft) > 0.05:
-                    self.refl_err.append(float(np.linalg.norm(f - (-c.force_gain * ft))))
+                    e = f + c.force_gain * ft
+                    self.refl_err[0] += 1
+                    self.refl_err[1] += float(e @ e)
             self.stats["cycles"] += 1
+            stages.add(m0, m1, m2, m3, m4, m5, m6, perf())
         self.stats["overruns"] = loop.overruns
         self.stats["rebases"] = loop.rebases
         self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
@@ -199,7 +236,7 @@ class Master:
         self._stop.set()
 
     def report(self) -> dict:
-        re = np.asarray(self.refl_err)
+        n_err, sq_err = self.refl_err
         return {
             "role": "master",
             **self.stats,
@@ -209,8 +246,9 @@ class Master:
             "round_trip_us": self.rtt.summary(),
             "publish_to_applied_us": self.e2e.summary(),
             "cycle_compute_us": self.compute.summary(),
-            "reflected_vs_true_force_rms_N": None if re.size == 0 else float(np.sqrt(np.mean(re**2))),
-            "reflected_vs_true_samples": int(re.size),
+            "stages_us": self.stages.summary(),
+            "reflected_vs_true_force_rms_N": None if n_err == 0 else float(np.sqrt(sq_err / n_err)),
+            "reflected_vs_true_samples": n_err,
         }
 
 

@@ -1,7 +1,7 @@
 """Running a control-loop node (master, slave) as an OS process.
 
-The common lifecycle: real-time scheduling before Zenoh creates its threads,
-``with zenoh.open(conf) as session``, SIGINT/SIGTERM stop the loop cleanly,
+The common lifecycle: ``with zenoh.open(conf) as session``, real-time
+scheduling with the loop thread on top and Zenoh's threads below it, SIGINT/SIGTERM stop the loop cleanly,
 the device is connected for the loop's lifetime (torques zeroed and drives
 disabled on the way out, whatever happens), the node's declarations are
 undone and its statistics written.
@@ -19,7 +19,7 @@ import zenoh
 from device.backends.base import Device
 from device.settings import Settings, setting
 from teleop.transport.session import ZenohOptions
-from teleop.transport.timing import prepare_realtime_process
+from teleop.transport.timing import CpuMeter, prepare_realtime_process, realtime_thread, service_threads_priority
 
 
 @dataclass(frozen=True)
@@ -49,17 +49,22 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
     The node provides ``declare()``, ``run(duration)``, ``stop()``,
     ``undeclare()``, ``report()`` and a ``stats`` dict.
     """
-    scheduling = prepare_realtime_process() if realtime else "default"
+    prepare_realtime_process()
     with zenoh.open(options.config()) as session:
         node = make_node(session)
-        node.stats["scheduling"] = scheduling
         signal.signal(signal.SIGINT, lambda *_: node.stop())
         signal.signal(signal.SIGTERM, lambda *_: node.stop())
         node.declare()
+        # the loop thread at the top real-time priority; Zenoh's threads below it, above ordinary programs
+        # (teleop.transport.timing: realtime_thread, service_threads_priority)
+        node.stats["scheduling"] = realtime_thread() if realtime else "default"
+        node.stats["service_threads"] = service_threads_priority() if realtime else "default"
+        meter = CpuMeter()
         try:
             with device:
                 node.run(duration)
         finally:
+            node.stats["cpu"] = meter.summary()
             node.undeclare()
             if stats_path:
                 with open(stats_path, "w") as fh:

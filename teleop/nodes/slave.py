@@ -21,6 +21,7 @@ and keeps the statistics.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import math
@@ -41,14 +42,16 @@ from teleop.control.modes import ESTIMATE_FAULTS, Fault, Mode, ModeMachine, Slav
 from teleop.nodes.process import LoopOptions, serve
 from teleop.nodes.zone_worker import ZoneWorker
 from teleop.transport import protocol as P
-from teleop.transport.query import answer, error_doc, reply_doc
+from teleop.transport.query import QueryService, answer, error_doc, reply_doc
 from teleop.transport.session import ZenohOptions, undeclare_all
-from teleop.transport.timing import RateLoop, Samples
+from teleop.transport.timing import SERVICE_PRIORITY, RateLoop, Samples, StageTimes, realtime_thread
 
 log = logging.getLogger("palpate.slave")
 
 #: master samples Zenoh keeps for the loop (64 ms at 1 kHz; the watchdog trips on far less silence)
 MASTER_RING = 64
+#: mode changes kept for the report (the newest; all are counted and published as events)
+MODE_HISTORY = 200
 #: the simulator's truth is published (and scored) every this many cycles (100 Hz at 1 kHz)
 TRUTH_DECIMATION = 10
 
@@ -93,10 +96,15 @@ class Slave:
         self.master_source = None    # the master-state subscriber; polled (and decoded) by the loop each cycle
         self.requests: queue.Queue = queue.Queue()
         self.results: queue.Queue = queue.Queue()
-        self.stats = {"cycles": 0, "identifications": 0, "failed_identifications": 0, "mode_changes": []}
+        self.stats = {"cycles": 0, "identifications": 0, "failed_identifications": 0, "mode_changes": 0}
+        self.mode_changes: collections.deque = collections.deque(maxlen=MODE_HISTORY)   # the newest ones, for the report
         self.compute = Samples()     # decode, observer, control law, encode, per cycle
         self.compute_by_mode = {m: Samples(20_000) for m in Mode}
         self.publish = Samples()     # zenoh put of the two stream messages
+        #: where each period goes (newest cycles): device read (with the simulator's physics), observer, control
+        #: (queries, master poll and decode, mode machine, law), device write, encode, publish, bookkeeping
+        #: (truth for scoring, replies, status)
+        self.stages = StageTimes(("read", "observer", "control", "write", "encode", "publish", "bookkeeping"))
         self.master_in.decode_timer = Samples()
         self.truth_err = [0, 0.0]  # count and Σ ((F̂_e − F_true)·n)², scoring only
         self.master_used: P.Message | None = None   # the master sample the last cycle's law used
@@ -133,13 +141,14 @@ class Slave:
         self.pub_status = P.Outbox(s.declare_publisher(k.status), P.MsgType.STATUS)
         self.pub_events = s.declare_publisher(k.events)
         self.pub_truth = P.Outbox(s.declare_publisher(k.truth, congestion_control=drop), P.MsgType.TRUTH) if self.sim else None
-        self._qs = [
-            s.declare_queryable(k.identify, self._on_identify),
-            s.declare_queryable(k.zones, self._on_zones),
-            s.declare_queryable(k.rearm, self._on_rearm),
-        ]
+        # queries are served by a thread of ours below the loop's priority, not by callbacks on Zenoh's threads
+        self.queries = QueryService(s, name="slave-queries")
+        self.queries.declare(k.identify, self._on_identify)
+        self.queries.declare(k.zones, self._on_zones)
+        self.queries.declare(k.rearm, self._on_rearm)
         if self.scene is not None:
-            self._qs.append(s.declare_queryable(k.scene, self._on_scene))
+            self.queries.declare(k.scene, self._on_scene)
+        self.queries.start()
         self._token = s.liveliness().declare_token(k.alive("slave"))
 
     def announce(self) -> None:
@@ -151,7 +160,9 @@ class Slave:
 
     def undeclare(self):
         """Undeclare the Zenoh entities and stop the zone worker process."""
-        undeclare_all(*getattr(self, "_subs", []), *getattr(self, "_qs", []), getattr(self, "_token", None))
+        if getattr(self, "queries", None) is not None:
+            self.queries.close()
+        undeclare_all(*getattr(self, "_subs", []), getattr(self, "_token", None))
         self.zones.close()
 
     # queries that touch the mode machine are queued for the loop; the others are answered here
@@ -184,7 +195,8 @@ class Slave:
     def _on_mode(self, old: Mode, new: Mode, why: str, details: dict) -> None:
         """The machine changed mode: log it, count it, publish the ``mode`` event."""
         log.info("mode %s -> %s %s", old.name, new.name, f"({why})" if why else "")
-        self.stats["mode_changes"].append({"t": P.now(), "from": old.name, "to": new.name, "why": why})
+        self.stats["mode_changes"] += 1
+        self.mode_changes.append({"t": P.now(), "from": old.name, "to": new.name, "why": why})
         if new is Mode.SAFE_HOLD:   # the last master sample's sender time: the silence on the master's clock
             last = self.master_used
             details = {**details, "last_master_sample_t": None if last is None else last.t}
@@ -230,6 +242,7 @@ class Slave:
         normal = self.n.tolist()
 
         def work():
+            realtime_thread(SERVICE_PRIORITY, "identification waiter")   # never preempted while holding the GIL
             try:
                 reply, data, event = self.zones.identify(result, label, position, t, normal)
             except PalpateError as exc:   # the worker process died
@@ -281,8 +294,11 @@ class Slave:
         t_end = None if duration is None else time.monotonic() + duration
         last_echo = (0, 0.0)
         machine = self.machine
+        stages = self.stages
+        perf = time.perf_counter
         while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
             loop.wait()
+            m0 = perf()
             try:
                 st = self.device.read()
             except DeviceError as exc:
@@ -290,34 +306,37 @@ class Slave:
                 self.event("fault", error=str(exc))
                 log.error("device fault: %s", exc)
                 break
-            c0 = time.perf_counter()
+            c0 = m1 = perf()
             est = self.observer.update(st.q, tau_prev, st.t)
+            m2 = perf()
             if not self.requests.empty():
                 self.handle_requests(st.t, st.q)
             tau = self.cycle(st, est)          # takes and decodes the master samples that arrived; always finite
             msg = self.master_used
             if msg is not None:
                 last_echo = (msg.seq, msg.t)
-            compute = time.perf_counter() - c0
+            m3 = perf()
+            compute = m3 - c0
             try:
                 tau_prev = self.device.write(tau)
             except DeviceError as exc:
                 machine.faults |= Fault.DEVICE
                 log.error("device fault: %s", exc)
                 break
-            c1 = time.perf_counter()
+            c1 = m4 = perf()
             zeta = est.zeta.tolist() if est.zeta is not None else [0.0, 0.0, 0.0]
             data_state, _, _ = self.pub_state.prepare([*st.q.tolist(), *tau_prev.tolist(), machine.f_desired])
             data_est, _, _ = self.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(),
                                                    last_echo[0], last_echo[1], *est.q.tolist(), *zeta],
                                                   flags=int(est.flags) & 0xFFFF)
-            c2 = time.perf_counter()
+            c2 = m5 = perf()
             compute += c2 - c1                       # decode, FTO, control, encode (decode also timed alone in the inbox)
             self.compute.add(compute)
             self.compute_by_mode[machine.mode].add(compute)
             self.pub_state.put(data_state)
             self.pub_est.put(data_est)
-            self.publish.add(time.perf_counter() - c2)
+            m6 = perf()
+            self.publish.add(m6 - c2)
             if self.sim is not None and self.stats["cycles"] % TRUTH_DECIMATION == 0:
                 truth = self.sim.ground_truth()   # scoring and viewers only; never reaches the control law
                 self.pub_truth.send([*truth.force_on_env.tolist(), *truth.p.tolist()])
@@ -334,6 +353,7 @@ class Slave:
                                       self.master_in.stats.rejected, loop.overruns, len(self.zone_entries)],
                                      flags=int(machine.mode))
             self.stats["cycles"] += 1
+            stages.add(m0, m1, m2, m3, m4, m5, m6, perf())
         self.stats["overruns"] = loop.overruns
         self.stats["rebases"] = loop.rebases
         self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
@@ -352,6 +372,7 @@ class Slave:
             "role": "slave",
             **stats,
             "final_mode": self.mode.name,
+            "recent_mode_changes": list(self.mode_changes),
             "faults": Fault(self.faults).name if self.faults else "NONE",
             "master_inbox": asdict(self.master_in.stats),
             "sent": {"state": self.pub_state.sent, "estimate": self.pub_est.sent, "status": self.pub_status.sent},
@@ -359,6 +380,7 @@ class Slave:
             "cycle_compute_by_mode_us": {m.name: smp.summary() for m, smp in self.compute_by_mode.items() if smp.n},
             "master_decode_us": self.master_in.decode_timer.summary(),
             "publish_us": self.publish.summary(),
+            "stages_us": self.stages.summary(),
             "estimate_vs_truth_in_contact_N": None if n_err == 0 else {"rms": math.sqrt(sq_err / n_err), "n": n_err},
             "zones": list(self.zone_entries),
         }

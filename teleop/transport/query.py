@@ -84,3 +84,82 @@ def try_ask(session: zenoh.Session, sel: str, timeout: float) -> dict | None:
     except Exception:  # the session is closing: zenoh raises ZError, not importable by name
         return None
     return None
+
+
+class QueryService:
+    """Queryables answered by one Python thread of their own, never by Zenoh's threads.
+
+    Each queryable is declared with a FIFO channel: an arriving query waits
+    in Zenoh's (Rust) queue, and this service's thread takes it within
+    ``period`` and calls its handler.  So no Python code runs on Zenoh's
+    threads, and the only other thread that takes the GIL in a control
+    process runs at a real-time priority below the loop's
+    (``teleop.transport.timing.SERVICE_PRIORITY``): the operating system
+    never preempts it in favour of an ordinary program while it holds the
+    GIL the loop is waiting for (docs/performance.md, "Who ran instead").
+
+    A handler that raises is logged and its query answered with the error;
+    the service goes on.
+    """
+
+    def __init__(self, session: zenoh.Session, period: float = 0.005, name: str = "queries") -> None:
+        import threading
+
+        self.session, self.period, self.name = session, float(period), name
+        self._queryables: list[tuple[Any, Any]] = []
+        self._stop = threading.Event()
+        self._thread = None
+        self.served = 0
+        self.failed = 0
+
+    def declare(self, key_expr: str, handler) -> None:
+        """Answer queries on ``key_expr`` with ``handler(query)`` (which must answer or drop the query)."""
+        qa = self.session.declare_queryable(key_expr, zenoh.handlers.FifoChannel(64))
+        self._queryables.append((qa, handler))
+
+    def start(self) -> None:
+        import threading
+
+        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import logging
+
+        from teleop.transport.timing import SERVICE_PRIORITY, realtime_thread
+
+        log = logging.getLogger("palpate.queries")
+        realtime_thread(SERVICE_PRIORITY, "query service")
+        while not self._stop.wait(self.period):
+            for qa, handler in self._queryables:
+                try:
+                    query = qa.try_recv()
+                except Exception:   # the session is closing
+                    return
+                while query is not None:
+                    try:
+                        handler(query)
+                        self.served += 1
+                    except Exception as exc:   # a handler's bug must not end the service
+                        self.failed += 1
+                        log.error("query on %s failed: %s", qa.key_expr, exc)
+                        try:
+                            answer(query, error_doc(f"internal error: {exc}"), error=True)
+                        except Exception:
+                            pass
+                    try:
+                        query = qa.try_recv()
+                    except Exception:
+                        return
+
+    def close(self) -> None:
+        """Stop the thread and undeclare the queryables."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        for qa, _ in self._queryables:
+            try:
+                qa.undeclare()
+            except Exception:   # its session already closed
+                pass
+        self._queryables = []

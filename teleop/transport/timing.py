@@ -20,37 +20,150 @@ def reduce_timer_slack() -> bool:
         return False
 
 
-def realtime_priority(priority: int = 10) -> str:
-    """Best effort: run the calling thread under SCHED_FIFO at ``priority`` (Linux, needs
-    CAP_SYS_NICE or root), else raise its nice level.  Returns what was obtained.
+#: SCHED_FIFO priority of a control loop's thread
+LOOP_PRIORITY = 10
+#: SCHED_FIFO priority of the few Python threads beside a loop (query service, identification waiters):
+#: below the loop, above every ordinary program, so they never hold the GIL while preempted by one
+SERVICE_PRIORITY = 5
+#: nice level asked for the process's other threads (Zenoh's links, callbacks): ahead of ordinary
+#: programs under the normal scheduler, never ahead of a control loop
+SERVICE_NICE = -10
 
-    A control loop that sleeps most of each period then preempts everything
-    else on the machine when its deadline comes, which is what keeps a 1 kHz
-    loop on time while other processes load the CPU.
+
+def realtime_thread(priority: int = LOOP_PRIORITY, what: str = "loop thread") -> str:
+    """Best effort: run the *calling thread only* under SCHED_FIFO at ``priority``.
+
+    Linux, needs CAP_SYS_NICE or root; otherwise the thread's nice level is
+    raised (−5) if allowed.  Returns what was obtained, for the statistics.
+
+    The policy carries SCHED_RESET_ON_FORK, so threads and processes started
+    from the loop afterwards (the slave's identification waiters, a child
+    process) start under the normal scheduler.  Only the loop thread runs at
+    ``LOOP_PRIORITY``; Zenoh's threads run below it
+    (:func:`service_threads_priority`), the few Python helper threads at
+    ``SERVICE_PRIORITY``.  A 1 kHz loop that sleeps most of its period then
+    preempts everything else when its deadline comes.  Before this, the
+    whole process (Zenoh's threads and Python callbacks included) ran at
+    the loop's priority: they delayed the loop, and on a slow machine the
+    real-time threads together came near the kernel's real-time budget
+    (95 % of each second per CPU), beyond which it stalls every real-time
+    thread for the rest of the second (docs/performance.md).
     """
     import os
 
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return f"SCHED_FIFO {priority}"
+        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(priority))
+        return f"SCHED_FIFO {priority} ({what})"
     except (AttributeError, PermissionError, OSError):
         pass
     try:
-        os.nice(-5)
-        return "nice -5"
+        os.setpriority(os.PRIO_PROCESS, 0, -5)   # the calling thread on Linux
+        return f"nice -5 ({what})"
     except (AttributeError, PermissionError, OSError):
         return "default"
 
 
-def prepare_realtime_process(priority: int = 10) -> str:
-    """Call at process start, before Zenoh creates its threads (they inherit the policy).
+def service_threads_priority(priority: int = SERVICE_PRIORITY) -> str:
+    """Best effort: put the process's other threads (Zenoh's) under SCHED_FIFO at ``priority``, below the loop.
 
-    Real-time priority for the whole process (:func:`realtime_priority`) and a
-    100 µs GIL switch interval, so a callback thread holding the GIL delays
-    the control loop by at most that much (CPython's default is 5 ms).
+    Call from the loop thread once the Zenoh session and its declarations
+    exist; threads Zenoh starts later inherit the policy from the Zenoh
+    thread that starts them.  Zenoh's threads carry the peer's samples the
+    watchdog waits for: under the normal scheduler any ordinary load (a
+    compiler, a browser, a test run) delays them by milliseconds and trips
+    the watchdog on a master that is alive (measured in docs/performance.md);
+    below the loop's priority they never delay the loop.  No Python code
+    runs on them in a control process (streams are polled by the loop,
+    queries served by :class:`teleop.transport.query.QueryService`), so they
+    never hold the GIL.  Without the privilege their nice level is raised
+    instead (−10), if allowed.  Returns what was obtained.
     """
+    import os
+    import threading
+
+    if not sys.platform.startswith("linux"):
+        return "default"
+    me = threading.get_native_id()
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return "default"
+    got = set()
+    for tid in tids:
+        if tid == me:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            got.add(f"SCHED_FIFO {priority}")
+            continue
+        except (AttributeError, PermissionError, OSError):
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, SERVICE_NICE)
+            got.add(f"nice {SERVICE_NICE}")
+        except (PermissionError, OSError):
+            got.add("default")
+    return f"{', '.join(sorted(got)) or 'default'} ({len(tids) - 1} threads)"
+
+
+def prepare_realtime_process() -> None:
+    """Call at process start: a 100 µs GIL switch interval (CPython's default is 5 ms),
+    so a callback thread holding the GIL delays the control loop by at most that much."""
     sys.setswitchinterval(1e-4)
-    return realtime_priority(priority)
+
+
+def thread_cpu_seconds() -> dict[str, float]:
+    """CPU time (user + system, s) of each of this process's threads, by ``name:tid`` (Linux; {} elsewhere)."""
+    import os
+
+    out = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+        tick = os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, AttributeError):
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as fh:
+                st = fh.read()
+        except OSError:
+            continue
+        name = st[st.index("(") + 1: st.rindex(")")]
+        fields = st[st.rindex(")") + 2:].split()
+        out[f"{name}:{tid}"] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+class CpuMeter:
+    """CPU used by the whole process (every thread) over an interval, in cores (CPU s per wall s)."""
+
+    def __init__(self) -> None:
+        self.start()
+
+    def start(self) -> None:
+        import resource
+
+        self._wall = time.monotonic()
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        self._cpu = ru.ru_utime + ru.ru_stime
+        self._threads = thread_cpu_seconds()
+
+    def summary(self, loop_thread: int | None = None) -> dict:
+        """Cores used since :meth:`start`: the process, its loop thread, and the other threads together."""
+        import resource
+        import threading
+
+        wall = max(time.monotonic() - self._wall, 1e-9)
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        cpu = ru.ru_utime + ru.ru_stime - self._cpu
+        now = thread_cpu_seconds()
+        loop_tid = str(threading.get_native_id() if loop_thread is None else loop_thread)
+        per = {k: v - self._threads.get(k, 0.0) for k, v in now.items()}
+        loop = sum(v for k, v in per.items() if k.rsplit(":", 1)[-1] == loop_tid)
+        top = sorted(per.items(), key=lambda kv: -kv[1])[:8]
+        return {"wall_s": wall, "cpu_s": cpu, "cores": cpu / wall, "loop_thread_cores": loop / wall,
+                "other_threads_cores": max(cpu - loop, 0.0) / wall,
+                "threads_cores": {k: v / wall for k, v in top if v > 0}}
 
 
 class RateLoop:
@@ -123,3 +236,39 @@ class Samples:
         a = self.buf[: min(self.n, self.buf.size)] * scale
         return {"n": self.n, "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
                 "p99": float(np.percentile(a, 99)), "max": float(a.max()), "mean": float(a.mean())}
+
+
+class StageTimes:
+    """Where a loop's period goes: the time between consecutive marks of each cycle, for the newest ``window`` cycles.
+
+    The loop takes ``time.perf_counter()`` at each stage boundary and hands
+    the marks over once per cycle (:meth:`add`, one row write, well under a
+    microsecond); :meth:`summary` gives per-stage percentiles in µs.  The
+    memory is fixed (``window`` × number of marks floats).
+    """
+
+    def __init__(self, stages: tuple[str, ...], window: int = 20_000) -> None:
+        self.stages = tuple(stages)
+        self.buf = np.zeros((window, len(self.stages) + 1))
+        self.n = 0
+
+    def add(self, *marks: float) -> None:
+        """The cycle's ``len(stages) + 1`` marks (s, ``time.perf_counter()``), in stage order."""
+        self.buf[self.n % self.buf.shape[0]] = marks
+        self.n += 1
+
+    def summary(self) -> dict:
+        """Per stage: p50, p99, max and mean in µs over the newest cycles, and their share of the cycle."""
+        rows = self.buf[: min(self.n, self.buf.shape[0])]
+        if rows.shape[0] == 0:
+            return {"n": 0}
+        d = np.diff(rows, axis=1) * 1e6
+        total = d.sum(axis=1)
+        out: dict = {"n": int(rows.shape[0])}
+        for i, name in enumerate(self.stages):
+            col = d[:, i]
+            out[name] = {"p50": float(np.percentile(col, 50)), "p99": float(np.percentile(col, 99)),
+                         "max": float(col.max()), "mean": float(col.mean())}
+        out["total"] = {"p50": float(np.percentile(total, 50)), "p99": float(np.percentile(total, 99)),
+                        "max": float(total.max()), "mean": float(total.mean())}
+        return out
