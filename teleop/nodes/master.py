@@ -128,10 +128,13 @@ class Master:
         self.pub = P.Outbox(s.declare_publisher(k.master_state, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.MASTER_STATE)
         self._token = s.liveliness().declare_token(k.alive("master"))
 
-    def poll(self) -> None:
-        """Take the samples that arrived on every stream (in the loop; the hand goal is applied here)."""
-        for inbox, sub in self._sources:
-            inbox.poll(sub)
+    def poll(self, every: int = 10) -> None:
+        """Take the samples that arrived (in the loop): the slave's estimate every cycle, the slower streams
+        (status, truth, the hand goal, which is applied here) every ``every``-th cycle."""
+        self.est_in.poll(self._sources[0][1])
+        if self.stats["cycles"] % every == 0:
+            for inbox, sub in self._sources[1:]:
+                inbox.poll(sub)
 
     def undeclare(self):
         undeclare_all(*getattr(self, "_subs", []), getattr(self, "_token", None))
@@ -220,7 +223,7 @@ class Master:
             norm = float(np.linalg.norm(f))
             self.stats["max_reflected_N"] = max(self.stats["max_reflected_N"], norm)
             truth, rx_t = self.truth_in.latest()
-            if truth is not None and now - rx_t < 0.01:
+            if truth is not None and now - rx_t < 0.02:   # truth comes at 100 Hz, polled every 10 cycles
                 ft = truth.field("f_true")
                 if np.linalg.norm(ft) > 0.05:
                     e = f + c.force_gain * ft
@@ -229,7 +232,7 @@ class Master:
             self.stats["cycles"] += 1
             stages.add(m0, m1, m2, m3, m4, m5, m6, perf())
         self.stats["overruns"] = loop.overruns
-        self.stats["rebases"] = loop.rebases
+        self.stats["skipped_periods"] = loop.skipped
         self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
 
     def stop(self) -> None:

@@ -355,7 +355,7 @@ class Slave:
             self.stats["cycles"] += 1
             stages.add(m0, m1, m2, m3, m4, m5, m6, perf())
         self.stats["overruns"] = loop.overruns
-        self.stats["rebases"] = loop.rebases
+        self.stats["skipped_periods"] = loop.skipped
         self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
         machine.stop("loop ended")
 

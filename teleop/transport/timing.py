@@ -167,47 +167,57 @@ class CpuMeter:
 
 
 class RateLoop:
-    """Absolute-deadline pacing: cycle k starts at t0 + k·dt, whatever the previous cycle took.
+    """Absolute-deadline pacing on a fixed grid: cycle k starts at t0 + k·dt.
 
     ``wait()`` sleeps until the next deadline and returns the cycle's start
-    time; a cycle that ends after its deadline counts as an overrun and the
-    next one starts at once (deadlines are not re-based, so the average rate
-    holds; after more than ``max_behind`` late cycles in a row the schedule is
-    re-based to now and the skip is counted).  The sleep ends early by the
-    running average of the kernel's wake-up lateness, so cycles start close
-    to their deadline; ``lateness`` collects how late each one really began.
+    time.  A cycle that begins after its deadline counts as an overrun; it
+    runs at once, but the periods it missed entirely are *skipped*, not
+    caught up: the next deadline is the next one of the grid still ahead.
+    Catching up (running the missed cycles back to back) was the old
+    behaviour, and it was harmful: on one core, a loop that ran fifty cycles
+    back to back at real-time priority kept the other loop (master or slave,
+    same priority) off the CPU for tens of milliseconds, long enough to trip
+    the watchdog; and the cycles it ran read a device that had barely moved.
+    A late cycle also yields the CPU once (``sched_yield``), so another
+    real-time loop that is due on the same core runs first.
+
+    The sleep ends early by the running average of the kernel's wake-up
+    lateness, so cycles start close to their deadline; ``lateness`` collects
+    how late each one really began, ``skipped`` counts the periods skipped.
+
+    ``clock`` and ``sleep`` are ``time.monotonic`` and ``time.sleep``
+    (replaceable for tests).
     """
 
-    def __init__(self, dt: float, max_behind: int = 50) -> None:
+    def __init__(self, dt: float, clock=time.monotonic, sleep=time.sleep) -> None:
         reduce_timer_slack()
         self.dt = float(dt)
-        self.t0 = time.monotonic()
+        self.clock, self.sleep = clock, sleep
+        self.t0 = clock()
         self.k = 0
         self.overruns = 0
-        self.rebases = 0
-        self.max_behind = max_behind
-        self._late_run = 0
+        self.skipped = 0
         self._wake = 0.0         # EMA of the sleep's overshoot, s
         self.lateness = Samples(50_000)
+        self._yield = getattr(__import__("os"), "sched_yield", lambda: None)
 
     def wait(self) -> float:
         self.k += 1
         deadline = self.t0 + self.k * self.dt
-        now = time.monotonic()
+        now = self.clock()
         if now > deadline:
             self.overruns += 1
-            self._late_run += 1
-            if self._late_run > self.max_behind:
-                self.t0 = now - self.k * self.dt
-                self.rebases += 1
-                self._late_run = 0
+            missed = int((now - deadline) / self.dt)   # whole periods gone by since this cycle's deadline
+            if missed:
+                self.k += missed                         # skip them: the next deadline is ahead of now
+                self.skipped += missed
             self.lateness.add(now - deadline)
+            self._yield()
             return now
-        self._late_run = 0
         target = deadline - self._wake
         if target > now:
-            time.sleep(target - now)
-        woke = time.monotonic()
+            self.sleep(target - now)
+        woke = self.clock()
         self._wake += 0.05 * ((woke - target) - self._wake)
         self.lateness.add(max(0.0, woke - deadline))
         return max(woke, deadline)
