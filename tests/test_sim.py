@@ -7,10 +7,21 @@ import time
 import numpy as np
 import pytest
 
-from device.errors import ConfigError, JointLimitError
-from device.tissue.materials import get_material
+from device.backends import sim_kernel
+from device.backends.hand import HandImpedance
 from device.backends.sim import SimConfig, SimulatedOmni
-from device.tissue.laws import TissueSurface, Zone
+from device.errors import ConfigError, JointLimitError
+from device.tissue.laws import (
+    CubicLaw,
+    HuntCrossleyLaw,
+    LinearCubicLaw,
+    LinearLaw,
+    Material,
+    TabulatedLaw,
+    TissueSurface,
+    Zone,
+)
+from device.tissue.materials import get_material
 
 
 def _press(sim: SimulatedOmni, seconds: float, force=1.0):
@@ -86,14 +97,15 @@ def test_contact_force_equilibrium_and_never_pulling():
     assert fz[-1] == 0.0
 
 
-def test_frozen_and_aba_integrators_agree_in_contact():
+@pytest.mark.parametrize("frozen", ["frozen", "compiled"])
+def test_frozen_and_aba_integrators_agree_in_contact(frozen):
     runs = {}
-    for integ in ("frozen", "aba"):
+    for integ in (frozen, "aba"):
         sim = SimulatedOmni(SimConfig(integrator=integ, encoder_resolution=(0, 0, 0)), environments=[_surface()])
         with sim:
             runs[integ] = np.array([np.r_[t.p, t.force_on_env] for t in _press(sim, 1.0, force=1.2)])
-    dp = np.max(np.abs(runs["frozen"][:, :3] - runs["aba"][:, :3]))
-    df = np.max(np.abs(runs["frozen"][:, 3:] - runs["aba"][:, 3:]))
+    dp = np.max(np.abs(runs[frozen][:, :3] - runs["aba"][:, :3]))
+    df = np.max(np.abs(runs[frozen][:, 3:] - runs["aba"][:, 3:]))
     assert dp < 5e-6   # m: a tenth of the Omni's 0.055 mm resolution
     assert df < 5e-3   # N
 
@@ -132,3 +144,151 @@ def test_ground_truth_is_not_part_of_the_device_interface():
     with sim:
         st = sim.read()
     assert set(vars(st)) == {"t", "q"}  # a reading carries positions and time only
+
+
+# ------------------------------------------------------------------ the compiled integrator
+LAWS = {
+    "linear": LinearLaw(800.0, 2.0),
+    "cubic": CubicLaw(9e7, 0.6),
+    "linear+cubic": LinearCubicLaw(300.0, 5e7, 1.0),
+    "hunt-crossley": HuntCrossleyLaw(2e4, 1.5, 30.0),
+    "tabulated": TabulatedLaw(4e-4, tuple(np.cumsum(np.linspace(0.0, 0.08, 12))), b=1.0, scale=1.1),
+}
+
+
+def test_closed_form_rigid_terms_match_pinocchio():
+    """H, H⁻¹ and C q̇ + g of the kernel's Newton–Euler pass against Pinocchio, relative error < 1e-12."""
+    import pinocchio as pin
+
+    plant = SimulatedOmni(SimConfig(integrator="frozen")).plant
+    pm, pd = plant.pin_model, plant.pin_model.createData()
+    rb, gravity = sim_kernel.rigid_body_table(pm)
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        q, qd = rng.uniform(-2.5, 2.5, 3), rng.uniform(-6.0, 6.0, 3)
+        H, W, bias = sim_kernel.rigid_terms_of(rb, gravity, q, qd)
+        H_ref = plant.H(q)
+        W_ref = plant.H_and_inv(q)[1]
+        b_ref = pin.nonLinearEffects(pm, pd, q, qd)
+        assert np.max(np.abs(H - H_ref)) <= 1e-12 * np.max(np.abs(H_ref))
+        assert np.max(np.abs(W - W_ref)) <= 1e-12 * np.max(np.abs(W_ref))
+        assert np.max(np.abs(bias - b_ref)) <= 1e-12 * np.max(np.abs(b_ref))
+
+
+@pytest.mark.parametrize("name", list(LAWS))
+def test_kernel_laws_match_the_python_laws(name):
+    law = LAWS[name]
+    surf = TissueSurface(zones=[Zone("z", Material("m", law))])
+    tissue = sim_kernel.KernelTissue([surf])
+    assert tissue.supported
+    rng = np.random.default_rng(3)
+    for delta, delta_dot in zip(rng.uniform(1e-7, 8e-3, 300), rng.uniform(-0.2, 0.2, 300)):  # past the table too
+        ref = law.raw_force(delta, delta_dot)
+        got = sim_kernel.law_force(tissue.law, 0, tissue.tab, delta, delta_dot)
+        assert abs(got - ref) <= 1e-12 * max(1.0, abs(ref))
+
+
+def _drive(integrator: str, envs, periods: int = 600, push=-1.0, chunks=None, **cfg):
+    """Hold the start point laterally, push along z (N); exact readings so the two runs see the same q."""
+    sim = SimulatedOmni(SimConfig(integrator=integrator, encoder_resolution=(0, 0, 0), dac_bits=None,
+                                  q0=tuple(SimulatedOmni().kinematics.ik(np.array([0.18, 0.0, 0.0322]))), **cfg),
+                        environments=envs)
+    kin, plant = sim.kinematics, sim.plant
+    out = []
+    with sim:
+        q_prev = sim.read().q
+        p0 = kin.fk(q_prev)
+        for k in range(periods):
+            q = sim.read().q
+            p, J = kin.fk_and_J(q)
+            v = J @ (q - q_prev) / sim.period
+            q_prev = q
+            f = 150.0 * (p0 - p) - 3.0 * v
+            f[2] = push(k) if callable(push) else push
+            tau = plant.g(q) + J.T @ f
+            if chunks is None:
+                sim.write(tau)
+            else:  # realtime-like: the torque held over uneven numbers of sub-steps
+                sim._write(np.clip(tau, -sim.torque_limit, sim.torque_limit))
+                sim._advance(chunks[k % len(chunks)])
+            gt = sim.ground_truth()
+            out.append(np.r_[gt.q, gt.qd, gt.force_on_env])
+    return np.array(out)
+
+
+def _scenarios():
+    def tissue(law, **kw):
+        return lambda: [TissueSurface(point=(0.18, 0, 0.0302), zones=[Zone("z", Material("m", law), (0, 0), 0.03)], **kw)]
+
+    cases = {f"contact {name}": (tissue(law, tangential_damping=3.0), {}) for name, law in LAWS.items()}
+    cases["moving surface"] = (tissue(LAWS["cubic"], motion=lambda t: 1.5e-3 * np.sin(8.0 * t)), {})
+    def zoned(centre_a, centre_b):   # zone a (tabulated) listed first, b (Hunt–Crossley), base linear
+        return lambda: [TissueSurface(
+            point=(0.18, 0, 0.0302), base=Material("base", LAWS["linear"]),
+            zones=[Zone("a", Material("a", LAWS["tabulated"]), centre_a, 0.002),
+                   Zone("b", Material("b", LAWS["hunt-crossley"]), centre_b, 0.01)])]
+
+    cases["contact overlapping zones (first wins)"] = (zoned((0.0, 0.0), (0.001, 0.0)), {})
+    cases["contact base material"] = (zoned((0.03, 0.0), (-0.03, 0.0)), {})
+    cases["free, Coulomb friction"] = (list, {"coulomb_friction": (0.01, 0.012, 0.006)})
+    cases["hand"] = (lambda: [HandImpedance(goal=(0.15, 0.04, 0.07), stiffness=250.0, damping=4.0)], {})
+    cases["end stop"] = (list, {"push": 3.2})
+    cases["tissue and hand, uneven chunks"] = (lambda: [*tissue(LAWS["linear+cubic"])(), HandImpedance(goal=(0.18, 0.0, 0.02))],
+                                              {"chunks": (3, 17, 10, 1, 9)})
+    return cases
+
+
+@pytest.mark.parametrize("case", list(_scenarios()))
+def test_compiled_integrator_matches_the_python_frozen_one(case):
+    """Same inputs, 600 periods: q within 1e-12 rad, q̇ within 1e-9 rad/s, F_e within 1e-9 N."""
+    make, kw = _scenarios()[case]
+    ref = _drive("frozen", make(), **kw)
+    got = _drive("compiled", make(), **kw)
+    assert np.max(np.abs(got[:, :3] - ref[:, :3])) < 1e-12
+    assert np.max(np.abs(got[:, 3:6] - ref[:, 3:6])) < 1e-9
+    assert np.max(np.abs(got[:, 6:] - ref[:, 6:])) < 1e-9
+    if case.startswith("contact"):
+        assert np.max(np.abs(ref[:, 8])) > 0.5   # the scenario really is in contact (N)
+    if case == "end stop":
+        assert np.max(ref[:, 2]) > SimulatedOmni().kinematics.limits.upper[2]   # beyond the elbow's limit (rad)
+
+
+def test_compiled_integrator_follows_a_released_hand_and_resampled_laws():
+    """A hand that lets go and a surface whose laws are redrawn mid-run: still the Python path's states (1e-12 rad)."""
+    def run(integrator):
+        hand = HandImpedance(goal=(0.16, 0.02, 0.06))
+        surf = _surface(seed=1)
+        sim = SimulatedOmni(SimConfig(integrator=integrator, encoder_resolution=(0, 0, 0)), environments=[hand, surf])
+        qs = []
+        with sim:
+            for k in range(400):
+                if k == 150:
+                    hand.set(hand.goal, grip=False)
+                    surf.resample(5)
+                sim.write(sim.plant.g(sim.read().q) + np.array([0.0, -0.02, 0.0]))
+                qs.append(sim.ground_truth().q)
+        return np.array(qs)
+
+    assert np.max(np.abs(run("compiled") - run("frozen"))) < 1e-12
+
+
+def test_unknown_environments_take_the_python_path():
+    class Wall:  # only force_on_tip: a spring wall at x = 0.2 m
+        def force_on_tip(self, t, p, v):
+            return (-500.0 * max(p[0] - 0.2, 0.0), 0.0, 0.0)
+
+    class OddLaw(LinearLaw):  # a subclass may change raw_force: the kernel must not assume it
+        def raw_force(self, delta, delta_dot):
+            return 2.0 * super().raw_force(delta, delta_dot)
+
+    for envs in (lambda: [Wall()], lambda: [TissueSurface(point=(0.18, 0, 0.0302),
+                                                          zones=[Zone("z", Material("m", OddLaw(900.0)), (0, 0), 0.03)])]):
+        ref = _drive("frozen", envs(), periods=300)
+        got = _drive("compiled", envs(), periods=300)
+        assert np.array_equal(got, ref)   # the very same Python code ran
+
+
+def test_integrator_choice_is_checked():
+    assert SimConfig().integrator == "compiled"
+    with pytest.raises(ConfigError, match="integrator"):
+        SimConfig(integrator="rk4")

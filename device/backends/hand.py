@@ -46,6 +46,11 @@ class HandImpedance:
     def goal(self) -> np.ndarray:
         return np.array(self._state[:3])
 
+    @property
+    def state(self) -> tuple[float, float, float, float, float, bool]:
+        """One consistent snapshot (goal x, y, z in m, K in N/m, B in N·s/m, grip) — the simulator's kernel reads it."""
+        return self._state
+
     def force_on_tip(self, t: float, p, v) -> tuple[float, float, float]:
         gx, gy, gz, k, b, grip = self._state
         if not grip:

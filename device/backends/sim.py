@@ -7,14 +7,21 @@ semi-implicit (symplectic) Euler, h = dt / substeps::
     q̈ = H(q)⁻¹ (τ − C(q, q̇) q̇ − g(q) − D q̇ − τ_c(q̇) + τ_stop(q, q̇) + Jᵀ F)
     q̇ ← q̇ + h q̈,   q ← q + h q̇
 
-Two integrators share this scheme.  ``"aba"`` (the reference) evaluates the
-rigid-body terms with Pinocchio's ABA and the exact kinematics at every
-sub-step.  ``"frozen"`` (the default, about twice as fast) takes H(q)⁻¹ and
-C q̇ + g from Pinocchio once per control period and linearises p(q) about the
-period's start, while the contact, damping, friction and end stops, the
-stiff and discontinuous parts, are evaluated at every sub-step.  Over a 1 ms
-period the frozen terms move the tip by far less than one encoder count; the
-two integrators are compared in the tests and in docs/simulator.md.
+Three integrators share this scheme (docs/simulator.md).  ``"aba"`` (the
+reference) evaluates the rigid-body terms with Pinocchio's ABA and the exact
+kinematics at every sub-step.  ``"frozen"`` takes H(q)⁻¹ and C q̇ + g from
+Pinocchio once per control period and linearises p(q) about the period's
+start, while the contact, damping, friction and end stops, the stiff and
+discontinuous parts, are evaluated at every sub-step; it is pure Python and
+the reference of ``"compiled"`` (the default), the same scheme in one numba
+call (:mod:`device.backends.sim_kernel`, rigid-body terms by a closed-form
+Newton–Euler pass checked against Pinocchio).  Over a 1 ms period the frozen
+terms move the tip by far less than one encoder count; the integrators are
+compared in the tests and in docs/simulator.md.  The compiled integrator
+knows tissue surfaces (:class:`TissueSurface` with the laws of
+:mod:`device.tissue.laws`, fixed or moving) and virtual hands
+(:class:`HandImpedance`); with any other environment, or a law it cannot
+encode, the simulator runs the ``"frozen"`` Python path instead.
 
 with τ the applied (saturated, DAC-quantised, optionally noisy) motor torque,
 held over the period; D the URDF's viscous damping, τ_c an optional Coulomb
@@ -40,7 +47,9 @@ from typing import Protocol, Sequence
 import numpy as np
 import pinocchio as pin
 
+from device.backends import sim_kernel
 from device.backends.base import Device, default_torque_limit
+from device.backends.hand import HandImpedance
 from device.errors import ConfigError
 from device.models.kinematics import as_joint_vector
 from device.models.rigid import RigidOmniModel
@@ -52,6 +61,10 @@ class Environment(Protocol):
 
     def force_on_tip(self, t: float, p, v) -> tuple[float, float, float]:
         """Force on the tip at time t, tip position p (m) and velocity v (m/s), base frame, N."""
+
+
+#: the integrators of SimConfig.integrator (module docstring)
+INTEGRATORS = ("compiled", "frozen", "aba")
 
 
 @dataclass(frozen=True)
@@ -73,9 +86,11 @@ class SimConfig:
     torque_noise : std of actuator torque noise, N·m
     coulomb_friction : Coulomb friction per joint unknown to the models, N·m
     stop_stiffness, stop_damping : joint end stops, N·m/rad and N·m·s/rad
-    integrator : "frozen" (default: H⁻¹ and C q̇ + g from Pinocchio once per
-        control period, contact/damping/stops every sub-step) or "aba"
-        (Pinocchio's ABA and exact kinematics every sub-step, the reference)
+    integrator : "compiled" (default: the frozen scheme in one numba call,
+        :mod:`device.backends.sim_kernel`), "frozen" (its pure-Python
+        reference: H⁻¹ and C q̇ + g from Pinocchio once per control period,
+        contact/damping/stops every sub-step) or "aba" (Pinocchio's ABA and
+        exact kinematics every sub-step, the reference of both)
     seed : seeds every random draw
     """
 
@@ -92,7 +107,7 @@ class SimConfig:
     coulomb_friction: tuple[float, float, float] = (0.0, 0.0, 0.0)
     stop_stiffness: float = 20.0
     stop_damping: float = 0.2
-    integrator: str = "frozen"
+    integrator: str = "compiled"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -102,6 +117,8 @@ class SimConfig:
             raise ConfigError(f"SimConfig.substeps must be an integer in [1, 1000], got {self.substeps!r}")
         if self.mode not in ("lockstep", "realtime"):
             raise ConfigError(f"SimConfig.mode must be 'lockstep' or 'realtime', got {self.mode!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ConfigError(f"SimConfig.integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
         if self.dac_bits is not None and not (isinstance(self.dac_bits, int) and 2 <= self.dac_bits <= 32):
             raise ConfigError(f"SimConfig.dac_bits must be None or an integer in [2, 32], got {self.dac_bits!r}")
         for name in ("position_noise", "torque_noise", "stop_stiffness", "stop_damping"):
@@ -140,6 +157,68 @@ class _MatrixDamping:
             -(d[3] * v0 + d[4] * v1 + d[5] * v2),
             -(d[6] * v0 + d[7] * v1 + d[8] * v2),
         )
+
+
+class _KernelPlan:
+    """The environments of a compiled run: tissue surfaces as arrays, hands read at each call.
+
+    ``supported`` is False when an environment is neither a :class:`TissueSurface`
+    nor a :class:`HandImpedance` (exact types), or a law has no kernel form.
+    """
+
+    def __init__(self, envs: tuple) -> None:
+        self.envs = envs
+        self.surfaces = [e for e in envs if type(e) is TissueSurface]
+        self.hands = [e for e in envs if type(e) is HandImpedance]
+        self.supported = len(self.surfaces) + len(self.hands) == len(envs)
+        self._key = self._surface_key()
+        self.tissue = sim_kernel.KernelTissue(self.surfaces)
+        self.supported = self.supported and self.tissue.supported
+        self._moving = [i for i, s in enumerate(self.surfaces) if s.motion is not None]
+        self._hands = np.zeros((len(self.hands), 5))
+        self._no_motion = np.zeros((len(self.surfaces), 1, 2))
+
+    def _surface_key(self) -> list:
+        return [(s.laws, s.base_law, s.tangential_damping, s.motion) for s in self.surfaces]
+
+    def current(self) -> bool:
+        """True while no surface has new laws (``resample``), drag or motion since the plan was built."""
+        for (laws, base, bt, motion), s in zip(self._key, self.surfaces):
+            if s.laws is not laws or s.base_law is not base or s.tangential_damping != bt or s.motion is not motion:
+                return False
+        return True
+
+    def hand_table(self) -> np.ndarray:
+        """(nh, 5): goal (m), K (N/m), B (N·s/m) of each hand now; K = B = 0 when it lets go."""
+        table = self._hands
+        for i, hand in enumerate(self.hands):
+            gx, gy, gz, k, b, grip = hand.state   # one consistent snapshot
+            if grip:
+                table[i] = gx, gy, gz, k, b
+            else:
+                table[i] = 0.0
+        return table
+
+    def motion_table(self, steps: int, n: int, per: int, h: float) -> np.ndarray:
+        """(ns, n, 2): s(t), ṡ(t) of each moving surface at the n sub-step times from sub-step ``steps``.
+
+        The times are those of the Python integrator: t = steps·h at each
+        period start, then t += h.
+        """
+        if not self._moving:
+            return self._no_motion
+        table = np.zeros((len(self.surfaces), n, 2))
+        times = []
+        t = steps * h
+        for i in range(n):
+            if i == 0 or (steps + i) % per == 0:
+                t = (steps + i) * h
+            times.append(t)
+            t += h
+        for si in self._moving:
+            offset = self.surfaces[si].offset
+            table[si] = [offset(t) for t in times]
+        return table
 
 
 class SimulatedOmni(Device):
@@ -184,8 +263,17 @@ class SimulatedOmni(Device):
         self._coul = tuple(float(x) for x in config.coulomb_friction)
         g = kin.geometry
         self._geo = (g.l1, g.l2, g.h)
-        self._lo = tuple(kin.limits.lower)
-        self._hi = tuple(kin.limits.upper)
+        self._lo = tuple(float(x) for x in kin.limits.lower)   # Python floats: numpy scalars would slow
+        self._hi = tuple(float(x) for x in kin.limits.upper)   # the Python integrators' arithmetic
+        if config.integrator == "compiled":
+            self._rb, gravity = sim_kernel.rigid_body_table(self._pm)
+            self._jp = sim_kernel.joint_parameters(
+                self._damp, self._coul, self._lo, self._hi, config.stop_stiffness, config.stop_damping, self._geo,
+                gravity,
+            )
+            self._xs = np.zeros(9)
+            self._plan: _KernelPlan | None = None
+            sim_kernel.warm_up()  # compile or load before any deadline (docs/simulator.md)
         self.reset(config.q0)
 
     # ------------------------------------------------------------ state
@@ -255,8 +343,11 @@ class SimulatedOmni(Device):
     # ------------------------------------------------------------ physics
     def _advance(self, n: int) -> None:
         """Integrate n sub-steps with the configured integrator (module docstring)."""
-        if self.config.integrator == "aba":
+        integrator = self.config.integrator
+        if integrator == "aba":
             self._advance_aba(n)
+            return
+        if integrator == "compiled" and self._advance_compiled(n):
             return
         per = self.config.substeps
         while n > 0:
@@ -397,6 +488,35 @@ class SimulatedOmni(Device):
         self._qd = [v0, v1, v2]
         self._steps += n
         self._t = self._steps * h
+
+    def _kernel_plan(self) -> _KernelPlan:
+        """The environments in the kernel's array form, rebuilt when they (or a surface's laws) change."""
+        plan = self._plan
+        envs = tuple(self.environments)
+        if plan is None or plan.envs != envs or not plan.current():
+            plan = self._plan = _KernelPlan(envs)
+        return plan
+
+    def _advance_compiled(self, n: int) -> bool:
+        """n sub-steps by the compiled kernel; False (nothing done) if an environment needs the Python path."""
+        plan = self._kernel_plan()
+        if not plan.supported:
+            return False
+        xs = self._xs   # q, q̇, τ
+        xs[0], xs[1], xs[2] = self._q
+        xs[3], xs[4], xs[5] = self._qd
+        xs[6], xs[7], xs[8] = self._tau
+        h = self._h
+        per = self.config.substeps
+        tissue = plan.tissue
+        sim_kernel.advance(xs, n, self._steps, per, h, self._rb, self._jp, tissue.surf, tissue.zone, tissue.law,
+                           tissue.tab, plan.motion_table(self._steps, n, per, h), plan.hand_table())
+        x = xs.tolist()
+        self._q = x[:3]
+        self._qd = x[3:6]
+        self._steps += n
+        self._t = self._steps * h
+        return True
 
     def _advance_aba(self, n: int) -> None:
         """Reference integrator: Pinocchio's ABA and exact kinematics at every sub-step."""

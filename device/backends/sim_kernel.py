@@ -1,0 +1,612 @@
+"""Compiled (numba) core of the simulated Omni's ``"compiled"`` integrator.
+
+The same scheme as the pure-Python ``"frozen"`` integrator of
+:mod:`device.backends.sim` (its reference), with every term evaluated in one
+compiled call that may span several control periods::
+
+    at each period start (q_k, q̇_k):
+        H(q_k), b = C(q_k, q̇_k) q̇_k + g(q_k)      closed-form Newton–Euler (rnea below)
+        W = H⁻¹                                      3 × 3 adjugate
+        p_k, J_k                                     closed-form Omni kinematics
+        tissue broad phase and zone lookup at p_k    (TissueSurface.normal_contact)
+    each sub-step, h = dt / substeps:
+        u = τ − b − D q̇ − τ_c(q̇) − Σ a F_n(δ, δ̇) − D_t q̇ + J_kᵀ F_hand + τ_stop
+        q̇ ← q̇ + h W u,   q ← q + h q̇
+
+with δ = δ_k + aᵀ(q − q_k) + s(t) − s(t_k), δ̇ = aᵀq̇ + ṡ(t), a = J_kᵀ n, the
+tangential drag D_t = b_t (J_kᵀJ_k − a aᵀ), the hand F = K (p_goal − p) − B v
+at the linearised p = p_k + J_k (q − q_k), v = J_k q̇.  docs/simulator.md.
+
+The rigid-body terms are a recursive Newton–Euler pass (Luh, Walker & Paul)
+over the three revolute joints, with the URDF's placements, axes and
+inertias read from the Pinocchio model (:func:`rigid_body_table`): the
+tests check H, H⁻¹ and C q̇ + g against Pinocchio's CRBA, computeMinverse and
+nonLinearEffects to 1e-12 (relative).
+
+Environments are passed as arrays (:class:`KernelTissue`, hands): the five
+tissue laws of :mod:`device.tissue.laws` are a law code and a parameter row
+(:func:`encode_law`); a moving surface's s(t), ṡ(t) are evaluated by the
+caller at every sub-step time and passed as a table.
+
+Compilation (``@njit(cache=True)``) happens on the first call, or in
+:func:`warm_up`, which control processes call before their first deadline.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from device.tissue.laws import (
+    CubicLaw,
+    HuntCrossleyLaw,
+    LinearCubicLaw,
+    LinearLaw,
+    MaterialLaw,
+    TabulatedLaw,
+    TissueSurface,
+)
+
+# --------------------------------------------------------------------- laws
+#: law codes of the kernel; parameter rows (N_LAW_PAR floats, unused = 0):
+LAW_LINEAR = 0          # k, b                         F = k δ + b δ̇
+LAW_CUBIC = 1           # k3, b                        F = k3 δ³ + b δ̇
+LAW_LINEAR_CUBIC = 2    # k, k3, b                     F = k δ + k3 δ³ + b δ̇
+LAW_HUNT_CROSSLEY = 3   # k, n, λ                      F = k δⁿ + λ δⁿ δ̇
+LAW_TABULATED = 4       # step, b, scale, offset, npts F = scale f_table(δ) + b δ̇
+N_LAW_PAR = 5
+
+
+def encode_law(law: MaterialLaw) -> tuple[int, tuple[float, ...], tuple[float, ...]] | None:
+    """Kernel form of a material law: (code, parameter row, table), or None if unsupported.
+
+    Only the exact classes of :mod:`device.tissue.laws` are encoded (a
+    subclass may override ``raw_force``); the table is empty except for
+    :class:`TabulatedLaw`, whose row's offset is filled by :class:`KernelTissue`.
+    """
+    kind = type(law)
+    if kind is LinearLaw:
+        return LAW_LINEAR, (float(law.k), float(law.b), 0.0, 0.0, 0.0), ()
+    if kind is CubicLaw:
+        return LAW_CUBIC, (float(law.k3), float(law.b), 0.0, 0.0, 0.0), ()
+    if kind is LinearCubicLaw:
+        return LAW_LINEAR_CUBIC, (float(law.k), float(law.k3), float(law.b), 0.0, 0.0), ()
+    if kind is HuntCrossleyLaw:
+        return LAW_HUNT_CROSSLEY, (float(law.k), float(law.n), float(law.lam), 0.0, 0.0), ()
+    if kind is TabulatedLaw:
+        forces = tuple(float(f) for f in law.forces)
+        return LAW_TABULATED, (float(law.step), float(law.b), float(law.scale), 0.0, float(len(forces))), forces
+    return None
+
+
+@njit(cache=True, fastmath=False)
+def law_force(law, li, tab, delta, delta_dot):
+    """Law value F_n(δ, δ̇) of law row ``li`` before the unilateral clip, N (δ > 0 in m, δ̇ in m/s).
+
+    ``law`` (nl, 1 + N_LAW_PAR): code, then the parameter row of :func:`encode_law`;
+    ``tab``: the tables.  Same operations in the same order as the Python laws'
+    ``raw_force`` (docs/method.md, eq 3–4).
+    """
+    code = law[li, 0]
+    if code == LAW_LINEAR:
+        return law[li, 1] * delta + law[li, 2] * delta_dot
+    if code == LAW_CUBIC:
+        return law[li, 1] * delta * delta * delta + law[li, 2] * delta_dot
+    if code == LAW_LINEAR_CUBIC:
+        return law[li, 1] * delta + law[li, 2] * delta * delta * delta + law[li, 3] * delta_dot
+    if code == LAW_HUNT_CROSSLEY:
+        dn = delta ** law[li, 2]
+        return law[li, 1] * dn + law[li, 3] * dn * delta_dot
+    # LAW_TABULATED: linear interpolation on the uniform grid, last slope extrapolated
+    x = delta / law[li, 1]
+    i = int(x)
+    last = int(law[li, 5]) - 1
+    if i >= last:
+        i = last - 1
+    off = int(law[li, 4])
+    f0 = tab[off + i]
+    f = f0 + (tab[off + i + 1] - f0) * (x - i)
+    return law[li, 3] * f + law[li, 2] * delta_dot
+
+
+#: columns of KernelTissue.surf
+S_N, S_P, S_T1, S_T2, S_BT, S_MOVING, S_ZONE0, S_ZONE1, S_BASE = 0, 3, 6, 9, 12, 13, 14, 15, 16
+SURF_COLS = 17
+
+
+class KernelTissue:
+    """Array form of a list of tissue surfaces for the kernel (indices stored as floats).
+
+    Attributes
+    ----------
+    surf : ndarray (ns, SURF_COLS)
+        n (3), p_s (3, m), t1 (3), t2 (3), tangential damping b_t (N·s/m), moving (0/1),
+        first zone, end of its zones, base law (−1: no base material).
+    zone : ndarray (nz, 4)
+        Zone centre (u, v), m, radius², m², law index.
+    law : ndarray (nl, 1 + N_LAW_PAR)
+        Law code and parameter row (:func:`encode_law`; a table's offset in ``tab``).
+    tab : ndarray (ntab,)
+        The tabulated laws' force tables, concatenated, N.
+    supported : bool
+        False if some law has no kernel form (then the simulator uses its Python path).
+    """
+
+    def __init__(self, surfaces: list[TissueSurface]) -> None:
+        surf, zone, law_rows, tab = [], [], [], []
+        self.supported = True
+
+        def add_law(law) -> int:
+            enc = encode_law(law)
+            if enc is None:
+                self.supported = False
+                return -1
+            code, par, table = enc
+            par = list(par)
+            if code == LAW_TABULATED:
+                par[3] = float(len(tab))
+                tab.extend(table)
+            law_rows.append((float(code), *par))
+            return len(law_rows) - 1
+
+        for s in surfaces:
+            start = len(zone)
+            for z, law in zip(s.zones, s.laws):
+                zone.append((float(z.center[0]), float(z.center[1]), float(z.radius) * float(z.radius), add_law(law)))
+            base = add_law(s.base_law) if s.base_law is not None else -1
+            surf.append((*s.n.tolist(), *s.point.tolist(), *s.t1.tolist(), *s.t2.tolist(), float(s.tangential_damping),
+                         1.0 if s.motion is not None else 0.0, start, len(zone), base))
+        self.surf = np.array(surf, dtype=np.float64).reshape(len(surfaces), SURF_COLS)
+        self.zone = np.array(zone, dtype=np.float64).reshape(len(zone), 4)
+        self.law = np.array(law_rows, dtype=np.float64).reshape(len(law_rows), 1 + N_LAW_PAR)
+        self.tab = np.array(tab, dtype=np.float64).reshape(len(tab))
+
+
+# --------------------------------------------------------------------- rigid body
+#: columns of a rigid_body_table row: joint placement R (row-major, 9), p (3), joint axis (3),
+#: body mass (1), centre of mass (3), rotational inertia about the COM (row-major, 9), armature (1)
+RB_COLS = 29
+
+
+def rigid_body_table(pin_model) -> tuple[np.ndarray, np.ndarray]:
+    """The Newton–Euler data of a three-revolute-joint Pinocchio model.
+
+    Returns
+    -------
+    rb : ndarray (3, RB_COLS)
+        One row per joint, in the joint's parent frame / its own frame (Pinocchio's conventions).
+    gravity : ndarray (3,)
+        Gravity acceleration in the base frame, m/s².
+    """
+    import pinocchio as pin
+
+    data = pin_model.createData()
+    pin.forwardKinematics(pin_model, data, np.zeros(pin_model.nq))
+    rb = np.zeros((3, RB_COLS))
+    armature = np.asarray(getattr(pin_model, "armature", np.zeros(3)), dtype=float)
+    for i in range(3):
+        placement = pin_model.jointPlacements[i + 1]
+        S = np.asarray(data.joints[i + 1].S, dtype=float).reshape(6)
+        if np.any(S[:3] != 0.0):
+            raise ValueError(f"joint {i + 1} is not revolute (motion subspace {S})")
+        inertia = pin_model.inertias[i + 1]
+        rb[i, 0:9] = np.asarray(placement.rotation).ravel()
+        rb[i, 9:12] = placement.translation
+        rb[i, 12:15] = S[3:6]
+        rb[i, 15] = inertia.mass
+        rb[i, 16:19] = inertia.lever
+        rb[i, 19:28] = np.asarray(inertia.inertia).ravel()
+        rb[i, 28] = armature[i] if armature.shape == (3,) else 0.0
+    return rb, np.array(pin_model.gravity.linear, dtype=float)
+
+
+#: rows of the (WS_ROWS, 3) work array of :func:`rnea` / :func:`rigid_terms` (no allocation per call):
+#: body forces F_i (rows 0–2), moments N_i about the COMs (3–5), then q̇ = 0, e_j and a column of H
+_F, _N, _ZERO, _E, _COL = 0, 3, 6, 7, 8
+WS_ROWS = 9
+
+
+@njit(cache=True, fastmath=False)
+def joint_rotations(rb, q, Rs):
+    """R_i = R_placement,i · R_axis,i(q_i), body i's frame in its parent's; Rs (3, 3, 3) in place.
+
+    R_axis by Rodrigues: I + sin θ [z]× + (1 − cos θ) [z]×² with the unit joint axis z.
+    """
+    for i in range(3):
+        z0, z1, z2 = rb[i, 12], rb[i, 13], rb[i, 14]
+        c = np.cos(q[i])
+        s = np.sin(q[i])
+        v = 1.0 - c
+        a00, a01, a02 = c + z0 * z0 * v, z0 * z1 * v - z2 * s, z0 * z2 * v + z1 * s
+        a10, a11, a12 = z1 * z0 * v + z2 * s, c + z1 * z1 * v, z1 * z2 * v - z0 * s
+        a20, a21, a22 = z2 * z0 * v - z1 * s, z2 * z1 * v + z0 * s, c + z2 * z2 * v
+        for a in range(3):
+            r0, r1, r2 = rb[i, 3 * a], rb[i, 3 * a + 1], rb[i, 3 * a + 2]
+            Rs[i, a, 0] = r0 * a00 + r1 * a10 + r2 * a20
+            Rs[i, a, 1] = r0 * a01 + r1 * a11 + r2 * a21
+            Rs[i, a, 2] = r0 * a02 + r1 * a12 + r2 * a22
+
+
+@njit(cache=True, fastmath=False)
+def rnea(rb, gravity, Rs, qd, qdd, with_gravity, tau, ws):
+    """Inverse dynamics τ = H(q) q̈ + C(q, q̇) q̇ + g(q) of the 3-joint chain (Newton–Euler), N·m.
+
+    Forward pass in each body's frame: ω_i = R_iᵀ ω_{i−1} + z_i q̇_i,
+    α_i = R_iᵀ α_{i−1} + (R_iᵀ ω_{i−1}) × z_i q̇_i + z_i q̈_i,
+    a_i = R_iᵀ (a_{i−1} + α_{i−1} × p_i + ω_{i−1} × (ω_{i−1} × p_i)), a_0 = −g;
+    body wrench F_i = m_i (a_i + α_i × c_i + ω_i × (ω_i × c_i)),
+    N_i = I_i α_i + ω_i × (I_i ω_i); backward pass f_i = F_i + R_{i+1} f_{i+1},
+    n_i = N_i + c_i × F_i + R_{i+1} n_{i+1} + p_{i+1} × R_{i+1} f_{i+1}, τ_i = z_iᵀ n_i + armature q̈_i.
+    Rs from :func:`joint_rotations` at q; ``tau`` (3,) is written in place; ws (WS_ROWS, 3) is scratch.
+    Scalar code (no array views: they cost a reference count each).
+    """
+    wp0 = wp1 = wp2 = 0.0        # ω, α, a of the parent body, in its frame
+    bp0 = bp1 = bp2 = 0.0
+    ap0 = ap1 = ap2 = 0.0
+    if with_gravity:
+        ap0, ap1, ap2 = -gravity[0], -gravity[1], -gravity[2]
+    for i in range(3):
+        p0, p1, p2 = rb[i, 9], rb[i, 10], rb[i, 11]
+        z0, z1, z2 = rb[i, 12], rb[i, 13], rb[i, 14]
+        # a_{i−1} + α_{i−1} × p_i + ω_{i−1} × (ω_{i−1} × p_i), parent frame
+        x0, x1, x2 = wp1 * p2 - wp2 * p1, wp2 * p0 - wp0 * p2, wp0 * p1 - wp1 * p0
+        l0 = ap0 + (bp1 * p2 - bp2 * p1) + (wp1 * x2 - wp2 * x1)
+        l1 = ap1 + (bp2 * p0 - bp0 * p2) + (wp2 * x0 - wp0 * x2)
+        l2 = ap2 + (bp0 * p1 - bp1 * p0) + (wp0 * x1 - wp1 * x0)
+        R00, R01, R02 = Rs[i, 0, 0], Rs[i, 0, 1], Rs[i, 0, 2]
+        R10, R11, R12 = Rs[i, 1, 0], Rs[i, 1, 1], Rs[i, 1, 2]
+        R20, R21, R22 = Rs[i, 2, 0], Rs[i, 2, 1], Rs[i, 2, 2]
+        wr0 = R00 * wp0 + R10 * wp1 + R20 * wp2      # R_iᵀ ω_{i−1}
+        wr1 = R01 * wp0 + R11 * wp1 + R21 * wp2
+        wr2 = R02 * wp0 + R12 * wp1 + R22 * wp2
+        qdi, qddi = qd[i], qdd[i]
+        w0, w1, w2 = wr0 + z0 * qdi, wr1 + z1 * qdi, wr2 + z2 * qdi
+        b0 = R00 * bp0 + R10 * bp1 + R20 * bp2 + (wr1 * z2 - wr2 * z1) * qdi + z0 * qddi
+        b1 = R01 * bp0 + R11 * bp1 + R21 * bp2 + (wr2 * z0 - wr0 * z2) * qdi + z1 * qddi
+        b2 = R02 * bp0 + R12 * bp1 + R22 * bp2 + (wr0 * z1 - wr1 * z0) * qdi + z2 * qddi
+        a0 = R00 * l0 + R10 * l1 + R20 * l2
+        a1 = R01 * l0 + R11 * l1 + R21 * l2
+        a2 = R02 * l0 + R12 * l1 + R22 * l2
+        # F_i = m (a + α × c + ω × (ω × c))
+        m, c0, c1, c2 = rb[i, 15], rb[i, 16], rb[i, 17], rb[i, 18]
+        x0, x1, x2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0
+        ws[_F + i, 0] = m * (a0 + (b1 * c2 - b2 * c1) + (w1 * x2 - w2 * x1))
+        ws[_F + i, 1] = m * (a1 + (b2 * c0 - b0 * c2) + (w2 * x0 - w0 * x2))
+        ws[_F + i, 2] = m * (a2 + (b0 * c1 - b1 * c0) + (w0 * x1 - w1 * x0))
+        # N_i = I α + ω × (I ω)
+        I00, I01, I02 = rb[i, 19], rb[i, 20], rb[i, 21]
+        I10, I11, I12 = rb[i, 22], rb[i, 23], rb[i, 24]
+        I20, I21, I22 = rb[i, 25], rb[i, 26], rb[i, 27]
+        y0 = I00 * w0 + I01 * w1 + I02 * w2
+        y1 = I10 * w0 + I11 * w1 + I12 * w2
+        y2 = I20 * w0 + I21 * w1 + I22 * w2
+        ws[_N + i, 0] = I00 * b0 + I01 * b1 + I02 * b2 + (w1 * y2 - w2 * y1)
+        ws[_N + i, 1] = I10 * b0 + I11 * b1 + I12 * b2 + (w2 * y0 - w0 * y2)
+        ws[_N + i, 2] = I20 * b0 + I21 * b1 + I22 * b2 + (w0 * y1 - w1 * y0)
+        wp0, wp1, wp2 = w0, w1, w2
+        bp0, bp1, bp2 = b0, b1, b2
+        ap0, ap1, ap2 = a0, a1, a2
+    f0 = f1 = f2 = 0.0      # force and moment the child exerts, in the child's frame
+    n0 = n1 = n2 = 0.0
+    for i in range(2, -1, -1):
+        if i < 2:   # into frame i: R_{i+1} f_{i+1}, R_{i+1} n_{i+1} + p_{i+1} × R_{i+1} f_{i+1}
+            j = i + 1
+            g0 = Rs[j, 0, 0] * f0 + Rs[j, 0, 1] * f1 + Rs[j, 0, 2] * f2
+            g1 = Rs[j, 1, 0] * f0 + Rs[j, 1, 1] * f1 + Rs[j, 1, 2] * f2
+            g2 = Rs[j, 2, 0] * f0 + Rs[j, 2, 1] * f1 + Rs[j, 2, 2] * f2
+            p0, p1, p2 = rb[j, 9], rb[j, 10], rb[j, 11]
+            m0 = Rs[j, 0, 0] * n0 + Rs[j, 0, 1] * n1 + Rs[j, 0, 2] * n2 + (p1 * g2 - p2 * g1)
+            m1 = Rs[j, 1, 0] * n0 + Rs[j, 1, 1] * n1 + Rs[j, 1, 2] * n2 + (p2 * g0 - p0 * g2)
+            m2 = Rs[j, 2, 0] * n0 + Rs[j, 2, 1] * n1 + Rs[j, 2, 2] * n2 + (p0 * g1 - p1 * g0)
+            f0, f1, f2 = g0, g1, g2
+            n0, n1, n2 = m0, m1, m2
+        F0, F1, F2 = ws[_F + i, 0], ws[_F + i, 1], ws[_F + i, 2]
+        c0, c1, c2 = rb[i, 16], rb[i, 17], rb[i, 18]
+        n0 += ws[_N + i, 0] + (c1 * F2 - c2 * F1)
+        n1 += ws[_N + i, 1] + (c2 * F0 - c0 * F2)
+        n2 += ws[_N + i, 2] + (c0 * F1 - c1 * F0)
+        f0 += F0
+        f1 += F1
+        f2 += F2
+        tau[i] = rb[i, 12] * n0 + rb[i, 13] * n1 + rb[i, 14] * n2 + rb[i, 28] * qdd[i]
+
+
+@njit(cache=True, fastmath=False)
+def rigid_terms(rb, gravity, q, qd, H, W, bias, Rs, ws):
+    """H(q) (kg·m²), W = H⁻¹ and bias = C(q, q̇) q̇ + g(q) (N·m), written in place.
+
+    H column j = rnea(q, 0, e_j) without gravity (the CRBA's result by
+    Newton–Euler); W by the adjugate of the symmetric 3 × 3 H.  Rs (3, 3, 3)
+    and ws (WS_ROWS, 3) are scratch.
+    """
+    zero, e, col = ws[_ZERO], ws[_E], ws[_COL]
+    zero[:] = 0.0
+    joint_rotations(rb, q, Rs)
+    rnea(rb, gravity, Rs, qd, zero, True, bias, ws)
+    for j in range(3):
+        e[:] = 0.0
+        e[j] = 1.0
+        rnea(rb, gravity, Rs, zero, e, False, col, ws)
+        H[0, j] = col[0]
+        H[1, j] = col[1]
+        H[2, j] = col[2]
+    # symmetrise (Newton–Euler gives H to rounding; the physics is symmetric)
+    h01 = 0.5 * (H[0, 1] + H[1, 0])
+    h02 = 0.5 * (H[0, 2] + H[2, 0])
+    h12 = 0.5 * (H[1, 2] + H[2, 1])
+    H[0, 1] = H[1, 0] = h01
+    H[0, 2] = H[2, 0] = h02
+    H[1, 2] = H[2, 1] = h12
+    h00, h11, h22 = H[0, 0], H[1, 1], H[2, 2]
+    c00 = h11 * h22 - h12 * h12
+    c01 = h02 * h12 - h01 * h22
+    c02 = h01 * h12 - h02 * h11
+    det = h00 * c00 + h01 * c01 + h02 * c02
+    W[0, 0] = c00 / det
+    W[0, 1] = W[1, 0] = c01 / det
+    W[0, 2] = W[2, 0] = c02 / det
+    W[1, 1] = (h00 * h22 - h02 * h02) / det
+    W[1, 2] = W[2, 1] = (h01 * h02 - h00 * h12) / det
+    W[2, 2] = (h00 * h11 - h01 * h01) / det
+
+
+def rigid_terms_of(rb, gravity, q, qd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`rigid_terms` for callers outside the kernel: H (3, 3), H⁻¹ (3, 3), C q̇ + g (3,)."""
+    H, W, bias = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    rigid_terms(rb, gravity, np.asarray(q, dtype=float), np.asarray(qd, dtype=float), H, W, bias,
+                np.empty((3, 3, 3)), np.empty((WS_ROWS, 3)))
+    return H, W, bias
+
+
+# --------------------------------------------------------------------- joint parameters
+#: layout of the joint-parameter vector ``jp``
+JP_DAMP, JP_COUL, JP_LO, JP_HI, JP_KS, JP_KD, JP_GEO, JP_GRAV = 0, 3, 6, 9, 12, 13, 14, 17
+JP_SIZE = 20
+
+
+def joint_parameters(damping, coulomb, lower, upper, stop_stiffness, stop_damping, geometry, gravity) -> np.ndarray:
+    """``jp``: viscous D (N·m·s/rad), Coulomb (N·m), limits (rad), stop k (N·m/rad), c (N·m·s/rad),
+    l1, l2, h (m), gravity (m/s², base frame)."""
+    jp = np.empty(JP_SIZE)
+    jp[JP_GRAV:JP_GRAV + 3] = gravity
+    jp[JP_DAMP:JP_DAMP + 3] = damping
+    jp[JP_COUL:JP_COUL + 3] = coulomb
+    jp[JP_LO:JP_LO + 3] = lower
+    jp[JP_HI:JP_HI + 3] = upper
+    jp[JP_KS] = stop_stiffness
+    jp[JP_KD] = stop_damping
+    jp[JP_GEO:JP_GEO + 3] = geometry
+    return jp
+
+
+# --------------------------------------------------------------------- the integrator
+#: rows of advance's scratch array: rnea's (WS_ROWS), then H, W, the tangential drag D_t, R_i, q_k / q̇_k / bias
+_K_H, _K_W, _K_DT, _K_RS, _K_Q, _K_V, _K_B = WS_ROWS, WS_ROWS + 3, WS_ROWS + 6, WS_ROWS + 9, WS_ROWS + 18, WS_ROWS + 19, WS_ROWS + 20
+_K_ROWS = WS_ROWS + 21
+
+
+@njit(cache=True, fastmath=False)
+def advance(xs, n, steps, per, h, rb, jp, surf, zone, law, tab, motion, hands):
+    """Integrate n sub-steps from sub-step index ``steps`` (module docstring); q, q̇ updated in place.
+
+    Parameters
+    ----------
+    xs : ndarray (9,)
+        q (rad), q̇ (rad/s) — updated — and the applied motor torque τ, held (N·m).
+    n, steps, per : int
+        Sub-steps to take, sub-steps taken so far, sub-steps per control period.
+    h : float
+        Sub-step, s.
+    rb : from :func:`rigid_body_table`
+    jp : from :func:`joint_parameters`
+    surf, zone, law, tab : :class:`KernelTissue` arrays
+    motion : ndarray (ns, n, 2)
+        s(t_i), ṡ(t_i) of each moving surface at the sub-step times t_i (m, m/s); unused for fixed ones.
+    hands : ndarray (nh, 5)
+        Hands' goal (m, 3), stiffness K (N/m), damping B (N·s/m); K = B = 0 for a hand that lets go.
+    """
+    q0, q1, q2, v0, v1, v2 = xs[0], xs[1], xs[2], xs[3], xs[4], xs[5]
+    d0, d1, d2 = jp[JP_DAMP], jp[JP_DAMP + 1], jp[JP_DAMP + 2]
+    fc0, fc1, fc2 = jp[JP_COUL], jp[JP_COUL + 1], jp[JP_COUL + 2]
+    friction = fc0 != 0.0 or fc1 != 0.0 or fc2 != 0.0
+    lo0, lo1, lo2 = jp[JP_LO], jp[JP_LO + 1], jp[JP_LO + 2]
+    hi0, hi1, hi2 = jp[JP_HI], jp[JP_HI + 1], jp[JP_HI + 2]
+    ks, kd = jp[JP_KS], jp[JP_KD]
+    l1, l2, hb = jp[JP_GEO], jp[JP_GEO + 1], jp[JP_GEO + 2]
+    gravity = jp[JP_GRAV:JP_GRAV + 3]
+    ns = surf.shape[0]
+    nh = hands.shape[0]
+    work = np.empty((_K_ROWS, 3))
+    ws = work[:WS_ROWS]
+    H = work[_K_H:_K_H + 3]
+    W = work[_K_W:_K_W + 3]
+    Dt = work[_K_DT:_K_DT + 3]
+    Rs = work[_K_RS:_K_RS + 9].reshape((3, 3, 3))
+    qv, vv, bias = work[_K_Q], work[_K_V], work[_K_B]
+    # contacts of the period: a = J_kᵀ n (3), δ_k + s_k, s_k, law row, surface row
+    con = np.empty((max(ns, 1), 7))
+    i = 0
+    while i < n:
+        k = min(per - (steps + i) % per, n - i)     # sub-steps left in this control period
+        # ---- frozen terms at (q_k, q̇_k)
+        qv[0], qv[1], qv[2] = q0, q1, q2
+        vv[0], vv[1], vv[2] = v0, v1, v2
+        rigid_terms(rb, gravity, qv, vv, H, W, bias, Rs, ws)
+        w00, w01, w02 = W[0, 0], W[0, 1], W[0, 2]
+        w10, w11, w12 = W[1, 0], W[1, 1], W[1, 2]
+        w20, w21, w22 = W[2, 0], W[2, 1], W[2, 2]
+        t0 = xs[6] - bias[0]
+        t1 = xs[7] - bias[1]
+        t2 = xs[8] - bias[2]
+        nc = 0
+        has_dt = False
+        px = py = pz = 0.0
+        j00 = j01 = j02 = j10 = j11 = j12 = j20 = j21 = j22 = 0.0
+        if ns > 0 or nh > 0:
+            # p_k, J_k (OmniKinematics.fk_and_J_floats)
+            c1, s1 = np.cos(q0), np.sin(q0)
+            c2, s2 = np.cos(q1), np.sin(q1)
+            c23, s23 = np.cos(q1 + q2), np.sin(q1 + q2)
+            r = l1 * c2 + l2 * c23
+            z = l1 * s2 + l2 * s23
+            dr2 = -z
+            dr3 = -l2 * s23
+            px, py, pz = c1 * r, s1 * r, hb + z
+            j00, j01, j02 = -s1 * r, c1 * dr2, c1 * dr3
+            j10, j11, j12 = c1 * r, s1 * dr2, s1 * dr3
+            j20, j21, j22 = 0.0, r, l2 * c23
+            vx = j00 * v0 + j01 * v1 + j02 * v2
+            vy = j10 * v0 + j11 * v1 + j12 * v2
+            vz = j20 * v0 + j21 * v1 + j22 * v2
+            horizon = k * h
+            for si in range(ns):   # TissueSurface.normal_contact: broad phase, then the zone under p_k
+                n0, n1, n2 = surf[si, S_N], surf[si, S_N + 1], surf[si, S_N + 2]
+                e0, e1, e2 = px - surf[si, S_P], py - surf[si, S_P + 1], pz - surf[si, S_P + 2]
+                delta = e0 * n0 + e1 * n1 + e2 * n2
+                vn = vx * n0 + vy * n1 + vz * n2
+                s_k = 0.0
+                if surf[si, S_MOVING] != 0.0:   # broad phase with s(t_k), ṡ(t_k)
+                    s_k = motion[si, i, 0]
+                    sd = motion[si, i, 1]
+                    delta_b = delta + s_k
+                    vn += sd
+                    reach = (abs(vn) + 1e-3) * horizon + abs(sd) * horizon
+                else:
+                    delta_b = delta
+                    reach = (abs(vn) + 1e-3) * horizon
+                if delta_b + reach <= 0.0:
+                    continue
+                u = e0 * surf[si, S_T1] + e1 * surf[si, S_T1 + 1] + e2 * surf[si, S_T1 + 2]
+                w = e0 * surf[si, S_T2] + e1 * surf[si, S_T2 + 1] + e2 * surf[si, S_T2 + 2]
+                li = int(surf[si, S_BASE])
+                for zi in range(int(surf[si, S_ZONE0]), int(surf[si, S_ZONE1])):   # first containing zone wins
+                    du = u - zone[zi, 0]
+                    dv = w - zone[zi, 1]
+                    if du * du + dv * dv <= zone[zi, 2]:
+                        li = int(zone[zi, 3])
+                        break
+                if li < 0:
+                    continue
+                a0 = j00 * n0 + j10 * n1 + j20 * n2    # a = J_kᵀ n
+                a1 = j01 * n0 + j11 * n1 + j21 * n2
+                a2 = j02 * n0 + j12 * n1 + j22 * n2
+                con[nc, 0], con[nc, 1], con[nc, 2] = a0, a1, a2
+                con[nc, 3] = delta + s_k
+                con[nc, 4] = s_k
+                con[nc, 5] = li
+                con[nc, 6] = si
+                nc += 1
+                bt = surf[si, S_BT]
+                if bt > 0.0:    # D_t += b_t (J_kᵀJ_k − a aᵀ)
+                    if not has_dt:
+                        Dt[:, :] = 0.0
+                        has_dt = True
+                    Dt[0, 0] += bt * (j00 * j00 + j10 * j10 + j20 * j20 - a0 * a0)
+                    Dt[0, 1] += bt * (j00 * j01 + j10 * j11 + j20 * j21 - a0 * a1)
+                    Dt[0, 2] += bt * (j00 * j02 + j10 * j12 + j20 * j22 - a0 * a2)
+                    Dt[1, 0] += bt * (j01 * j00 + j11 * j10 + j21 * j20 - a1 * a0)
+                    Dt[1, 1] += bt * (j01 * j01 + j11 * j11 + j21 * j21 - a1 * a1)
+                    Dt[1, 2] += bt * (j01 * j02 + j11 * j12 + j21 * j22 - a1 * a2)
+                    Dt[2, 0] += bt * (j02 * j00 + j12 * j10 + j22 * j20 - a2 * a0)
+                    Dt[2, 1] += bt * (j02 * j01 + j12 * j11 + j22 * j21 - a2 * a1)
+                    Dt[2, 2] += bt * (j02 * j02 + j12 * j12 + j22 * j22 - a2 * a2)
+        qk0, qk1, qk2 = q0, q1, q2
+        for sub in range(k):
+            u0 = t0 - d0 * v0
+            u1 = t1 - d1 * v1
+            u2 = t2 - d2 * v2
+            if friction:
+                u0 -= fc0 * np.tanh(v0 / 0.01)
+                u1 -= fc1 * np.tanh(v1 / 0.01)
+                u2 -= fc2 * np.tanh(v2 / 0.01)
+            for ci in range(nc):    # δ = δ_k + aᵀ(q − q_k) [+ s(t) − s(t_k)], δ̇ = aᵀq̇ [+ ṡ(t)]
+                a0, a1, a2 = con[ci, 0], con[ci, 1], con[ci, 2]
+                delta = con[ci, 3] + a0 * (q0 - qk0) + a1 * (q1 - qk1) + a2 * (q2 - qk2)
+                ddot = a0 * v0 + a1 * v1 + a2 * v2
+                si = int(con[ci, 6])
+                if surf[si, S_MOVING] != 0.0:
+                    delta += motion[si, i + sub, 0] - con[ci, 4]
+                    ddot += motion[si, i + sub, 1]
+                if delta > 0.0:
+                    fn = law_force(law, int(con[ci, 5]), tab, delta, ddot)
+                    if fn > 0.0:    # unilateral
+                        u0 -= a0 * fn
+                        u1 -= a1 * fn
+                        u2 -= a2 * fn
+            if has_dt:
+                u0 += -(Dt[0, 0] * v0 + Dt[0, 1] * v1 + Dt[0, 2] * v2)
+                u1 += -(Dt[1, 0] * v0 + Dt[1, 1] * v1 + Dt[1, 2] * v2)
+                u2 += -(Dt[2, 0] * v0 + Dt[2, 1] * v1 + Dt[2, 2] * v2)
+            for hj in range(nh):   # F = K (p_goal − p) − B v at the linearised p, v; τ += J_kᵀ F
+                e0, e1, e2 = q0 - qk0, q1 - qk1, q2 - qk2
+                ppx = px + j00 * e0 + j01 * e1 + j02 * e2
+                ppy = py + j10 * e0 + j11 * e1 + j12 * e2
+                ppz = pz + j20 * e0 + j21 * e1 + j22 * e2
+                wx = j00 * v0 + j01 * v1 + j02 * v2
+                wy = j10 * v0 + j11 * v1 + j12 * v2
+                wz = j20 * v0 + j21 * v1 + j22 * v2
+                kh, bh = hands[hj, 3], hands[hj, 4]
+                fx = kh * (hands[hj, 0] - ppx) - bh * wx
+                fy = kh * (hands[hj, 1] - ppy) - bh * wy
+                fz = kh * (hands[hj, 2] - ppz) - bh * wz
+                u0 += j00 * fx + j10 * fy + j20 * fz
+                u1 += j01 * fx + j11 * fy + j21 * fz
+                u2 += j02 * fx + j12 * fy + j22 * fz
+            # joint end stops: unilateral spring-dampers beyond the limits
+            if q0 < lo0:
+                u0 += ks * (lo0 - q0) - kd * min(v0, 0.0)
+            elif q0 > hi0:
+                u0 += ks * (hi0 - q0) - kd * max(v0, 0.0)
+            if q1 < lo1:
+                u1 += ks * (lo1 - q1) - kd * min(v1, 0.0)
+            elif q1 > hi1:
+                u1 += ks * (hi1 - q1) - kd * max(v1, 0.0)
+            if q2 < lo2:
+                u2 += ks * (lo2 - q2) - kd * min(v2, 0.0)
+            elif q2 > hi2:
+                u2 += ks * (hi2 - q2) - kd * max(v2, 0.0)
+            # semi-implicit Euler: q̇ ← q̇ + h W u, q ← q + h q̇
+            v0 += h * (w00 * u0 + w01 * u1 + w02 * u2)
+            v1 += h * (w10 * u0 + w11 * u1 + w12 * u2)
+            v2 += h * (w20 * u0 + w21 * u1 + w22 * u2)
+            q0 += h * v0
+            q1 += h * v1
+            q2 += h * v2
+        i += k
+    xs[0], xs[1], xs[2], xs[3], xs[4], xs[5] = q0, q1, q2, v0, v1, v2
+
+
+# --------------------------------------------------------------------- warm-up
+_WARM = False
+
+
+def warm_up() -> None:
+    """Compile (first run, cold cache) or load (cached) the kernel with the types the simulator uses.
+
+    Call it in a control process's set-up, before the first deadline;
+    :class:`device.backends.sim.SimulatedOmni` calls it when built with the
+    compiled integrator.  Later calls return at once.  The cost is in
+    docs/simulator.md.
+    """
+    global _WARM
+    if _WARM:
+        return
+    from device.tissue.laws import Material, Zone
+
+    rb = np.zeros((3, RB_COLS))
+    for i in range(3):
+        rb[i, 0] = rb[i, 4] = rb[i, 8] = 1.0
+        rb[i, 14] = 1.0
+        rb[i, 15] = 0.1
+        rb[i, 19] = rb[i, 23] = rb[i, 27] = 1e-4
+    laws = [LinearLaw(100.0), CubicLaw(1e6), LinearCubicLaw(100.0, 1e6), HuntCrossleyLaw(100.0),
+            TabulatedLaw(1e-3, (0.0, 0.1, 0.3))]
+    zones = [Zone(f"z{i}", Material(f"m{i}", law), (0.0, 0.0), 0.01) for i, law in enumerate(laws)]
+    tissue = KernelTissue([TissueSurface(point=(0.0, 0.0, 0.3), zones=zones, tangential_damping=1.0)])
+    jp = joint_parameters(np.zeros(3), np.full(3, 0.01), np.full(3, -1.0), np.full(3, 1.0), 1.0, 0.1,
+                          (0.1, 0.1, 0.1), (0.0, 0.0, -9.81))
+    xs = np.array([0.0, 0.3, -1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    advance(xs, 2, 0, 10, 1e-4, rb, jp, tissue.surf, tissue.zone, tissue.law, tissue.tab,
+            np.zeros((1, 2, 2)), np.zeros((1, 5)))
+    rigid_terms_of(rb, jp[JP_GRAV:JP_GRAV + 3], xs[:3], xs[3:6])
+    _WARM = True
