@@ -176,3 +176,98 @@ def test_float_kinematics_equal_the_array_forms(kin):
         p, J = kin.fk_and_J_floats(q)
         assert np.array_equal(np.array(p), kin.fk(q)) and np.array_equal(np.array(J), kin.J(q))
         assert kin.fk_floats(tuple(q.tolist())) == p    # plain sequences work too
+
+
+# ---------------------------------------------------------------- compiled terms (device/models/omni_terms.py)
+def _rel(got, want) -> float:
+    """max |got − want| / max(|want|, tiny): the relative error the compiled-term bounds are stated in."""
+    got, want = np.asarray(got, float), np.asarray(want, float)
+    return float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-300))
+
+
+def _tilted_urdf() -> str:
+    """The shipped URDF with rotated joint placements, off-diagonal inertias, a y/z centre-of-mass offset
+    and an x-axis elbow: exercises every term of the compiled chain that the shipped URDF leaves zero."""
+    text = default_urdf_path().read_text()
+    text = text.replace('<origin xyz="0 0 0" rpy="0 0 0"/>\n    <axis xyz="0 -1 0"/>',
+                        '<origin xyz="0.01 -0.02 0.005" rpy="0.1 -0.2 0.3"/>\n    <axis xyz="0 -1 0"/>', 1)
+    text = text.replace('<origin xyz="0.134 0 0" rpy="0 0 0"/>\n    <axis xyz="0 -1 0"/>',
+                        '<origin xyz="0.134 0.01 0" rpy="0 0 0.2"/>\n    <axis xyz="0.6 -0.8 0"/>', 1)
+    text = text.replace('<origin xyz="0.06 0 0" rpy="0 0 0"/>', '<origin xyz="0.06 0.004 -0.003" rpy="0.2 0.1 0"/>')
+    text = text.replace('ixx="3.0e-6" ixy="0" ixz="0"', 'ixx="3.0e-6" ixy="1.0e-7" ixz="-2.0e-7"')
+    return text
+
+
+def _rigid_variants(rigid, tmp_path):
+    """The rigid models the slave can build: URDF, calibrated π file (make_model), scaled, another URDF."""
+    beta = rigid.params * np.random.default_rng(11).uniform(0.95, 1.05, rigid.params.size)
+    path = tmp_path / "rigid_pi.json"
+    path.write_text(json.dumps({"model": "rigid", "params": dict(zip(rigid.param_names, beta.tolist()))}))
+    return {"urdf": rigid, "file": make_model("rigid", params=path), "scaled": rigid.scaled(1.2, 0.7),
+            "tilted": RigidOmniModel(urdf_xml=_tilted_urdf())}
+
+
+def test_compiled_rigid_terms_match_pinocchio(rigid, tmp_path):
+    """H, H⁻¹, C q̇ + g, g, τ_f of the compiled chain against Pinocchio (the reference) to 1e-12, over random
+    configurations well outside the joint limits, for every way the rigid model gets its parameters."""
+    from device.models import omni_terms as T
+
+    rng = np.random.default_rng(5)
+    for label, m in _rigid_variants(rigid, tmp_path).items():
+        kind, P = m.compiled_terms()
+        assert kind == T.RIGID
+        for _ in range(100):
+            q, qd = rng.uniform(-np.pi, np.pi, 3), rng.normal(0.0, 5.0, 3)
+            got = T.terms(kind, P, q, qd)
+            assert got["pd"] and np.array_equal(got["H"], got["H"].T), label
+            for key, want in (("H", m.H(q)), ("H_inv", m.H_inv(q)), ("nle", m.nle(q, qd)), ("g", m.g(q)),
+                              ("tau_f", m.tau_f(qd))):
+                assert _rel(got[key], want) < 1e-12, (label, key, q, qd)   # measured ≤ 2e-14 (H⁻¹)
+
+
+def test_compiled_rigid_terms_fall_back_where_the_chain_cannot_represent_the_model(rigid):
+    """A model with rotor armature (not in the compiled chain) has no compiled terms: the FTO keeps Pinocchio."""
+    from estimation.observers.fto import FiniteTimeObserver
+
+    pm = rigid.pin_model.copy()
+    pm.armature = np.array([1e-5, 0.0, 0.0])
+    m = RigidOmniModel(pin_model=pm)
+    assert m.compiled_terms() is None
+    assert not FiniteTimeObserver(m, 1e-3).compiled and FiniteTimeObserver(rigid, 1e-3).compiled
+    with pytest.raises(ValueError, match="no compiled terms"):
+        FiniteTimeObserver(m, 1e-3, compiled=True)
+
+
+@pytest.mark.parametrize("pi", ["table-a1", "sim", "scaled"])
+def test_compiled_paper_terms_match_the_numpy_model(pi):
+    """Appendix A compiled against PaperOmniModel to 1e-12, including where H is not positive definite
+    (the flag and the floored inverse)."""
+    from device.models import omni_terms as T
+
+    m = {"table-a1": make_model("paper"), "sim": make_model("paper", for_simulator=True),
+         "scaled": PaperOmniModel().scaled(1.3, 0.6)}[pi]
+    kind, P = m.compiled_terms()
+    rng = np.random.default_rng(6)
+    seen = set()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotPositiveDefiniteWarning)
+        for _ in range(300):
+            q, qd = rng.uniform(-np.pi, np.pi, 3), rng.normal(0.0, 5.0, 3)
+            got = T.terms(kind, P, q, qd)
+            H, Hinv, pd = m.H_and_inv(q)
+            assert got["pd"] == pd
+            seen.add(pd)
+            for key, want in (("H", H), ("H_inv", Hinv), ("nle", m.nle(q, qd)), ("g", m.g(q)), ("tau_f", m.tau_f(qd))):
+                assert _rel(got[key], want) < 1e-12, (key, q, qd, pd)   # measured ≤ 1e-15
+    assert seen == {True, False} or pi == "sim"   # both branches met (the sim set may be definite everywhere)
+
+
+def test_compiled_fk_and_J_match_the_kinematics(kin):
+    from device.models import omni_terms as T
+
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        q = rng.uniform(-np.pi, np.pi, 3)
+        p, J = T.fk_and_J_array(kin.geometry, q)
+        p_ref, J_ref = kin.fk_and_J(q)
+        assert _rel(p, p_ref) < 1e-14 and _rel(J, J_ref) < 1e-14   # same expressions: measured 0

@@ -213,3 +213,134 @@ def test_fto_step_matches_the_equations_written_with_numpy(model, alpha):
         assert pd
         for got, want in ((new.q1, q1), (new.q2, q2), (new.zeta, zeta), (tau_e, -H @ zeta)):
             assert np.allclose(got, want, rtol=1e-10, atol=1e-12)
+
+
+# ---------------------------------------------------------------- compiled FTO/ESO (estimation/observers/fto_kernel.py)
+def _rel(got, want) -> float:
+    """max |got − want| / max(|want|, 1e-9): the relative error the compiled-path bounds are stated in."""
+    got, want = np.asarray(got, float), np.asarray(want, float)
+    return float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-9))
+
+
+def test_kernel_flag_bits_are_the_interface_flags():
+    from estimation.observers import fto_kernel as K
+
+    assert (K.SINGULAR_J, K.H_NOT_PD, K.NONFINITE_INPUT, K.DIVERGED) == (
+        Flags.SINGULAR_J, Flags.H_NOT_PD, Flags.NONFINITE_INPUT, Flags.DIVERGED)
+    assert K.BAD_SHAPE not in {int(f) for f in Flags}
+
+
+@pytest.mark.parametrize("model_name", ["rigid", "paper"])
+@pytest.mark.parametrize("alpha, substeps", [(0.75, 1), (1.0, 1), (0.75, 3)])
+def test_compiled_step_matches_fto_step_and_cartesian_maps(model_name, alpha, substeps):
+    """One compiled sample against the reference fto_step × substeps + cartesian_maps, from random states,
+    singular Jacobians (q3 near 0) and, for the paper model, an indefinite H included: 1e-12 relative."""
+    import warnings
+
+    from device.models.paper import NotPositiveDefiniteWarning
+    from estimation.observers import fto_kernel as K
+    from estimation.observers.fto import FTOState, fto_step
+    from estimation.observers.interface import DIVERGENCE_VELOCITY, DLS_DAMPING, SINGULARITY_THRESHOLD
+
+    model = RigidOmniModel() if model_name == "rigid" else PaperOmniModel()
+    gains = FTOGains(K1=(60.0, 55.0, 70.0), K2=(1200.0, 1100.0, 1300.0), K3=(8000.0, 7000.0, 9000.0), alpha=alpha)
+    dt = 1e-3
+    cfg = K.make_config(model, gains, dt, substeps, SINGULARITY_THRESHOLD, DLS_DAMPING, DIVERGENCE_VELOCITY)
+    rng = np.random.default_rng(17)
+    seen = set()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotPositiveDefiniteWarning)
+        for k in range(300):
+            q = rng.uniform([-0.8, -0.3, -2.6], [0.8, 1.5, -0.3])
+            if k % 3 == 0:
+                q[2] = rng.uniform(-2e-3, 2e-3)     # stretched elbow: singular J (and indefinite paper H)
+            x = FTOState(q + rng.normal(0, 2e-3, 3), rng.normal(0, 0.5, 3), rng.normal(0, 5.0, 3))
+            tau = rng.normal(0, 0.2, 3)
+            ref, pd_all = x, True
+            for _ in range(substeps):
+                ref, tau_e, pd = fto_step(ref, q, tau, model, gains, dt / substeps)
+                pd_all = pd_all and pd
+            out, bits = K.step(cfg, x.q1, x.q2, x.zeta, q, tau)
+            if not (ref.q2 @ ref.q2 <= DIVERGENCE_VELOCITY**2 and np.all(np.isfinite(tau_e))):   # update()'s test
+                assert bits == (Flags.OK if pd_all else Flags.H_NOT_PD) | Flags.DIVERGED
+                continue
+            v, f, cflags = cartesian_maps(model, q, ref.q2, tau_e)
+            want_flags = (Flags.OK if pd_all else Flags.H_NOT_PD) | cflags
+            assert bits == want_flags
+            seen.add(want_flags)
+            for got, want in zip(out, (ref.q1, ref.q2, tau_e, v, f, ref.zeta)):
+                assert _rel(got, want) < 1e-12, (k, bits)   # measured ≤ 3e-13 (F̂_e next to the singularity)
+    assert Flags.SINGULAR_J in {f & Flags.SINGULAR_J for f in seen}
+    assert model_name == "rigid" or Flags.H_NOT_PD in {f & Flags.H_NOT_PD for f in seen}
+
+
+def _trajectory(rng, n):
+    """q_k, τ_{k−1} wandering over the workspace, through the stretched elbow, with NaN samples and a torque spike."""
+    t = np.arange(n) * 1e-3
+    q = np.stack([0.4 * np.sin(1.3 * t), 0.5 + 0.4 * np.sin(0.9 * t + 1.0), -1.0 + 1.05 * np.sin(2.1 * t)], axis=1)
+    q = q + rng.normal(0, 3e-5, q.shape)
+    tau = rng.normal(0, 0.05, (n, 3))
+    q[n // 5, 1] = np.nan
+    tau[n // 3, 0] = np.inf
+    tau[n // 2] = (1e9, 0.0, 0.0)     # blows the state up: DIVERGED, re-initialised
+    return q, tau
+
+
+@pytest.mark.parametrize("model_name", ["rigid", "paper"])
+@pytest.mark.parametrize("kw", [{}, {"alpha": 1.0}, {"substeps": 4}], ids=["fto", "eso", "substeps4"])
+def test_compiled_observer_matches_the_reference_observer(model_name, kw):
+    """The stateful FTO/ESO, compiled against reference, over a seeded 4 s trajectory with singular J,
+    indefinite H (paper), non-finite samples and a divergence: same flags, estimates within 1e-10 relative
+    (single steps differ by ≤ 3e-13, accumulated through the observer's feedback; measured ≤ 3e-12)."""
+    import warnings
+
+    from device.models.paper import NotPositiveDefiniteWarning
+
+    model = RigidOmniModel() if model_name == "rigid" else PaperOmniModel()
+    ref = FiniteTimeObserver(model, 1e-3, compiled=False, **kw)
+    fast = FiniteTimeObserver(model, 1e-3, **kw)
+    assert fast.compiled and not ref.compiled
+    q, tau = _trajectory(np.random.default_rng(23), 4000)
+    seen = Flags.OK
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotPositiveDefiniteWarning)
+        for k in range(len(q)):
+            a, b = ref.update(q[k], tau[k]), fast.update(q[k], tau[k])
+            assert a.flags == b.flags and a.t == b.t, k
+            seen |= a.flags
+            for name in ("q", "qd", "tau_e", "v", "f", "zeta"):
+                assert _rel(getattr(b, name), getattr(a, name)) < 1e-10, (k, name)
+                assert getattr(b, name).shape == (3,)
+    want = Flags.SINGULAR_J | Flags.NONFINITE_INPUT | Flags.DIVERGED | Flags.INITIALISING
+    assert seen & want == want and (model_name == "rigid" or seen & Flags.H_NOT_PD)
+
+
+def test_compiled_observer_resumes_bit_for_bit_and_takes_any_input_type():
+    """resume() from a published estimate continues bit-exactly; lists, read-only, non-contiguous and integer
+    arrays give the estimates float arrays give, and never make the kernel compile another version."""
+    from estimation.observers import fto_kernel as K
+
+    model = RigidOmniModel()
+    q, tau = _trajectory(np.random.default_rng(29), 600)
+    q, tau = q[300:], tau[300:]                    # past the NaN sample
+    a = FiniteTimeObserver(model, 1e-3)
+    for k in range(200):
+        est = a.update(q[k], tau[k])
+    b = FiniteTimeObserver(model, 1e-3)
+    b.resume(est.q, est.qd, est.zeta, est.t)
+    for k in range(200, 300):
+        ea, eb = a.update(q[k], tau[k]), b.update(q[k], tau[k])
+        assert all(np.array_equal(getattr(ea, n), getattr(eb, n)) for n in ("q", "qd", "tau_e", "v", "f", "zeta"))
+    c = FiniteTimeObserver(model, 1e-3)
+    d = FiniteTimeObserver(model, 1e-3)
+    wide = np.zeros((len(q), 6))
+    wide[:, ::2] = q                              # non-contiguous rows
+    for k in range(300):
+        qk = q[k].copy()
+        qk.flags.writeable = False
+        ec = c.update(qk, tau[k].tolist() if k % 2 else tau[k])
+        ed = d.update(wide[k, ::2], tau[k])
+        assert np.array_equal(ec.f, ed.f) and ec.flags == ed.flags
+    assert np.array_equal(c.update(np.zeros(3, dtype=int), np.zeros(3)).f, d.update(np.zeros(3), np.zeros(3)).f)
+    assert c.update(np.zeros(2), np.zeros(3)).flags & Flags.NONFINITE_INPUT
+    assert len(K.fto_update.signatures) == 1       # one compiled version, whatever the callers passed

@@ -96,6 +96,23 @@ class RobotModel(ABC):
         w = np.maximum(w, floor)
         return Hq, (V / w) @ V.T, False
 
+    def compiled_terms(self) -> tuple[int, np.ndarray] | None:
+        """(kind, parameter vector) for the compiled kernels of :mod:`device.models.omni_terms`, or None.
+
+        None (the default) means no compiled form: observers use this model's
+        Python methods (the reference path).  The vector is built from the
+        model's current parameters when asked; a model changed afterwards
+        needs a new observer.
+        """
+        return None
+
+    def report_not_positive_definite(self, q: np.ndarray) -> None:
+        """Called by a compiled observer when its kernel found H(q) not positive definite.
+
+        The Python :meth:`H_and_inv` does its own reporting; a model that warns
+        there (the paper model) does the same here.  Default: nothing.
+        """
+
     def min_eig_H(self, q: np.ndarray) -> float:
         """Smallest eigenvalue of H(q); ≤ 0 means H is not positive definite there."""
         return float(np.linalg.eigvalsh(self.H(q))[0])

@@ -139,20 +139,35 @@ class PaperOmniModel(RobotModel):
             inv = np.array([[1.0 / h11, 0.0, 0.0], [0.0, h33 / det, -h23 / det], [0.0, -h23 / det, h22 / det]])
             return Hq, inv, True
         if not self._warned:
-            self._warned = True
-            warnings.warn(
-                f"paper model: H(q) is not positive definite at q = {np.round(q, 4).tolist()} rad "
-                f"(H11 = {h11:.3g}, det of the 2x2 block = {det:.3g}); with Table A1 keep |q3| within "
-                "about 30.9-149.1 deg. A regularised inverse is used and the estimate is flagged.",
-                NotPositiveDefiniteWarning,
-                stacklevel=2,
-            )
+            self._warn_not_pd(q, h11, det, stacklevel=3)
         w, V = np.linalg.eigh(Hq[1:, 1:])
         w = np.maximum(w, floor)
         inv = np.zeros((3, 3))
         inv[0, 0] = 1.0 / max(h11, floor)
         inv[1:, 1:] = (V / w) @ V.T
         return Hq, inv, False
+
+    def _warn_not_pd(self, q, h11: float, det: float, stacklevel: int) -> None:
+        self._warned = True
+        warnings.warn(
+            f"paper model: H(q) is not positive definite at q = {np.round(q, 4).tolist()} rad "
+            f"(H11 = {h11:.3g}, det of the 2x2 block = {det:.3g}); with Table A1 keep |q3| within "
+            "about 30.9-149.1 deg. A regularised inverse is used and the estimate is flagged.",
+            NotPositiveDefiniteWarning,
+            stacklevel=stacklevel,
+        )
+
+    def report_not_positive_definite(self, q) -> None:
+        """The warning :meth:`H_and_inv` issues (once per model), for a compiled caller."""
+        if not self._warned:
+            Hq = self.H(q)
+            self._warn_not_pd(q, Hq[0, 0], Hq[1, 1] * Hq[2, 2] - Hq[1, 2] ** 2, stacklevel=4)
+
+    def compiled_terms(self):
+        """(omni_terms.PAPER, [π1..π8, g]): Appendix A compiled (device.models.omni_terms)."""
+        from device.models import omni_terms
+
+        return omni_terms.PAPER, omni_terms.paper_params(self._pi, self.gravity)
 
     def min_eig_H(self, q) -> float:
         Hq = self.H(q)

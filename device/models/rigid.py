@@ -148,6 +148,14 @@ class RigidOmniModel(RobotModel):
             tau = tau + tau_e
         return tau
 
+    def compiled_terms(self):
+        """(omni_terms.RIGID, parameters) read from this Pinocchio model (its URDF or calibrated inertias,
+        placements, axes, damping and gravity), or None if the compiled chain cannot represent it."""
+        from device.models import omni_terms
+
+        P = omni_terms.rigid_params(self.pin_model)
+        return None if P is None else (omni_terms.RIGID, P)
+
     def fk_pinocchio(self, q) -> np.ndarray:
         """Tip position from Pinocchio's frame kinematics (checks the closed form)."""
         pin.framesForwardKinematics(self.pin_model, self.data, q)

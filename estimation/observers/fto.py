@@ -29,8 +29,14 @@ from typing import NamedTuple
 import numpy as np
 
 from device.models.interface import RobotModel
-
-from estimation.observers.interface import Flags, Observer
+from estimation.observers.interface import (
+    DIVERGENCE_VELOCITY,
+    DLS_DAMPING,
+    SINGULARITY_THRESHOLD,
+    Estimate,
+    Flags,
+    Observer,
+)
 
 
 @dataclass(frozen=True)
@@ -101,8 +107,23 @@ def fto_step(
     return FTOState(np.array(q1), np.array(q2), np.array(zeta)), tau_e, pd
 
 
+#: Flags by value, for the compiled path (indexing is cheaper than Flags(bits))
+_FLAGS = tuple(Flags(i) for i in range(32))
+_HELD = 4 | 32       # NONFINITE_INPUT | BAD_SHAPE: return the previous estimate
+_DIVERGED = 8
+
+
 class FiniteTimeObserver(Observer):
     """Stateful wrapper of :func:`fto_step` behind the :class:`Observer` interface.
+
+    Two paths compute the same estimates (to ~1e-12, tests/test_observers.py):
+
+    * compiled (default when the model has compiled terms, i.e. the rigid and
+      paper Omni models): one call per sample of
+      :func:`estimation.observers.fto_kernel.fto_update` (eqs 8–11 and 13–14 fused);
+    * reference: :func:`fto_step` ``substeps`` times and
+      :func:`~estimation.observers.interface.cartesian_maps`, in Python with
+      the model's own methods (Pinocchio for the rigid model).
 
     Parameters
     ----------
@@ -113,11 +134,15 @@ class FiniteTimeObserver(Observer):
         Default: the paper's K1 = 60, K2 = 1200, K3 = 8000, α = 3/4.
     substeps : int
         Euler steps per sample (1 = the paper's loop-rate Euler).
+    compiled : bool, optional
+        None (default): the compiled path if the model provides it; False:
+        the reference path; True: the compiled path or ValueError.
     """
 
     name = "fto"
 
-    def __init__(self, model: RobotModel, dt: float, gains: FTOGains | None = None, substeps: int = 1, **kw) -> None:
+    def __init__(self, model: RobotModel, dt: float, gains: FTOGains | None = None, substeps: int = 1, *,
+                 compiled: bool | None = None, **kw) -> None:
         super().__init__(model, dt)
         if kw:
             gains = self._gains_from_kwargs(gains, **kw)
@@ -125,7 +150,35 @@ class FiniteTimeObserver(Observer):
         if not (isinstance(substeps, int) and substeps >= 1):
             raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
         self.substeps = substeps
-        self.state: FTOState | None = None
+        self._state: FTOState | None = None   # reference path
+        self._buf: np.ndarray | None = None    # compiled path: the last (6, 3) output, rows 0, 1, 5 = q̂1, q̂2, ζ̂
+        self._cfg = None
+        if compiled is not False and model.compiled_terms() is not None:
+            from estimation.observers import fto_kernel  # imports numba and compiles or loads the kernel
+
+            self._cfg = fto_kernel.make_config(model, self.gains, self.dt, substeps, SINGULARITY_THRESHOLD,
+                                               DLS_DAMPING, DIVERGENCE_VELOCITY)
+            self._kernel = fto_kernel.fto_update
+            self.warm_up()
+        elif compiled:
+            raise ValueError(f"the {model.name!r} model has no compiled terms; use compiled=None or False")
+
+    @property
+    def compiled(self) -> bool:
+        """Whether updates run the compiled kernel (else the reference Python path)."""
+        return self._cfg is not None
+
+    def warm_up(self) -> None:
+        """Load (or compile) the kernel and run each of its branches once; the constructor calls it.
+
+        Nothing to do on the reference path.  Compiling happens when
+        :mod:`estimation.observers.fto_kernel` is first imported (seconds with a
+        cold numba cache, docs/observers.md), never in :meth:`update`.
+        """
+        if self._cfg is not None:
+            from estimation.observers import fto_kernel
+
+            fto_kernel.warm_up(self._cfg)
 
     @staticmethod
     def _gains_from_kwargs(gains, *, pole: float | None = None, alpha: float | None = None, K1=None, K2=None, K3=None):
@@ -135,20 +188,68 @@ class FiniteTimeObserver(Observer):
             return FTOGains.from_pole(pole, a)
         return FTOGains(K1 or base.K1, K2 or base.K2, K3 or base.K3, a)
 
+    @property
+    def state(self) -> FTOState | None:
+        """(q̂1, q̂2, ζ̂), or None before the first sample."""
+        if self._cfg is None:
+            return self._state
+        b = self._buf
+        return None if b is None else FTOState(b[0], b[1], b[5])
+
+    @state.setter
+    def state(self, x: FTOState | None) -> None:
+        if self._cfg is None:
+            self._state = x
+        elif x is None:
+            self._buf = None
+        else:
+            b = np.zeros((6, 3))
+            b[0], b[1], b[5] = x.q1, x.q2, x.zeta
+            self._buf = b
+
     def _init_state(self, q):
         z = np.zeros(3)
         self.state = FTOState(q.copy(), z, z)
 
+    def update(self, q, tau, t: float | None = None) -> Estimate:
+        """As :meth:`Observer.update`; on the compiled path one kernel call (the rest is the same)."""
+        cfg = self._cfg
+        if cfg is None or not self.initialised:
+            return super().update(q, tau, t)
+        self.t = self.t + self.dt if t is None else float(t)
+        out = np.empty((6, 3))
+        try:
+            bits = self._kernel(q, tau, self._buf, cfg, out)
+        except TypeError:   # not writable float64 C-contiguous arrays: copy (never compiles: one fixed signature)
+            q = np.array(q, dtype=float)
+            tau = np.array(tau, dtype=float)
+            if q.ndim != 1 or tau.ndim != 1:
+                return self._held_estimate()
+            bits = self._kernel(q, tau, self._buf, cfg, out)
+        if bits & _HELD:
+            return self._held_estimate()
+        if bits & _DIVERGED:
+            return self._restart_estimate(np.array(q, dtype=float), _FLAGS[bits & ~_DIVERGED])
+        if bits & 2:   # H_NOT_PD: the model's one-time warning, as its H_and_inv would issue
+            self.model.report_not_positive_definite(q)
+        self._buf = out
+        # rows as views, indexed one by one (twice as fast as unpacking the array by iteration)
+        est = Estimate(self.t, out[0], out[1], out[2], out[3], out[4], _FLAGS[bits], out[5])
+        self._last = est
+        return est
+
     def _step(self, q, tau):
+        """Reference path: :func:`fto_step` ``substeps`` times."""
         h = self.dt / self.substeps
         pd_all = True
         for _ in range(self.substeps):
-            self.state, tau_e, pd = fto_step(self.state, q, tau, self.model, self.gains, h)
+            self._state, tau_e, pd = fto_step(self._state, q, tau, self.model, self.gains, h)
             pd_all = pd_all and pd
-        return self.state.q1, self.state.q2, tau_e, Flags.OK if pd_all else Flags.H_NOT_PD
+        return self._state.q1, self._state.q2, tau_e, Flags.OK if pd_all else Flags.H_NOT_PD
 
     def _zeta(self):
-        return None if self.state is None else self.state.zeta
+        x = self.state
+        return None if x is None else x.zeta
 
     def resume(self, q_hat, qd_hat, zeta, t: float | None = None) -> None:
         """Continue from a published state (q̂, q̂̇, ζ̂): the next :meth:`update` computes

@@ -169,11 +169,7 @@ class Observer(ABC):
         tau = np.asarray(tau, dtype=float)
         # a NaN or inf anywhere makes the sum non-finite (one cheap test)
         if q.shape != (3,) or tau.shape != (3,) or not math.isfinite(sum(q.tolist() + tau.tolist())):
-            if self._last is None:
-                z = np.zeros(3)
-                return Estimate(self.t, z, z, z, z, z, Flags.NONFINITE_INPUT | Flags.INITIALISING)
-            last = self._last
-            return Estimate(self.t, last.q, last.qd, last.tau_e, last.v, last.f, last.flags | Flags.NONFINITE_INPUT, last.zeta)
+            return self._held_estimate()
         if not self.initialised:
             self._init_state(q)
             self.initialised = True
@@ -184,13 +180,25 @@ class Observer(ABC):
         q_hat, qd_hat, tau_e, flags = self._step(q, tau)
         w0, w1, w2 = qd_hat.tolist()
         if not (w0 * w0 + w1 * w1 + w2 * w2 <= DIVERGENCE_VELOCITY**2 and math.isfinite(sum(tau_e.tolist()))):
-            self._init_state(q)
-            z = np.zeros(3)
-            est = Estimate(self.t, q.copy(), z, z, z, z, flags | Flags.DIVERGED, self._zeta())
-            self._last = est
-            return est
+            return self._restart_estimate(q, flags)
         v, f, cflags = cartesian_maps(self.model, q, qd_hat, tau_e)
         est = Estimate(self.t, q_hat, qd_hat, tau_e, v, f, flags | cflags if cflags else flags, self._zeta())
+        self._last = est
+        return est
+
+    def _held_estimate(self) -> Estimate:
+        """A non-finite or misshapen sample: the previous estimate with NONFINITE_INPUT, state untouched."""
+        if self._last is None:
+            z = np.zeros(3)
+            return Estimate(self.t, z, z, z, z, z, Flags.NONFINITE_INPUT | Flags.INITIALISING)
+        last = self._last
+        return Estimate(self.t, last.q, last.qd, last.tau_e, last.v, last.f, last.flags | Flags.NONFINITE_INPUT, last.zeta)
+
+    def _restart_estimate(self, q: np.ndarray, flags: Flags) -> Estimate:
+        """The state blew up: re-initialise from q and return the DIVERGED estimate."""
+        self._init_state(q)
+        z = np.zeros(3)
+        est = Estimate(self.t, q.copy(), z, z, z, z, flags | Flags.DIVERGED, self._zeta())
         self._last = est
         return est
 
