@@ -8,6 +8,15 @@ import pytest
 from device.models.kinematics import OmniKinematics
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_core():
+    """Compile (or load) the numba kernels once, before any test starts a control process: the processes a
+    test starts then load the cache instead of compiling side by side inside the test's time limits."""
+    from teleop.nodes.process import warm_up_compiled_core
+
+    return warm_up_compiled_core()
+
+
 @pytest.fixture
 def kin() -> OmniKinematics:
     return OmniKinematics()

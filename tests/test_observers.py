@@ -344,3 +344,21 @@ def test_compiled_observer_resumes_bit_for_bit_and_takes_any_input_type():
     assert np.array_equal(c.update(np.zeros(3, dtype=int), np.zeros(3)).f, d.update(np.zeros(3), np.zeros(3)).f)
     assert c.update(np.zeros(2), np.zeros(3)).flags & Flags.NONFINITE_INPUT
     assert len(K.fto_update.signatures) == 1       # one compiled version, whatever the callers passed
+
+
+def test_filtered_differentiator_on_floats_matches_its_matrix_form():
+    """The per-channel float update is x_{k+1} = Φ x_k + Γ q_k (the ZOH discretisation), to 1e-12."""
+    from estimation.observers.differentiator import FilteredDifferentiator
+
+    rng = np.random.default_rng(11)
+    d = FilteredDifferentiator(1e-3, 150.0)
+    x = None
+    for q in rng.normal(0.0, 0.5, size=(400, 3)):
+        v = d.update(q)
+        if x is None:
+            x, ref = np.vstack([q, np.zeros(3)]), np.zeros(3)
+        else:
+            x = d.Phi @ x + np.outer(d.Gamma, q)
+            ref = x[1]
+        assert np.allclose(v, ref, rtol=0.0, atol=1e-12)      # rad/s
+    assert np.allclose(d.x, x, rtol=0.0, atol=1e-12)

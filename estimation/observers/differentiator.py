@@ -44,23 +44,40 @@ class FilteredDifferentiator:
     def __init__(self, dt: float, omega: float = 60.0, n: int = 3) -> None:
         self.dt, self.omega = float(dt), float(omega)
         self.Phi, self.Gamma = state_variable_filter(omega, dt)
-        self.x = None
+        self._phi = tuple(tuple(r) for r in self.Phi.tolist())
+        self._gamma = tuple(self.Gamma.tolist())
+        self._x1 = None
+        self._x2 = None
         self.n = n
 
     def reset(self, q) -> None:
         """Start at rest at position q."""
-        self.x = np.vstack([np.asarray(q, float), np.zeros(self.n)])
+        self._x1 = [float(v) for v in np.asarray(q, float).reshape(-1)]
+        self._x2 = [0.0] * len(self._x1)
 
     def update(self, q) -> np.ndarray:
-        """Feed one position sample; returns the velocity estimate (n,)."""
-        q = np.asarray(q, float)
-        if self.x is None:
-            self.reset(q)
+        """Feed one position sample; returns the velocity estimate (n,).
+
+        On floats per channel (the master runs this every millisecond; 2×2
+        numpy products cost several times more for three channels).
+        """
+        qs = q.tolist() if isinstance(q, np.ndarray) else [float(v) for v in q]
+        if self._x1 is None:
+            self.reset(qs)
             return np.zeros(self.n)
-        # x_{k+1} = Φ x_k + Γ q_k   (per channel; x rows: position, velocity)
-        self.x = self.Phi @ self.x + np.outer(self.Gamma, q)
-        return self.x[1].copy()
+        (p00, p01), (p10, p11) = self._phi
+        g0, g1 = self._gamma
+        x1, x2 = self._x1, self._x2
+        # x_{k+1} = Φ x_k + Γ q_k   per channel (x: position, velocity)
+        self._x1 = [p00 * a + p01 * b + g0 * u for a, b, u in zip(x1, x2, qs)]
+        self._x2 = v = [p10 * a + p11 * b + g1 * u for a, b, u in zip(x1, x2, qs)]
+        return np.array(v)
+
+    @property
+    def x(self) -> np.ndarray | None:
+        """The filter state, (2, n): rows position and velocity (None before the first sample)."""
+        return None if self._x1 is None else np.array([self._x1, self._x2])
 
     @property
     def position(self) -> np.ndarray:
-        return self.x[0].copy()
+        return np.array(self._x1)

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from teleop.nodes.launcher import Supervisor, load_launch_file, with_observers
+from teleop.nodes.process import warm_up_compiled_core
 
 
 def collect(run_dir: Path) -> dict:
@@ -161,6 +162,10 @@ def loopback(duration: float = 120.0, report_path: str | None = None, seed: int 
         run_dir = Path(tmp)
         extra = {"operator": ["--duration", str(duration)]}
         sup = Supervisor(lf, seed=seed, run_dir=run_dir, extra=extra, stream=stream)
+        t_warm = warm_up_compiled_core()
+        if t_warm > 2.0:
+            stream.write(f"[loopback] compiled the control loops' numba kernels in {t_warm:.0f} s (once after an "
+                         "install; later runs load them from the cache)\n")
         stream.write(f"[loopback] session {sup.session!r}: master, slave and operator on loopback (seed {seed})\n")
         t0 = time.monotonic()
         sup.start()

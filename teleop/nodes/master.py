@@ -26,6 +26,7 @@ With the simulated device, the operator's hand is a spring–damper
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -38,6 +39,7 @@ from device.errors import ConfigError, DeviceError
 from device.models.by_name import make_model
 from device.settings import Settings, setting
 from estimation.observers.differentiator import FilteredDifferentiator
+from teleop.control.tracking import clamp_force_floats, jacobian_transpose_torque
 from teleop.nodes.process import LoopOptions, serve
 from teleop.transport import protocol as P
 from teleop.transport.session import ZenohOptions, undeclare_all
@@ -109,6 +111,7 @@ class Master:
         self._stop = threading.Event()
         self._last_est_seq = None
         self._sources = []
+        self._max_f2 = 0.0   # largest ‖F_m‖² reflected so far
 
     def declare(self):
         s, k = self.session, self.keys
@@ -149,23 +152,30 @@ class Master:
             self.stats["rejected_hand_goals"] = self.stats.get("rejected_hand_goals", 0) + 1
             log.warning("ignored a hand goal: %s", exc)
 
-    def reflected_force(self, now: float) -> tuple[np.ndarray, P.Message | None]:
+    def reflected_force(self, now: float) -> tuple[tuple[float, float, float], P.Message | None]:
+        """F_m = clamp(−k_f F̂_e · fade(age), force_limit), three floats (N), and the estimate it came from."""
         c = self.config
         est, rx = self.est_in.latest()
         if est is None:
             self.stats["zero_force_cycles"] += 1
-            return np.zeros(3), None
+            return (0.0, 0.0, 0.0), None
         a = fade_factor(now - rx, c.fade_start, c.fade_end)
         if a < 1.0:
             self.stats["fade_cycles"] += 1
             if a == 0.0:
                 self.stats["zero_force_cycles"] += 1
-        f = -c.force_gain * est.field("f") * a
-        norm = float(np.linalg.norm(f))
-        if norm > c.force_limit:
-            f *= c.force_limit / norm
+        e0, e1, e2 = est.values[0:3].tolist()                 # F̂_e, the ESTIMATE's first field
+        s = -c.force_gain * a
+        f = (s * e0, s * e1, s * e2)                           # −k_f F̂_e · fade
+        f, clamped = clamp_force_floats(f, (0.0, 0.0, 0.0), math.inf, c.force_limit)   # ‖F_m‖ ≤ limit
+        if clamped:
             self.stats["clamped_cycles"] += 1
         return f, est
+
+    def torque(self, q: np.ndarray, f) -> np.ndarray:
+        """τ_m = g_m(q) + J_m(q)ᵀ F_m, N·m (3,), on floats (teleop.control.tracking)."""
+        _, J = self.model.kinematics.fk_and_J_floats(q)
+        return jacobian_transpose_torque(J, f, self.model.g(q).tolist())
 
     def run(self, duration: float | None = None) -> None:
         import gc
@@ -173,8 +183,9 @@ class Master:
         c = self.config
         # warm up every code path of the cycle once (lazy imports, first calls) before the loop's first deadline
         st = self.device.read()
-        self.reflected_force(time.monotonic())
-        self.model.g(st.q) + self.model.J(st.q).T @ np.zeros(3)
+        self.torque(st.q, self.reflected_force(time.monotonic())[0])
+        self.diff.update(st.q)
+        self.diff.reset(st.q)
         self.pub.seq = 0
         gc.collect()
         gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
@@ -196,8 +207,7 @@ class Master:
             qd = self.diff.update(st.q)
             now = time.monotonic()
             f, est = self.reflected_force(now)
-            J = self.model.J(st.q)
-            tau = self.model.g(st.q) + J.T @ f
+            tau = self.torque(st.q, f)
             m3 = perf()
             compute = m3 - c0
             try:
@@ -215,20 +225,24 @@ class Master:
                     _, rx = self.est_in.latest()
                     self.rtt.add(rx - echo_t)          # master publish -> estimate arrival
             c1 = perf()
-            data, _, _ = self.pub.prepare([*st.q.tolist(), *qd.tolist(), *f.tolist()])
+            data, _, _ = self.pub.prepare([*st.q.tolist(), *qd.tolist(), *f])
             m5 = perf()
             self.pub.put(data)
             m6 = perf()
             self.compute.add(compute + m5 - c1)
-            norm = float(np.linalg.norm(f))
-            self.stats["max_reflected_N"] = max(self.stats["max_reflected_N"], norm)
+            f0, f1, f2 = f
+            norm2 = f0 * f0 + f1 * f1 + f2 * f2
+            if norm2 > self._max_f2:
+                self._max_f2 = norm2
+                self.stats["max_reflected_N"] = math.sqrt(norm2)
             truth, rx_t = self.truth_in.latest()
             if truth is not None and now - rx_t < 0.02:   # truth comes at 100 Hz, polled every 10 cycles
-                ft = truth.field("f_true")
-                if np.linalg.norm(ft) > 0.05:
-                    e = f + c.force_gain * ft
+                t0, t1, t2 = truth.values[0:3].tolist()    # the true force on the tissue, f_true
+                if t0 * t0 + t1 * t1 + t2 * t2 > 0.05**2:
+                    k = c.force_gain                       # error of F_m against −k_f F_true
+                    e0, e1, e2 = f0 + k * t0, f1 + k * t1, f2 + k * t2
                     self.refl_err[0] += 1
-                    self.refl_err[1] += float(e @ e)
+                    self.refl_err[1] += e0 * e0 + e1 * e1 + e2 * e2
             self.stats["cycles"] += 1
             stages.add(m0, m1, m2, m3, m4, m5, m6, perf())
         self.stats["overruns"] = loop.overruns

@@ -42,6 +42,27 @@ class LoopOptions(Settings):
         return 1.0 / self.rate
 
 
+def warm_up_compiled_core() -> float:
+    """Compile (first run after an install, cold cache) or load (cached) the numba kernels the control
+    processes use: the simulated Omni's integrator and the FTO/ESO on both models.  Returns the seconds it took.
+
+    Each control process warms its own kernels before its first deadline
+    anyway; a launcher calls this first so that the processes it starts
+    load the cache instead of compiling the same kernels side by side.
+    """
+    import time
+
+    from device.backends.sim import SimulatedOmni
+    from device.models.by_name import make_model
+    from estimation.observers.interface import make_observer
+
+    t0 = time.monotonic()
+    SimulatedOmni()
+    for name in ("rigid", "paper"):
+        make_observer("fto", make_model(name), 1e-3)
+    return time.monotonic() - t0
+
+
 def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], device: Device,
           duration: float | None = None, stats_path: str | None = None, realtime: bool = True):
     """Run ``make_node(session)``'s loop until a signal or ``duration``; returns the node.
@@ -58,6 +79,9 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
         # the loop thread at the top real-time priority; Zenoh's threads below it, above ordinary programs
         # (teleop.transport.timing: realtime_thread, service_threads_priority)
         node.stats["scheduling"] = realtime_thread() if realtime else "default"
+        import os as _os
+        if _os.environ.get("PALPATE_PIN"):
+            _os.sched_setaffinity(0, {0 if type(node).__name__ == "Master" else 1})
         node.stats["service_threads"] = service_threads_priority() if realtime else "default"
         meter = CpuMeter()
         try:
