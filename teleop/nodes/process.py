@@ -79,9 +79,6 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
         # the loop thread at the top real-time priority; Zenoh's threads below it, above ordinary programs
         # (teleop.transport.timing: realtime_thread, service_threads_priority)
         node.stats["scheduling"] = realtime_thread() if realtime else "default"
-        import os as _os
-        if _os.environ.get("PALPATE_PIN"):
-            _os.sched_setaffinity(0, {0 if type(node).__name__ == "Master" else 1})
         node.stats["service_threads"] = service_threads_priority() if realtime else "default"
         meter = CpuMeter()
         try:
