@@ -24,5 +24,7 @@ def run_loopback(args: argparse.Namespace) -> int:
     print_summary(report)
     if args.report:
         print(f"report written to {args.report}")
+    if report["status"] >= 128:   # stopped by a signal (Ctrl-C: 130, SIGTERM: 143): say so in the exit status
+        return report["status"]
     ok = report["status"] == 0 and report["zones"] and all(z["ok"] for z in report["zones"])
     return 0 if ok else 1

@@ -20,10 +20,24 @@ needed on one machine).  ``{seed}``, ``{run_dir}`` and ``{session}`` in a
 command are replaced.  Output lines are prefixed with the role.  All
 processes stop together (SIGINT, then SIGTERM, then SIGKILL) when one fails,
 when an ``until_exit`` process ends, or on Ctrl-C.
+
+Shutdown: each process runs in a process group of its own (a terminal's
+Ctrl-C reaches the supervisor only, which then stops the processes
+together); the signals go to the whole group, so a process's children (the
+slave's zone worker) are included, and a process counts as stopped when its
+whole group has gone.  From :meth:`Supervisor.start` until the end of
+:meth:`Supervisor.stop`, SIGINT, SIGTERM and SIGHUP of the supervisor (in
+its main thread) stop the session: :meth:`Supervisor.wait` returns 128 +
+the signal's number; outside ``wait`` a SIGINT raises KeyboardInterrupt as
+usual and a SIGTERM or SIGHUP too (so the caller unwinds), and a signal
+during :meth:`Supervisor.stop` does not interrupt it.  A supervisor that
+exits without stopping its processes (an exception past ``start``) stops
+them at interpreter exit.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 import signal
 import subprocess
@@ -39,6 +53,8 @@ from device.errors import ConfigError
 from teleop.transport.session import free_port
 
 ROLES_WITH_DEVICE = ("master", "slave")
+#: the supervisor's signals that stop the session
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass
@@ -125,6 +141,10 @@ class Supervisor:
         self.procs: dict[str, subprocess.Popen] = {}
         self._threads = []
         self._lock = threading.Lock()
+        self._signalled: int | None = None   # the stop signal received, if any
+        self._in_wait = False
+        self._stopping = False
+        self._saved_handlers: dict[int, object] = {}
 
     def endpoints(self) -> dict[str, str]:
         """Each process's listen endpoint ("auto" resolved to a free port once per supervisor)."""
@@ -167,7 +187,33 @@ class Supervisor:
                 self.stream.flush()
         pipe.close()
 
+    # ------------------------------------------------------------ signals
+    def _on_signal(self, signum, frame) -> None:
+        first = self._signalled is None
+        self._signalled = self._signalled or signum
+        if self._in_wait or self._stopping:
+            return             # wait() sees the flag; stop() goes on with its own schedule
+        if first:              # elsewhere: unwind the caller (whose finally or atexit stops the processes)
+            raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+    def _install_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread() or self._saved_handlers:
+            return
+        for sig in STOP_SIGNALS:
+            self._saved_handlers[sig] = signal.signal(sig, self._on_signal)
+
+    def _restore_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig, handler in self._saved_handlers.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        self._saved_handlers = {}
+
+    # ------------------------------------------------------------ processes
     def start(self) -> None:
+        """Start the processes (each in a process group of its own) and the threads that relay their output."""
+        self._install_signal_handlers()
+        atexit.register(self.stop)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         for role, args in self.commands().items():
             proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
@@ -177,34 +223,63 @@ class Supervisor:
             t.start()
             self._threads.append(t)
 
+    @staticmethod
+    def _group_alive(p: subprocess.Popen) -> bool:
+        """The process, or another member of its process group (its children), is still running."""
+        if p.poll() is None:
+            return True
+        try:
+            os.killpg(p.pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        return True
+
     def stop(self, grace: float = 4.0) -> None:
-        """SIGINT everyone, then SIGTERM, then SIGKILL (whole process groups)."""
-        for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
-            alive = [p for p in self.procs.values() if p.poll() is None]
-            if not alive:
-                break
-            for p in alive:
-                try:
-                    os.killpg(p.pid, sig)
-                except ProcessLookupError:
-                    pass
-            t_end = time.monotonic() + wait
-            while time.monotonic() < t_end and any(p.poll() is None for p in alive):
-                time.sleep(0.05)
-        for t in self._threads:
-            t.join(timeout=1.0)
+        """SIGINT everyone, then SIGTERM, then SIGKILL (whole process groups, until each group has gone).
+
+        Takes at most ``grace`` + 4 s (+ 1 s for the output threads); idempotent.
+        """
+        self._stopping = True
+        try:
+            for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+                alive = [p for p in self.procs.values() if self._group_alive(p)]
+                if not alive:
+                    break
+                for p in alive:
+                    try:
+                        os.killpg(p.pid, sig)
+                    except (ProcessLookupError, PermissionError):
+                        pass
+                t_end = time.monotonic() + wait
+                while time.monotonic() < t_end and any(self._group_alive(p) for p in alive):
+                    time.sleep(0.05)
+            for t in self._threads:
+                t.join(timeout=1.0)
+        finally:
+            self._stopping = False
+            atexit.unregister(self.stop)
+            self._restore_signal_handlers()
 
     def wait(self, timeout: float | None = None) -> int:
         """Supervise until an until_exit process ends, one fails, or ``timeout`` (s); then stop all.
 
-        Returns 0 on success, else the failing process's code (130 on Ctrl-C, 124 on timeout).
+        Returns 0 on success, else the failing process's code (124 on timeout; 128 + the signal's
+        number when a stop signal ended the session: 130 on Ctrl-C, 143 on SIGTERM).
         """
         until = {p.role for p in self.lf.processes if p.until_exit}
         optional = {p.role for p in self.lf.processes if p.optional}
         t_end = None if timeout is None else time.monotonic() + timeout
         code = 0
+        self._in_wait = True
         try:
             while True:
+                if self._signalled is not None:
+                    name = signal.Signals(self._signalled).name
+                    self.stream.write(f"[launch] {'interrupted' if name == 'SIGINT' else name}: stopping everything\n")
+                    code = 128 + self._signalled
+                    break
                 done = {r: p.poll() for r, p in self.procs.items() if p.poll() is not None}
                 failed = {r: c for r, c in done.items() if c != 0 and r not in optional}
                 if failed:
@@ -225,10 +300,11 @@ class Supervisor:
                     code = 124
                     break
                 time.sleep(0.05)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt:   # no handler of ours (not the main thread), or one installed by the caller
             self.stream.write("[launch] interrupted: stopping everything\n")
             code = 130
         finally:
+            self._in_wait = False
             self.stop()
         return code
 

@@ -8,10 +8,27 @@ to feel the tissue (the master reflects the slave's estimated force back
 against the hand spring), lifts back to hover and asks the slave to identify
 the zone (``slave/identify?label=...``), then moves on.  It publishes HAND
 goals at 200 Hz and logs what it felt and what the slave answered.
+
+It reads the master's state (published at 1 kHz) only when it needs it —
+at the start (where the stylus is) and while touching a zone (the force it
+feels) — from a subscriber declared for that time alone
+(:meth:`Operator.feeling_master`) that keeps the newest sample in a Zenoh
+ring of one, taken on demand: no Python callback runs a thousand times a
+second, and between touches the master does not send its stream here at all.
+
+Stopping: SIGINT or SIGTERM stops the script at once — every motion, wait
+and query checks the stop request every few tens of milliseconds; a query
+in flight is cancelled — and the log of the visits done so far is still
+written (``"stopped": true``).  The operator also follows the master's and
+the slave's liveliness tokens: once a peer that was there has gone, a
+waiting query or wait ends with :class:`PeerGoneError` instead of running
+into its timeout.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
 import logging
 import signal
@@ -25,10 +42,24 @@ import zenoh
 from device.errors import PalpateError
 from device.settings import Settings, setting
 from teleop.transport import protocol as P
-from teleop.transport.query import ask
 from teleop.transport.session import ZenohOptions, undeclare_all
 
 log = logging.getLogger("palpate.operator")
+
+#: how often a wait or a query in flight checks for a stop request or a peer that has gone, s
+CHECK_PERIOD = 0.02
+#: the peers whose liveliness tokens the operator follows
+PEERS = ("master", "slave")
+#: with --repeat, the newest visits that keep the slave's full identification reply in the log
+KEEP_REPLIES = 10
+
+
+class PeerGoneError(PalpateError, ConnectionError):
+    """A peer (master or slave) the operator was working with has left the session."""
+
+
+class Stopped(Exception):
+    """The operator was asked to stop (SIGINT, SIGTERM or :meth:`Operator.stop`); not an error."""
 
 
 def min_jerk(s: float) -> float:
@@ -43,38 +74,82 @@ class Operator:
         self.stiffness, self.damping = stiffness, damping
         self.master_in = P.Inbox(P.MsgType.MASTER_STATE, "master state")
         self.status_in = P.Inbox(P.MsgType.STATUS, "slave status")
+        self._master_source = None   # the master-state subscriber while feeling_master() is on: a ring of one
         self._goal = None
         self._stop = threading.Event()
+        self._closed = threading.Event()
+        self.alive: dict[str, bool] = {}   # role -> its liveliness token is there (a role never seen is absent)
         self.rearms = []
 
     def declare(self):
         s, k = self.session, self.keys
-        self._subs = [s.declare_subscriber(k.master_state, self.master_in.on_sample),
-                      s.declare_subscriber(k.status, self.status_in.on_sample)]
+        self._subs = [s.declare_subscriber(k.status, self.status_in.on_sample),
+                      s.liveliness().declare_subscriber(k.alive_all, self._on_liveliness, history=True)]
         self.pub = P.Outbox(s.declare_publisher(k.hand), P.MsgType.HAND)
         self._token = s.liveliness().declare_token(k.alive("operator"))
         self._thread = threading.Thread(target=self._publish_loop, name="hand", daemon=True)
         self._thread.start()
 
+    def stop(self) -> None:
+        """Ask the script to stop (safe from a signal handler): its current wait or query ends with :class:`Stopped`."""
+        self._stop.set()
+
     def close(self):
         self._stop.set()
+        self._closed.set()
         self._thread.join(timeout=1.0)
         undeclare_all(*self._subs, self._token)
 
+    def _on_liveliness(self, sample) -> None:
+        role = str(sample.key_expr).rsplit("/", 1)[-1]
+        self.alive[role] = sample.kind == zenoh.SampleKind.PUT
+
+    def check(self, what: str = "") -> None:
+        """Raise :class:`Stopped` after a stop request, :class:`PeerGoneError` once the master or the slave has gone."""
+        if self._stop.is_set():
+            raise Stopped(what)
+        for role in PEERS:
+            if self.alive.get(role) is False:
+                raise PeerGoneError(f"operator: the {role} left the session{f' while waiting for {what}' if what else ''} "
+                                    f"(its liveliness token {self.keys.alive(role)} disappeared)")
+
     def _publish_loop(self):
-        while not self._stop.is_set():
+        # goes on after a stop request (the hand holds its goal while the script unwinds), ends at close()
+        while not self._closed.wait(0.005):
             g = self._goal
             if g is not None:
                 self.pub.send([*g.tolist(), self.stiffness, self.damping, 1.0])
-            time.sleep(0.005)
 
     # ------------------------------------------------------------ perception
-    def master_tip(self, model) -> np.ndarray | None:
+    @contextlib.contextmanager
+    def feeling_master(self):
+        """Follow the master's state during the block (module docstring): a subscriber with a ring of one.
+
+        The newest sample is forgotten on entry, so :meth:`master_tip` and
+        :meth:`reflected` never report one from an earlier block.
+        """
+        self.master_in = P.Inbox(P.MsgType.MASTER_STATE, "master state")
+        sub = self.session.declare_subscriber(self.keys.master_state, zenoh.handlers.RingChannel(1))
+        self._master_source = sub
+        try:
+            yield
+        finally:
+            self._master_source = None
+            undeclare_all(sub)
+
+    def master_state(self) -> P.Message | None:
+        """The newest master state (taken from the subscriber's ring of one, inside :meth:`feeling_master`), or None."""
+        if self._master_source is not None:
+            self.master_in.poll(self._master_source)
         msg, _ = self.master_in.latest()
+        return msg
+
+    def master_tip(self, model) -> np.ndarray | None:
+        msg = self.master_state()
         return None if msg is None else model.fk(msg.field("q"))
 
     def reflected(self) -> float:
-        msg, _ = self.master_in.latest()
+        msg = self.master_state()
         return 0.0 if msg is None else float(np.linalg.norm(msg.field("f_reflected")))
 
     def slave_mode(self) -> P.Mode | None:
@@ -88,7 +163,8 @@ class Operator:
         start = self._goal.copy()
         target = np.asarray(target, dtype=float)
         t0 = time.monotonic()
-        while not self._stop.is_set():
+        while True:
+            self.check("a motion")
             s = (time.monotonic() - t0) / duration
             self._goal = start + (target - start) * min_jerk(s)
             if s >= 1.0:
@@ -98,7 +174,8 @@ class Operator:
     def dwell(self, seconds: float, record_force: bool = False) -> float:
         peak = 0.0
         t_end = time.monotonic() + seconds
-        while time.monotonic() < t_end and not self._stop.is_set():
+        while time.monotonic() < t_end:
+            self.check("a dwell")
             if record_force:
                 peak = max(peak, self.reflected())
             time.sleep(0.005)
@@ -107,14 +184,16 @@ class Operator:
     def wait_for(self, predicate, timeout: float, what: str) -> None:
         t_end = time.monotonic() + timeout
         while not predicate():
+            self.check(what)
             if time.monotonic() > t_end:
                 raise TimeoutError(f"operator: waited {timeout:.0f} s for {what}")
-            time.sleep(0.02)
+            time.sleep(CHECK_PERIOD)
 
     def ensure_teleop(self, timeout: float) -> None:
         """Wait for TELEOP; a slave in safe-hold is re-armed explicitly (what a person would do)."""
         t_end = time.monotonic() + timeout
         while self.slave_mode() != P.Mode.TELEOP:
+            self.check("TELEOP")
             if self.slave_mode() == P.Mode.SAFE_HOLD:
                 reply = self.query(self.keys.rearm, timeout=5.0)
                 self.rearms.append(reply)
@@ -125,17 +204,68 @@ class Operator:
             time.sleep(0.05)
 
     def query(self, key_expr: str, params: str = "", timeout: float = 30.0) -> dict:
-        return ask(self.session, f"{key_expr}?{params}" if params else key_expr, timeout)
+        """The first reply (ok or error) to ``key_expr?params``, parsed as a JSON object.
+
+        Like :func:`teleop.transport.query.ask`, but the wait checks every
+        ``CHECK_PERIOD`` for a stop request and for a peer that has gone
+        (:meth:`check`); the query is then cancelled.  TimeoutError when no
+        reply came within ``timeout`` s (or the query ended without one: no
+        queryable); ValueError when the reply is not JSON.
+        """
+        sel = f"{key_expr}?{params}" if params else key_expr
+        replies: list[bytes] = []
+        done = threading.Event()
+
+        def on_reply(reply) -> None:
+            if not replies:
+                replies.append((reply.ok if reply.ok is not None else reply.err).payload.to_bytes())
+                done.set()
+
+        cancel = zenoh.CancellationToken()
+        # the drop callback runs when the query ends: all replies in, its timeout, cancelled, or no queryable
+        self.session.get(sel, zenoh.handlers.Callback(on_reply, done.set), timeout=timeout, cancellation_token=cancel)
+        try:
+            while not done.wait(CHECK_PERIOD):
+                self.check(sel)
+        finally:
+            cancel.cancel()   # the first reply is enough; a stopped or abandoned query must not linger
+        if not replies:
+            raise TimeoutError(f"no reply to {sel} within {timeout:g} s: is the slave of this session running "
+                               "and reachable (check --session and --connect)?")
+        try:
+            return json.loads(replies[0])
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"the reply to {sel} is not JSON: {exc}") from None
 
 
-def run_script(op: Operator, visits: list[str] | None, duration: float, hover: float = 3e-3, touch: float = 2.5e-3) -> dict:
-    """Visit the zones (from the slave's scene) and identify each; returns the operator's log."""
+def run_script(op: Operator, visits: list[str] | None, duration: float, hover: float = 3e-3, touch: float = 2.5e-3,
+               repeat: bool = False, log_: dict | None = None, keep_replies: int | None = None) -> dict:
+    """Visit the zones (from the slave's scene) and identify each; returns the operator's log.
+
+    Parameters
+    ----------
+    visits : the zone labels in order (None: the scene's visiting order, else its zones)
+    duration : no new visit starts after this many seconds, s
+    hover, touch : height above and depth below the surface at each zone, m (slave frame)
+    repeat : go through ``visits`` again and again until ``duration``
+    log_ : the log to fill in (so that a caller still has the visits done when a stop or an error ends the script)
+    keep_replies : keep the slave's full identification reply in only the newest this many visits (the
+        others keep the class and the stiffnesses: the log of an hours-long session stays small); None: all
+
+    Raises
+    ------
+    Stopped, PeerGoneError, TimeoutError : see :meth:`Operator.check`, :meth:`Operator.query`
+    """
     from device.models.by_name import make_model
 
+    log_ = {} if log_ is None else log_
+    log_.setdefault("visits", [])
+    log_["rearms"] = op.rearms
     model = make_model("rigid")
     t_start = time.monotonic()
-    op.wait_for(lambda: op.master_tip(model) is not None, 20.0, "the master's state")
-    op._goal = op.master_tip(model)
+    with op.feeling_master():
+        op.wait_for(lambda: op.master_tip(model) is not None, 20.0, "the master's state")
+        op._goal = op.master_tip(model)
     scene = None
 
     def get_scene():
@@ -148,19 +278,22 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
 
     op.wait_for(get_scene, 20.0, "the slave's scene (sim/scene)")
     op.ensure_teleop(20.0)
+    log_["scene"] = scene
     n = np.asarray(scene["surface"]["normal"])
     offset = np.asarray(scene["master_to_slave"]["offset"])
     scale = float(scene["master_to_slave"]["scale"])
     to_master = lambda p_slave: (np.asarray(p_slave) - offset) / scale
     zones = {z["name"]: z for z in scene["zones"]}
     order = visits or scene.get("visits") or list(zones)
-    log_ = {"visits": [], "scene": scene}
     for label in order:
-        if time.monotonic() - t_start > duration:
-            log.warning("duration reached: skipping the remaining zones")
-            break
         if label not in zones:
             raise PalpateError(f"the phantom has no zone {label!r}; zones: {sorted(zones)}")
+    plan = itertools.cycle(order) if repeat else iter(order)
+    for label in plan:
+        if time.monotonic() - t_start > duration:
+            if not repeat:
+                log.warning("duration reached: skipping the remaining zones")
+            break
         z = zones[label]
         center = np.asarray(z["center"])
         above = to_master(center - n * hover)
@@ -168,8 +301,9 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
         t0 = time.monotonic()
         op.move(above, 1.2)
         op.dwell(0.4)
-        op.move(below, 0.6)                     # touch: feel the tissue through the master
-        felt = op.dwell(0.6, record_force=True)
+        with op.feeling_master():                # subscribed during the descent: in time for the dwell
+            op.move(below, 0.6)                 # touch: feel the tissue through the master
+            felt = op.dwell(0.6, record_force=True)
         op.move(above, 0.6)
         op.dwell(0.5)
         op.ensure_teleop(10.0)
@@ -186,11 +320,29 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
         else:
             log.warning("zone %s: identification failed: %s", label, reply.get("error"))
         log_["visits"].append(entry)
+        if keep_replies is not None and len(log_["visits"]) > keep_replies:
+            old = log_["visits"][-keep_replies - 1]
+            old["reply"] = compact_reply(old["reply"])
         op.ensure_teleop(15.0)   # wait for the re-sync (and re-arm a safe-hold) before moving on
     op.move(to_master(np.asarray(scene["surface"]["point"]) - n * 0.02), 1.0)
     log_["seconds"] = time.monotonic() - t_start
-    log_["rearms"] = op.rearms
     return log_
+
+
+def compact_reply(reply: dict) -> dict:
+    """An identification reply without its comparisons and palpation summary: the fields loopback's report reads."""
+    zone = reply.get("zone") if reply.get("ok") else None
+    if not zone:
+        return {k: reply[k] for k in ("schema_version", "ok", "error") if k in reply}
+    keep = ("id", "label", "t", "class", "most_likely", "novelty_p_value", "probabilities", "linear", "cubic")
+    z = {k: zone[k] for k in keep if k in zone}
+    d = zone.get("differs_from_previous")
+    z["differs_from_previous"] = None if d is None else {k: d.get(k) for k in ("zone", "label", "differs", "probability")}
+    named = zone.get("compared_with_named") or {}
+    z["compared_with_named"] = {lab: [{k: c[-1].get(k) for k in ("zone", "differs", "probability")}]
+                                for lab, c in named.items() if c}   # the newest earlier visit of each label
+    z["compacted"] = True
+    return {"schema_version": reply.get("schema_version"), "ok": True, "zone": z}
 
 
 @dataclass(frozen=True)
@@ -201,6 +353,7 @@ class OperatorConfig(Settings):
     duration: float = setting(120.0, "stop visiting new zones after this many seconds", unit="s", bounds=(0.0, None),
                               open_low=True)
     report: str | None = setting(None, "write the operator's log (JSON) here", metavar="FILE")
+    repeat: bool = setting(False, "visit the zones again and again, in order, until --duration (long sessions)")
 
 
 @dataclass(frozen=True)
@@ -213,24 +366,32 @@ class OperatorProcess(Settings):
 
 
 def main(process: OperatorProcess) -> int:
-    """Run the operator's script; returns 0 when every identification succeeded, 3 otherwise."""
+    """Run the operator's script; returns 0 when every identification succeeded, 3 otherwise, 130 when stopped.
+
+    SIGINT and SIGTERM stop the script (module docstring); the log of the
+    visits done so far is written either way, also when an error ends the
+    script (the error then propagates: a one-line message from the CLI).
+    """
     config = process.operator
     keys = P.Keys(process.session)
+    result: dict = {"visits": []}
+    status = 3
     with zenoh.open(process.zenoh.config()) as session:
         op = Operator(session, keys)
-
-        def on_signal(signum, frame):
-            op._stop.set()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, lambda *_: op.stop())
+        signal.signal(signal.SIGTERM, lambda *_: op.stop())
         op.declare()
         try:
-            result = run_script(op, list(config.visits) if config.visits else None, config.duration)
-            ok = all(v["reply"].get("ok") for v in result["visits"])
+            run_script(op, list(config.visits) if config.visits else None, config.duration, repeat=config.repeat,
+                       log_=result, keep_replies=KEEP_REPLIES if config.repeat else None)
+            status = 0 if all(v["reply"].get("ok") for v in result["visits"]) else 3
+        except Stopped:
+            log.info("stopped after %d visit(s)", len(result["visits"]))
+            result["stopped"] = True
+            status = 130
         finally:
             op.close()
-    if config.report:
-        with open(config.report, "w") as fh:
-            json.dump(result, fh, indent=2)
-    return 0 if ok else 3
+            if config.report:
+                with open(config.report, "w") as fh:
+                    json.dump(result, fh, indent=2)
+    return status

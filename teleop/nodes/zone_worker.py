@@ -12,6 +12,11 @@ identification event (the whole pressing record, ~150 kB) take 5–20 ms of
 Python and numpy; in a thread of the slave process they held the GIL the
 1 kHz loop needs (a 150 kB ``json.dumps`` is one uninterruptible C call of
 ~5 ms).  In a child process they cost the loop nothing.
+
+Shutdown: the child ignores SIGINT (a terminal's Ctrl-C reaches the whole
+process group, and the slave, not the child, decides when the registry
+stops); it ends on the slave's "stop" request or when the pipe closes (the
+slave exited or was killed), and SIGTERM still ends it at once.
 """
 
 from __future__ import annotations
@@ -20,12 +25,13 @@ import contextlib
 import json
 import logging
 import multiprocessing
+import os
+import signal
 import threading
 import time
 from typing import TYPE_CHECKING
 
 from device.errors import IdentificationError, PalpateError
-
 from teleop.transport.query import error_doc, reply_doc
 
 if TYPE_CHECKING:
@@ -59,34 +65,66 @@ def _compare(registry: ZoneRegistry, a: str, b: str) -> dict:
 
 
 def serve_zones(conn, library_path: str | None) -> None:
-    """The child process: answer (operation, arguments) requests on ``conn`` until "stop" or EOF."""
-    import os
+    """The child process: answer (operation, arguments) requests on ``conn`` until "stop" or EOF.
 
+    SIGINT is ignored (module docstring, "Shutdown"); a parent that has gone
+    (EOF, or a broken pipe on a reply) ends the loop quietly.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # also inherited from ZoneWorker's start; set again here
     try:  # started under SCHED_OTHER (ZoneWorker); also below any nice level the parent fell back to
         os.nice(10)
     except (AttributeError, OSError):
         pass
+
+    def send(item) -> bool:
+        try:
+            conn.send(item)
+        except OSError:   # BrokenPipeError: the slave has gone
+            return False
+        return True
+
     try:
-        from classification.registry import ZoneRegistry   # here, not in the parent: the slave never needs it
+        from classification.registry import ZoneRegistry  # here, not in the parent: the slave never needs it
 
         registry = ZoneRegistry(library_path)
     except Exception as exc:  # a bad library: the parent raises it
-        conn.send(("error", exc))
+        send(("error", exc))
         return
-    conn.send(("ok", {"library": registry.library_path}))
+    if not send(("ok", {"library": registry.library_path})):
+        return
     while True:
         try:
             op, args = conn.recv()
         except (EOFError, OSError):
             return
         if op == "stop":
-            conn.send(("ok", None))
+            send(("ok", None))
             return
         try:
             value = _identify(registry, *args) if op == "identify" else _compare(registry, *args)
-            conn.send(("ok", value))
+            item = ("ok", value)
         except Exception as exc:
-            conn.send(("error", exc))
+            item = ("error", exc)
+        if not send(item):
+            return
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """Start a child with SIGINT ignored: an ignored signal stays ignored across exec, so the spawned
+    interpreter never installs its KeyboardInterrupt handler, even during its second of imports.
+
+    Only the main thread can change a handler; elsewhere the child sets it itself (serve_zones).
+    """
+    try:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:   # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @contextlib.contextmanager
@@ -97,8 +135,6 @@ def _normal_scheduling():
     it; started from a SCHED_FIFO loop thread, its start-up would compete
     with the loops at their priority (it stalled the master's loop by 50–60 ms).
     """
-    import os
-
     try:
         policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     except (AttributeError, OSError):
@@ -131,7 +167,8 @@ class ZoneWorker:
         ctx = multiprocessing.get_context("spawn")   # never fork a process that runs Zenoh's threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=serve_zones, args=(child, library_path), name="palpate-zones", daemon=True)
-        with _normal_scheduling():   # the child's start-up (a second of imports) must not run at the loops' priority
+        # the child's start-up (a second of imports) must not run at the loops' priority, nor die of a Ctrl-C
+        with _normal_scheduling(), _sigint_ignored():
             self._proc.start()
         child.close()
         self._lock = threading.Lock()
