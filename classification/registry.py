@@ -10,8 +10,9 @@ pressing record (plain arrays) into a zone entry:
    posterior probabilities, the maximum-posterior class ("unknown" when no
    class explains the estimate: predictive p-value below 1e-3), and the
    novelty p-value;
-3. compare the zone with the previous one and with every zone the operator
-   labelled (:func:`classification.zones.compare_zones`, library rule).
+3. compare the zone with the previous one and with the newest earlier zone
+   of each label the operator gave (:func:`classification.zones.compare_zones`,
+   library rule).
 
 The entry is a JSON-ready dict, the document the slave publishes (fields in
 :meth:`ZoneRegistry.add`).  The registry holds state but no process, pipe
@@ -147,7 +148,7 @@ class ZoneRegistry:
         return cmp.to_dict()
 
     def comparisons(self, trial) -> tuple[dict | None, dict[str, list[dict]]]:
-        """Step 3: the new zone against the previous one and against every labelled zone.
+        """Step 3: the new zone against the previous one and against the newest zone of each label.
 
         Parameters
         ----------
@@ -159,18 +160,23 @@ class ZoneRegistry:
         differs_from_previous : dict or None
             ``{"zone", "label", **ZoneComparison.to_dict()}``; None for the first zone.
         compared_with_named : dict
-            ``{label: [{"zone", **ZoneComparison.to_dict()}, ...]}`` for the zones
-            whose label is not their id.
+            ``{label: [{"zone", **ZoneComparison.to_dict()}]}``: the newest earlier
+            zone of each label that is not a zone id (one comparison per label).
         """
         previous = self.zones[-1] if self.zones else None
         differs_prev = None
         if previous is not None:
             differs_prev = {"zone": previous["id"], "label": previous["label"],
                             **self._compare_trials(trial, previous["id"])}
-        named: dict[str, list[dict]] = {}  # every earlier zone the operator gave a label to
-        for z in self.zones:
-            if z["label"] != z["id"]:
-                named.setdefault(z["label"], []).append({"zone": z["id"], **self._compare_trials(trial, z["id"])})
+        # the newest earlier zone of each label the operator gave: an entry's size (and the work) grows with the
+        # number of labels, not with the session's length (comparing with every earlier visit made a session's
+        # memory grow with the square of its zones); any two zones can still be compared on request (compare)
+        newest: dict[str, str] = {}
+        for z in reversed(self.zones):
+            if z["label"] != z["id"] and z["label"] not in newest:
+                newest[z["label"]] = z["id"]
+        named = {label: [{"zone": zid, **self._compare_trials(trial, zid)}]
+                 for label, zid in sorted(newest.items(), key=lambda kv: int(kv[1].rsplit("-", 1)[-1]))}
         return differs_prev, named
 
     # ------------------------------------------------------------ registering

@@ -139,3 +139,15 @@ def test_inbox_polls_a_channel_subscriber_and_counts_what_the_ring_dropped():
     s = box.stats
     assert msg.seq == 11 and np.allclose(msg.field("q"), 0.11)
     assert s.accepted == 4 and s.rejected == 1 and s.gaps == 7   # 2..8 never decoded: counted as lost
+
+
+def test_rejection_reasons_stay_bounded_under_varied_garbage():
+    """Malformed samples whose error text carries the bad value are all counted, under at most MAX_REASONS keys."""
+    rng = np.random.default_rng(5)
+    from teleop.transport.protocol import MAX_REASONS
+
+    box = Inbox(MsgType.MASTER_STATE)
+    for _ in range(500):
+        box.on_bytes(bytes(rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8)))
+    assert box.stats.rejected == 500 and sum(box.stats.reasons.values()) == 500
+    assert len(box.stats.reasons) <= MAX_REASONS + 1                     # + "other"

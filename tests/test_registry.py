@@ -139,3 +139,24 @@ def test_fit_summary_is_si_with_table_units():
     assert s["params"]["k_l"] == pytest.approx(300.0, rel=0.01)                 # N/m
     assert s["table_units"]["k_l"] == pytest.approx(s["params"]["k_l"] * 1e-3)  # N/mm
     assert set(s) == {"params", "stderr", "table_units", "r2", "residual_rms_N", "x0_m"}
+
+
+def test_an_entry_compares_with_the_newest_zone_of_each_label_so_its_size_stays_bounded(library_means):
+    """Revisiting labels A, B again and again: each entry holds one comparison per label, and its JSON
+    size stops growing (it grew with every earlier visit before: quadratic memory over a session)."""
+    import json
+
+    rng = np.random.default_rng(31)
+    reg = ZoneRegistry()
+    gel, ds30 = library_means["ecoflex-gel"], library_means["dragon-skin-30"]
+    sizes = []
+    for i in range(12):
+        label, mean = ("A", gel) if i % 2 == 0 else ("B", ds30)
+        entry = reg.add(zone_at(*mean, rng), label, [0.2, 0.0, 0.05], {}, float(i))
+        sizes.append(len(json.dumps(entry)))
+        if i >= 2:
+            named = entry["compared_with_named"]
+            assert sorted(named) == ["A", "B"] and all(len(v) == 1 for v in named.values())
+            newest_same = named[label][0]["zone"]
+            assert newest_same == f"zone-{i - 1}"                   # the previous visit of the same label
+    assert max(sizes[4:]) - min(sizes[4:]) < 200                      # bytes: constant size, whatever the visit count

@@ -44,7 +44,7 @@ def test_identifies_classifies_and_compares_zones(worker):
     reply2, _, _ = worker.identify(spring_press(900.0, 2.0, 0.03, rng), None, [0.21, 0.0, 0.05], 2.0, [0.0, 0.0, -1.0])
     z2 = reply2["zone"]
     assert z2["id"] == "zone-2" and z2["differs_from_previous"]["zone"] == "zone-1"
-    assert "A" in z2["compared_with_named"]                       # compared with every labelled zone
+    assert "A" in z2["compared_with_named"]                       # compared with the newest zone of each label
     doc = worker.compare("A", "zone-2")                           # by label or by id
     assert doc["schema_version"] == 1 and doc["a"] == "zone-1" and doc["b"] == "zone-2"
     with pytest.raises(KeyError, match="unknown zone 'nowhere'"):

@@ -287,6 +287,10 @@ class Outbox:
         self.sent += 1
 
 
+#: distinct rejection reasons an inbox counts apart (the rest under "other")
+MAX_REASONS = 32
+
+
 @dataclass
 class InboxStats:
     received: int = 0
@@ -352,7 +356,10 @@ class Inbox:
             except ProtocolError as exc:
                 self.stats.rejected += 1
                 reason = str(exc).split(":")[0][:80]
-                self.stats.reasons[reason] = self.stats.reasons.get(reason, 0) + 1
+                reasons = self.stats.reasons
+                if reason not in reasons and len(reasons) >= MAX_REASONS:
+                    reason = "other"      # bounded: some messages carry the offending value, hostile traffic varies it
+                reasons[reason] = reasons.get(reason, 0) + 1
                 if rx - self._last_log.get(reason, -math.inf) > 1.0:
                     self._last_log[reason] = rx
                     log.warning("%s: rejected a sample: %s", self.name, exc)
