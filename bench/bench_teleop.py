@@ -18,7 +18,9 @@ import io
 import tempfile
 from pathlib import Path
 
-from common import machine
+from common import bare_loop_floor, machine, steal_since
+
+from teleop.transport.timing import machine_times
 from teleop.nodes.launcher import find_launch_file
 from teleop.nodes.loopback import loopback
 
@@ -35,6 +37,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     print(f"machine: {machine()}")
+    t0 = machine_times()
+    floor = bare_loop_floor(10.0)
+    print(f"baseline, a bare 1 kHz loop ({floor['scheduling']}, no work, 10 s): overruns {floor['overrun_pct']:.2f} %, "
+          f"cycle start lateness p99 {floor['late_p99_us']:.0f} µs, max {floor['late_max_us'] / 1e3:.1f} ms; {steal_since(t0)}")
+    t0 = machine_times()
     with tempfile.TemporaryDirectory() as tmp:
         lf = Path(tmp) / "bench.toml"
         src = find_launch_file("loopback").read_text()
@@ -58,6 +65,19 @@ def main() -> None:
         print(f"{role}: {over} deadline misses in {cyc} cycles at 1 kHz ({100 * over / max(cyc, 1):.2f} %), "
               f"cycle start lateness {fmt(p.get('cycle_start_lateness_us'))}, scheduling {p.get('scheduling')}")
     print(f"watchdog trips {t['watchdog_trips']}; messages {t['messages']}")
+    cpu = t.get("cpu_cores") or {}
+    for role in ("master", "slave"):
+        c = cpu.get(role)
+        if c:
+            print(f"{role} CPU: {c['total']:.3f} cores (loop thread {c['loop_thread']:.3f}, Zenoh and others {c['other_threads']:.3f})")
+    if "master_plus_slave" in cpu:
+        print(f"master + slave CPU: {cpu['master_plus_slave']:.3f} cores")
+    for role in ("master", "slave"):
+        st = procs.get(role, {}).get("stages_us", {})
+        if st.get("n"):
+            print(f"{role} stages, p50 / p99 µs: " + ", ".join(f"{k} {v['p50']:.1f} / {v['p99']:.1f}" for k, v in st.items()
+                                                             if k != "n"))
+    print(f"during the session: {steal_since(t0)}")
 
 
 if __name__ == "__main__":

@@ -26,3 +26,35 @@ def percentiles(samples_s, ps=(50, 90, 99)) -> dict[str, float]:
     """Percentiles of a list of durations in seconds, returned in microseconds."""
     arr = np.asarray(samples_s, dtype=float) * 1e6
     return {f"p{p}": float(np.percentile(arr, p)) for p in ps} | {"mean": float(arr.mean()), "n": int(arr.size)}
+
+
+def steal_since(before: dict) -> str:
+    """'steal N.N %': the hypervisor's share of the machine's CPU time since ``before``
+    (teleop.transport.timing.machine_times()), for a bench's figures."""
+    from teleop.transport.timing import machine_times, steal_fraction
+
+    f = steal_fraction(before, machine_times())
+    return "steal n/a" if f is None else f"steal {100 * f:.1f} % of the machine's CPU time"
+
+
+def bare_loop_floor(seconds: float = 10.0) -> dict:
+    """The machine's own floor for a 1 kHz loop: a bare loop (sleep to the deadline, no work) at the control
+    loops' real-time priority, in this process, for ``seconds``.  Returns overrun %, lateness p99 and max (µs)."""
+    import time
+
+    from teleop.transport.timing import RateLoop, realtime_thread
+
+    got = realtime_thread()
+    loop = RateLoop(1e-3)
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        loop.wait()
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+    late = loop.lateness.summary()
+    return {"scheduling": got, "cycles": loop.k, "overrun_pct": 100.0 * loop.overruns / max(loop.k, 1),
+            "late_p99_us": late.get("p99", float("nan")), "late_max_us": late.get("max", float("nan"))}

@@ -68,6 +68,7 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
                                                                   "probability": named[-1].get("probability")},
             "felt_peak_reflected_N": v.get("felt_peak_reflected_N"),
             "identify_seconds": v.get("identify_seconds"),
+            "retries": v.get("retries", 0),
         })
     inbox_m = master.get("estimate_inbox", {})
     inbox_s = slave.get("master_inbox", {})
@@ -109,6 +110,9 @@ def cpu_report(master: dict, slave: dict) -> dict:
                          "other_threads": cpu["other_threads_cores"]}
     if len(out) == 2:
         out["master_plus_slave"] = out["master"]["total"] + out["slave"]["total"]
+    steal = (slave.get("cpu") or {}).get("machine_steal")
+    if steal is not None:
+        out["machine_steal"] = steal     # the hypervisor's share of the machine during the session
     return out
 
 
@@ -148,11 +152,15 @@ def print_summary(report: dict, stream=sys.stdout) -> None:
         m_, s_ = cpu["master"], cpu["slave"]
         w(f"CPU: master {m_['total']:.2f} cores (loop {m_['loop_thread']:.2f}, Zenoh and others "
           f"{m_['other_threads']:.2f}), slave {s_['total']:.2f} (loop {s_['loop_thread']:.2f}, others "
-          f"{s_['other_threads']:.2f}); master + slave {cpu['master_plus_slave']:.2f} of {os.cpu_count()} cores\n")
+          f"{s_['other_threads']:.2f}); master + slave {cpu['master_plus_slave']:.2f} of {os.cpu_count()} cores"
+          + (f"; CPU time stolen by the hypervisor {100 * cpu['machine_steal']:.1f} %" if cpu.get("machine_steal") else "")
+          + "\n")
+    retries = sum(z.get("retries") or 0 for z in report["zones"])
     n_ok = sum(z["ok"] for z in report["zones"])
     n_right = sum(z["correct"] for z in report["zones"])
-    w(f"{n_ok}/{len(report['zones'])} zones identified, {n_right} classified as their true material; "
-      f"{report['wall_time_s']:.1f} s\n")
+    w(f"{n_ok}/{len(report['zones'])} zones identified, {n_right} classified as their true material"
+      + (f" ({retries} palpation{'s' if retries != 1 else ''} repeated after a safe-hold)" if retries else "")
+      + f"; {report['wall_time_s']:.1f} s\n")
 
 
 def loopback(duration: float = 120.0, report_path: str | None = None, seed: int = 0, view: bool = False,

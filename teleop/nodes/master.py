@@ -248,6 +248,7 @@ class Master:
         self.stats["overruns"] = loop.overruns
         self.stats["skipped_periods"] = loop.skipped
         self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
+        self.stats["worst_late_starts"] = [{"late_ms": 1e3 * late, "t": t} for late, t in loop.worst if late > 0]
 
     def stop(self) -> None:
         self._stop.set()

@@ -239,7 +239,8 @@ class Operator:
 
 
 def run_script(op: Operator, visits: list[str] | None, duration: float, hover: float = 3e-3, touch: float = 2.5e-3,
-               repeat: bool = False, log_: dict | None = None, keep_replies: int | None = None) -> dict:
+               repeat: bool = False, log_: dict | None = None, keep_replies: int | None = None,
+               retries: int = 1) -> dict:
     """Visit the zones (from the slave's scene) and identify each; returns the operator's log.
 
     Parameters
@@ -251,6 +252,7 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
     log_ : the log to fill in (so that a caller still has the visits done when a stop or an error ends the script)
     keep_replies : keep the slave's full identification reply in only the newest this many visits (the
         others keep the class and the stiffnesses: the log of an hours-long session stays small); None: all
+    retries : palpate a zone again (after re-arming) this many times when a safe-hold stopped its palpation
 
     Raises
     ------
@@ -309,8 +311,17 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
         op.ensure_teleop(10.0)
         t_q = time.monotonic()
         reply = op.query(op.keys.identify, f"label={label}", timeout=30.0)
+        retried = 0
+        while not reply.get("ok") and str(reply.get("error", "")).startswith("safe-hold") and retried < retries:
+            # a safe-hold stopped the palpation (the slave saw the master silent): re-arm and palpate again,
+            # as a person would; the retry is logged and counted
+            retried += 1
+            log.warning("zone %s: palpation stopped (%s): re-arming and palpating again", label, reply.get("error"))
+            op.ensure_teleop(15.0)
+            reply = op.query(op.keys.identify, f"label={label}", timeout=30.0)
         entry = {"label": label, "material_truth": z["material"], "felt_peak_reflected_N": felt,
-                 "identify_seconds": time.monotonic() - t_q, "visit_seconds": time.monotonic() - t0, "reply": reply}
+                 "identify_seconds": time.monotonic() - t_q, "visit_seconds": time.monotonic() - t0, "reply": reply,
+                 "retries": retried}
         zone = reply.get("zone") if reply.get("ok") else None
         if zone:
             d = zone.get("differs_from_previous")

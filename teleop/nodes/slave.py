@@ -357,6 +357,7 @@ class Slave:
         self.stats["overruns"] = loop.overruns
         self.stats["skipped_periods"] = loop.skipped
         self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
+        self.stats["worst_late_starts"] = [{"late_ms": 1e3 * late, "t": t} for late, t in loop.worst if late > 0]
         machine.stop("loop ended")
 
     def stop(self) -> None:

@@ -134,6 +134,33 @@ def thread_cpu_seconds() -> dict[str, float]:
     return out
 
 
+def machine_times() -> dict[str, float]:
+    """The machine's CPU time since boot by kind (s, all CPUs, from /proc/stat; {} off Linux).
+
+    ``steal`` is the time the hypervisor ran something else while this
+    virtual machine's CPUs had work: on a virtual machine, the part of every
+    stall that no setting inside it can remove.
+    """
+    import os
+
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()[1:]
+        tick = os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, AttributeError):
+        return {}
+    names = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+    return {n: int(v) / tick for n, v in zip(names, fields)}
+
+
+def steal_fraction(before: dict[str, float], after: dict[str, float]) -> float | None:
+    """Share of the machine's CPU time stolen by the hypervisor between two :func:`machine_times` readings."""
+    if not before or not after:
+        return None
+    total = sum(after.values()) - sum(before.values())
+    return None if total <= 0 else (after.get("steal", 0.0) - before.get("steal", 0.0)) / total
+
+
 class CpuMeter:
     """CPU used by the whole process (every thread) over an interval, in cores (CPU s per wall s)."""
 
@@ -147,6 +174,7 @@ class CpuMeter:
         ru = resource.getrusage(resource.RUSAGE_SELF)
         self._cpu = ru.ru_utime + ru.ru_stime
         self._threads = thread_cpu_seconds()
+        self._machine = machine_times()
 
     def summary(self, loop_thread: int | None = None) -> dict:
         """Cores used since :meth:`start`: the process, its loop thread, and the other threads together."""
@@ -162,6 +190,7 @@ class CpuMeter:
         loop = sum(v for k, v in per.items() if k.rsplit(":", 1)[-1] == loop_tid)
         top = sorted(per.items(), key=lambda kv: -kv[1])[:8]
         return {"wall_s": wall, "cpu_s": cpu, "cores": cpu / wall, "loop_thread_cores": loop / wall,
+                "machine_steal": steal_fraction(self._machine, machine_times()),
                 "other_threads_cores": max(cpu - loop, 0.0) / wall,
                 "threads_cores": {k: v / wall for k, v in top if v > 0}}
 
@@ -199,6 +228,7 @@ class RateLoop:
         self.skipped = 0
         self._wake = 0.0         # EMA of the sleep's overshoot, s
         self.lateness = Samples(50_000)
+        self.worst: list[tuple[float, float]] = [(0.0, 0.0)] * 5   # (lateness s, monotonic time), worst first
         self._yield = getattr(__import__("os"), "sched_yield", lambda: None)
 
     def wait(self) -> float:
@@ -211,7 +241,11 @@ class RateLoop:
             if missed:
                 self.k += missed                         # skip them: the next deadline is ahead of now
                 self.skipped += missed
-            self.lateness.add(now - deadline)
+            late = now - deadline
+            self.lateness.add(late)
+            if late > self.worst[-1][0]:               # the worst few, with when they happened (for diagnosis)
+                self.worst[-1] = (late, now)
+                self.worst.sort(reverse=True)
             self._yield()
             return now
         target = deadline - self._wake
@@ -219,7 +253,14 @@ class RateLoop:
             self.sleep(target - now)
         woke = self.clock()
         self._wake += 0.05 * ((woke - target) - self._wake)
-        self.lateness.add(max(0.0, woke - deadline))
+        late = woke - deadline
+        if late > 0.0:
+            self.lateness.add(late)
+            if late > self.worst[-1][0]:
+                self.worst[-1] = (late, woke)
+                self.worst.sort(reverse=True)
+        else:
+            self.lateness.add(0.0)
         return max(woke, deadline)
 
 
