@@ -126,7 +126,10 @@ def main() -> None:
             with zenoh.open(conf) as z:
                 subs = [z.declare_subscriber(keys.master_state, streams.callback("master")),
                         z.declare_subscriber(keys.slave_state, streams.callback("slave"))]
-                time.sleep(3.0)   # the slave arms and re-syncs
+                t_wait = time.monotonic() + 60.0     # both streams flowing (start-up loads the compiled kernels)
+                while time.monotonic() < t_wait and not (streams.t["master"] and streams.t["slave"]):
+                    time.sleep(0.1)
+                time.sleep(2.0)   # the slave arms and re-syncs
                 total = args.rounds * len(JOINS)
                 for i in range(total):
                     kind = JOINS[i % len(JOINS)]

@@ -279,6 +279,8 @@ def markdown_table(doc: dict) -> str:
                 f"| {case} | {name} | {fmt(m['rms_fn'])} | {fmt(m['max_fn'])} | {fmt(m['rms_f3'])} | {fmt(m['max_f3'])} "
                 f"| {fmt(m['lag_ms'])} | {settle} | {fmt(m['rms_v'], 1e3)} | {fmt(m['us_per_update'])} |"
             )
+    lines += ["", "µs/update: fto and eso run compiled (numba) when the model has compiled terms; kalman and ekf "
+              "(filterpy) and momentum run in Python. bench/bench_observers.py times both FTO paths beside them."]
     return "\n".join(lines) + "\n"
 
 
