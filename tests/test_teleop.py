@@ -271,3 +271,24 @@ def test_hostile_messages_are_rejected_and_the_decoder_example_reads_the_stream(
         assert {"MASTER_STATE", "SLAVE_STATE", "ESTIMATE"} <= types
         est = next(x for x in lines if x["type"] == "ESTIMATE")
         assert len(est["f"]) == 3 and all(np.isfinite(est["f"]))
+
+
+def test_the_zones_listing_is_the_kept_json_joined():
+    """The slave keeps its zone entries as compact JSON (bounded memory) and the zones reply joins them: it
+    parses back to the entries, in order, under the reply document's fields."""
+    from device.backends.sim import SimConfig, SimulatedOmni
+    from teleop.nodes.slave import Slave, SlaveConfig
+
+    rng = np.random.default_rng(2)
+    sim = SimulatedOmni(SimConfig())
+    slave = Slave(None, P.Keys("listing"), sim, SlaveConfig(), sim=sim)
+    try:
+        zones = [{"id": f"zone-{i}", "label": "A", "k": float(rng.uniform(100, 900)), "note": "ü \" ,]}"}
+                 for i in range(1, 4)]
+        for z in zones:
+            slave.zone_json.append(json.dumps(z, separators=(",", ":")).encode())
+        doc = json.loads(slave.zone_listing())
+        assert doc["schema_version"] == 1 and doc["library"] == slave.zones.library_path
+        assert doc["zones"] == zones and slave.zone_entries == zones
+    finally:
+        slave.zones.close()

@@ -91,7 +91,8 @@ class Slave:
                                    on_palpation_aborted=lambda query, error: self.results.put((query, error_doc(error))))
         self.n = self.machine.n
         self.zones = ZoneWorker(config.library)   # identification and classification, in a child process
-        self.zone_entries: list[dict] = []        # the registry's entries, as its replies brought them
+        #: the registry's entries as compact JSON (a parsed entry took ~5× the memory: ~24 kB a zone)
+        self.zone_json: list[bytes] = []
         self.master_in = P.Inbox(P.MsgType.MASTER_STATE, "master state")
         self.master_source = None    # the master-state subscriber; polled (and decoded) by the loop each cycle
         self.requests: queue.Queue = queue.Queue()
@@ -229,9 +230,15 @@ class Slave:
         return self.machine.step(now, st.t, st.q, est, None if msg is None else msg.values[:3], rx,
                                  self.master_in.stats.gaps)
 
-    def zone_listing(self) -> dict:
-        """The zones query's reply: every zone identified so far."""
-        return reply_doc(library=self.zones.library_path, zones=list(self.zone_entries))
+    @property
+    def zone_entries(self) -> list[dict]:
+        """Every zone identified so far (parsed from their JSON)."""
+        return [json.loads(z) for z in self.zone_json]
+
+    def zone_listing(self) -> bytes:
+        """The zones query's reply, JSON: every zone identified so far (joined from the kept JSON, not re-encoded)."""
+        head = json.dumps(reply_doc(library=self.zones.library_path)).encode()[:-1]   # the object without its "}"
+        return head + b', "zones": [' + b",".join(self.zone_json) + b"]}"
 
     def _identify_in_worker(self, query, label, result, position, t: float) -> None:
         """Hand a finished palpation to the zone worker process (identification is off the loop and its GIL).
@@ -250,7 +257,7 @@ class Slave:
                 reply = error_doc(str(exc), palpation=result.summary())
                 data, event = json.dumps(reply).encode(), None
             if reply["ok"]:
-                self.zone_entries.append(reply["zone"])
+                self.zone_json.append(json.dumps(reply["zone"], separators=(",", ":")).encode())
                 self.stats["identifications"] += 1
             else:
                 self.stats["failed_identifications"] += 1
@@ -350,7 +357,7 @@ class Slave:
             if now >= next_status:
                 next_status = now + c.status_period
                 self.pub_status.send([float(machine.mode), float(machine.faults), machine.stats["watchdog_trips"],
-                                      self.master_in.stats.rejected, loop.overruns, len(self.zone_entries)],
+                                      self.master_in.stats.rejected, loop.overruns, len(self.zone_json)],
                                      flags=int(machine.mode))
             self.stats["cycles"] += 1
             stages.add(m0, m1, m2, m3, m4, m5, m6, perf())
