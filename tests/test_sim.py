@@ -292,3 +292,16 @@ def test_integrator_choice_is_checked():
     assert SimConfig().integrator == "compiled"
     with pytest.raises(ConfigError, match="integrator"):
         SimConfig(integrator="rk4")
+
+
+def test_a_state_that_blew_up_reads_as_a_device_fault_not_a_crash():
+    """A non-finite simulated state (physics blown up) gives DeviceFaultError from read(), torques zeroed."""
+    from device.errors import DeviceFaultError
+
+    sim = SimulatedOmni(SimConfig())
+    with sim:
+        sim.read()
+        sim._q = [float("nan"), 0.4, -1.5]          # what a diverged integration leaves behind
+        with pytest.raises(DeviceFaultError, match="non-finite"):
+            sim.read()
+        assert np.all(sim.last_applied == 0.0)      # N·m: torques zeroed

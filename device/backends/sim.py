@@ -312,6 +312,10 @@ class SimulatedOmni(Device):
             q = (np.array(q) + self._rng.normal(0.0, self.config.position_noise, 3)).tolist()
         r0, r1, r2 = self._res
         q0, q1, q2 = q
+        if not (math.isfinite(q0) and math.isfinite(q1) and math.isfinite(q2)):
+            # the physics blew up: hand the non-finite reading to Device.read, which zeroes the torques and
+            # raises DeviceFaultError naming the joint (round() would raise a bare ValueError here)
+            return self._t, np.array([q0, q1, q2])
         # encoder quantisation to the nearest count (a resolution of 0 disables it)
         return self._t, np.array(
             [
