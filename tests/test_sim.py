@@ -157,16 +157,21 @@ LAWS = {
 
 
 def test_closed_form_rigid_terms_match_pinocchio():
-    """H, H⁻¹ and C q̇ + g of the kernel's Newton–Euler pass against Pinocchio, relative error < 1e-12."""
+    """H, H⁻¹ and C q̇ + g of the simulator's compiled terms (the model's, device.models.omni_terms, on the
+    plant's parameters) against Pinocchio, relative error < 1e-12."""
     import pinocchio as pin
 
-    plant = SimulatedOmni(SimConfig(integrator="frozen")).plant
+    from device.models import omni_terms
+
+    sim = SimulatedOmni(SimConfig())
+    plant = sim.plant
     pm, pd = plant.pin_model, plant.pin_model.createData()
-    rb, gravity = sim_kernel.rigid_body_table(pm)
+    assert sim._P is not None                    # the shipped plant runs on the compiled terms
     rng = np.random.default_rng(7)
     for _ in range(200):
         q, qd = rng.uniform(-2.5, 2.5, 3), rng.uniform(-6.0, 6.0, 3)
-        H, W, bias = sim_kernel.rigid_terms_of(rb, gravity, q, qd)
+        terms = omni_terms.terms(omni_terms.RIGID, sim._P, q, qd)   # what the simulator's kernel integrates
+        H, W, bias = terms["H"], terms["H_inv"], terms["nle"]
         H_ref = plant.H(q)
         W_ref = plant.H_and_inv(q)[1]
         b_ref = pin.nonLinearEffects(pm, pd, q, qd)

@@ -51,6 +51,7 @@ from device.backends import sim_kernel
 from device.backends.base import Device, default_torque_limit
 from device.backends.hand import HandImpedance
 from device.errors import ConfigError
+from device.models import omni_terms
 from device.models.kinematics import as_joint_vector
 from device.models.rigid import RigidOmniModel
 from device.tissue.laws import ContactState, TissueSurface
@@ -266,11 +267,11 @@ class SimulatedOmni(Device):
         self._lo = tuple(float(x) for x in kin.limits.lower)   # Python floats: numpy scalars would slow
         self._hi = tuple(float(x) for x in kin.limits.upper)   # the Python integrators' arithmetic
         if config.integrator == "compiled":
-            self._rb, gravity = sim_kernel.rigid_body_table(self._pm)
+            # the model's parameter vector for the compiled terms; None (a plant the compiled chain cannot
+            # represent, e.g. with armature) keeps the Python "frozen" path
+            self._P = omni_terms.rigid_params(self._pm)
             self._jp = sim_kernel.joint_parameters(
-                self._damp, self._coul, self._lo, self._hi, config.stop_stiffness, config.stop_damping, self._geo,
-                gravity,
-            )
+                self._damp, self._coul, self._lo, self._hi, config.stop_stiffness, config.stop_damping, self._geo)
             self._xs = np.zeros(9)
             self._plan: _KernelPlan | None = None
             sim_kernel.warm_up()  # compile or load before any deadline (docs/simulator.md)
@@ -503,6 +504,8 @@ class SimulatedOmni(Device):
 
     def _advance_compiled(self, n: int) -> bool:
         """n sub-steps by the compiled kernel; False (nothing done) if an environment needs the Python path."""
+        if self._P is None:
+            return False
         plan = self._kernel_plan()
         if not plan.supported:
             return False
@@ -513,7 +516,7 @@ class SimulatedOmni(Device):
         h = self._h
         per = self.config.substeps
         tissue = plan.tissue
-        sim_kernel.advance(xs, n, self._steps, per, h, self._rb, self._jp, tissue.surf, tissue.zone, tissue.law,
+        sim_kernel.advance(xs, n, self._steps, per, h, self._P, self._jp, tissue.surf, tissue.zone, tissue.law,
                            tissue.tab, plan.motion_table(self._steps, n, per, h), plan.hand_table())
         x = xs.tolist()
         self._q = x[:3]

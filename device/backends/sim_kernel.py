@@ -5,7 +5,7 @@ The same scheme as the pure-Python ``"frozen"`` integrator of
 compiled call that may span several control periods::
 
     at each period start (q_k, q̇_k):
-        H(q_k), b = C(q_k, q̇_k) q̇_k + g(q_k)      closed-form Newton–Euler (rnea below)
+        H(q_k), b = C(q_k, q̇_k) q̇_k + g(q_k)      closed-form Newton–Euler (device.models.omni_terms)
         W = H⁻¹                                      3 × 3 adjugate
         p_k, J_k                                     closed-form Omni kinematics
         tissue broad phase and zone lookup at p_k    (TissueSurface.normal_contact)
@@ -17,11 +17,13 @@ with δ = δ_k + aᵀ(q − q_k) + s(t) − s(t_k), δ̇ = aᵀq̇ + ṡ(t), a =
 tangential drag D_t = b_t (J_kᵀJ_k − a aᵀ), the hand F = K (p_goal − p) − B v
 at the linearised p = p_k + J_k (q − q_k), v = J_k q̇.  docs/simulator.md.
 
-The rigid-body terms are a recursive Newton–Euler pass (Luh, Walker & Paul)
-over the three revolute joints, with the URDF's placements, axes and
-inertias read from the Pinocchio model (:func:`rigid_body_table`): the
+The rigid-body terms are the model's compiled ones, shared with the
+observers (:mod:`device.models.omni_terms`: a recursive Newton–Euler pass
+over the three revolute joints with the placements, axes and inertias of
+the Pinocchio model, :func:`~device.models.omni_terms.rigid_params`); the
 tests check H, H⁻¹ and C q̇ + g against Pinocchio's CRBA, computeMinverse and
-nonLinearEffects to 1e-12 (relative).
+nonLinearEffects to 1e-12 (relative).  numba's cache does not follow an
+edit of omni_terms: touch this file too after changing it.
 
 Environments are passed as arrays (:class:`KernelTissue`, hands): the five
 tissue laws of :mod:`device.tissue.laws` are a law code and a parameter row
@@ -36,6 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from device.models.omni_terms import rigid_H9, rigid_nle3, sym3_inverse
 
 from device.tissue.laws import (
     CubicLaw,
@@ -163,212 +167,16 @@ class KernelTissue:
 
 
 # --------------------------------------------------------------------- rigid body
-#: columns of a rigid_body_table row: joint placement R (row-major, 9), p (3), joint axis (3),
-#: body mass (1), centre of mass (3), rotational inertia about the COM (row-major, 9), armature (1)
-RB_COLS = 29
-
-
-def rigid_body_table(pin_model) -> tuple[np.ndarray, np.ndarray]:
-    """The Newton–Euler data of a three-revolute-joint Pinocchio model.
-
-    Returns
-    -------
-    rb : ndarray (3, RB_COLS)
-        One row per joint, in the joint's parent frame / its own frame (Pinocchio's conventions).
-    gravity : ndarray (3,)
-        Gravity acceleration in the base frame, m/s².
-    """
-    import pinocchio as pin
-
-    data = pin_model.createData()
-    pin.forwardKinematics(pin_model, data, np.zeros(pin_model.nq))
-    rb = np.zeros((3, RB_COLS))
-    armature = np.asarray(getattr(pin_model, "armature", np.zeros(3)), dtype=float)
-    for i in range(3):
-        placement = pin_model.jointPlacements[i + 1]
-        S = np.asarray(data.joints[i + 1].S, dtype=float).reshape(6)
-        if np.any(S[:3] != 0.0):
-            raise ValueError(f"joint {i + 1} is not revolute (motion subspace {S})")
-        inertia = pin_model.inertias[i + 1]
-        rb[i, 0:9] = np.asarray(placement.rotation).ravel()
-        rb[i, 9:12] = placement.translation
-        rb[i, 12:15] = S[3:6]
-        rb[i, 15] = inertia.mass
-        rb[i, 16:19] = inertia.lever
-        rb[i, 19:28] = np.asarray(inertia.inertia).ravel()
-        rb[i, 28] = armature[i] if armature.shape == (3,) else 0.0
-    return rb, np.array(pin_model.gravity.linear, dtype=float)
-
-
-#: rows of the (WS_ROWS, 3) work array of :func:`rnea` / :func:`rigid_terms` (no allocation per call):
-#: body forces F_i (rows 0–2), moments N_i about the COMs (3–5), then q̇ = 0, e_j and a column of H
-_F, _N, _ZERO, _E, _COL = 0, 3, 6, 7, 8
-WS_ROWS = 9
-
-
-@njit(cache=True, fastmath=False)
-def joint_rotations(rb, q, Rs):
-    """R_i = R_placement,i · R_axis,i(q_i), body i's frame in its parent's; Rs (3, 3, 3) in place.
-
-    R_axis by Rodrigues: I + sin θ [z]× + (1 − cos θ) [z]×² with the unit joint axis z.
-    """
-    for i in range(3):
-        z0, z1, z2 = rb[i, 12], rb[i, 13], rb[i, 14]
-        c = np.cos(q[i])
-        s = np.sin(q[i])
-        v = 1.0 - c
-        a00, a01, a02 = c + z0 * z0 * v, z0 * z1 * v - z2 * s, z0 * z2 * v + z1 * s
-        a10, a11, a12 = z1 * z0 * v + z2 * s, c + z1 * z1 * v, z1 * z2 * v - z0 * s
-        a20, a21, a22 = z2 * z0 * v - z1 * s, z2 * z1 * v + z0 * s, c + z2 * z2 * v
-        for a in range(3):
-            r0, r1, r2 = rb[i, 3 * a], rb[i, 3 * a + 1], rb[i, 3 * a + 2]
-            Rs[i, a, 0] = r0 * a00 + r1 * a10 + r2 * a20
-            Rs[i, a, 1] = r0 * a01 + r1 * a11 + r2 * a21
-            Rs[i, a, 2] = r0 * a02 + r1 * a12 + r2 * a22
-
-
-@njit(cache=True, fastmath=False)
-def rnea(rb, gravity, Rs, qd, qdd, with_gravity, tau, ws):
-    """Inverse dynamics τ = H(q) q̈ + C(q, q̇) q̇ + g(q) of the 3-joint chain (Newton–Euler), N·m.
-
-    Forward pass in each body's frame: ω_i = R_iᵀ ω_{i−1} + z_i q̇_i,
-    α_i = R_iᵀ α_{i−1} + (R_iᵀ ω_{i−1}) × z_i q̇_i + z_i q̈_i,
-    a_i = R_iᵀ (a_{i−1} + α_{i−1} × p_i + ω_{i−1} × (ω_{i−1} × p_i)), a_0 = −g;
-    body wrench F_i = m_i (a_i + α_i × c_i + ω_i × (ω_i × c_i)),
-    N_i = I_i α_i + ω_i × (I_i ω_i); backward pass f_i = F_i + R_{i+1} f_{i+1},
-    n_i = N_i + c_i × F_i + R_{i+1} n_{i+1} + p_{i+1} × R_{i+1} f_{i+1}, τ_i = z_iᵀ n_i + armature q̈_i.
-    Rs from :func:`joint_rotations` at q; ``tau`` (3,) is written in place; ws (WS_ROWS, 3) is scratch.
-    Scalar code (no array views: they cost a reference count each).
-    """
-    wp0 = wp1 = wp2 = 0.0        # ω, α, a of the parent body, in its frame
-    bp0 = bp1 = bp2 = 0.0
-    ap0 = ap1 = ap2 = 0.0
-    if with_gravity:
-        ap0, ap1, ap2 = -gravity[0], -gravity[1], -gravity[2]
-    for i in range(3):
-        p0, p1, p2 = rb[i, 9], rb[i, 10], rb[i, 11]
-        z0, z1, z2 = rb[i, 12], rb[i, 13], rb[i, 14]
-        # a_{i−1} + α_{i−1} × p_i + ω_{i−1} × (ω_{i−1} × p_i), parent frame
-        x0, x1, x2 = wp1 * p2 - wp2 * p1, wp2 * p0 - wp0 * p2, wp0 * p1 - wp1 * p0
-        l0 = ap0 + (bp1 * p2 - bp2 * p1) + (wp1 * x2 - wp2 * x1)
-        l1 = ap1 + (bp2 * p0 - bp0 * p2) + (wp2 * x0 - wp0 * x2)
-        l2 = ap2 + (bp0 * p1 - bp1 * p0) + (wp0 * x1 - wp1 * x0)
-        R00, R01, R02 = Rs[i, 0, 0], Rs[i, 0, 1], Rs[i, 0, 2]
-        R10, R11, R12 = Rs[i, 1, 0], Rs[i, 1, 1], Rs[i, 1, 2]
-        R20, R21, R22 = Rs[i, 2, 0], Rs[i, 2, 1], Rs[i, 2, 2]
-        wr0 = R00 * wp0 + R10 * wp1 + R20 * wp2      # R_iᵀ ω_{i−1}
-        wr1 = R01 * wp0 + R11 * wp1 + R21 * wp2
-        wr2 = R02 * wp0 + R12 * wp1 + R22 * wp2
-        qdi, qddi = qd[i], qdd[i]
-        w0, w1, w2 = wr0 + z0 * qdi, wr1 + z1 * qdi, wr2 + z2 * qdi
-        b0 = R00 * bp0 + R10 * bp1 + R20 * bp2 + (wr1 * z2 - wr2 * z1) * qdi + z0 * qddi
-        b1 = R01 * bp0 + R11 * bp1 + R21 * bp2 + (wr2 * z0 - wr0 * z2) * qdi + z1 * qddi
-        b2 = R02 * bp0 + R12 * bp1 + R22 * bp2 + (wr0 * z1 - wr1 * z0) * qdi + z2 * qddi
-        a0 = R00 * l0 + R10 * l1 + R20 * l2
-        a1 = R01 * l0 + R11 * l1 + R21 * l2
-        a2 = R02 * l0 + R12 * l1 + R22 * l2
-        # F_i = m (a + α × c + ω × (ω × c))
-        m, c0, c1, c2 = rb[i, 15], rb[i, 16], rb[i, 17], rb[i, 18]
-        x0, x1, x2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0
-        ws[_F + i, 0] = m * (a0 + (b1 * c2 - b2 * c1) + (w1 * x2 - w2 * x1))
-        ws[_F + i, 1] = m * (a1 + (b2 * c0 - b0 * c2) + (w2 * x0 - w0 * x2))
-        ws[_F + i, 2] = m * (a2 + (b0 * c1 - b1 * c0) + (w0 * x1 - w1 * x0))
-        # N_i = I α + ω × (I ω)
-        I00, I01, I02 = rb[i, 19], rb[i, 20], rb[i, 21]
-        I10, I11, I12 = rb[i, 22], rb[i, 23], rb[i, 24]
-        I20, I21, I22 = rb[i, 25], rb[i, 26], rb[i, 27]
-        y0 = I00 * w0 + I01 * w1 + I02 * w2
-        y1 = I10 * w0 + I11 * w1 + I12 * w2
-        y2 = I20 * w0 + I21 * w1 + I22 * w2
-        ws[_N + i, 0] = I00 * b0 + I01 * b1 + I02 * b2 + (w1 * y2 - w2 * y1)
-        ws[_N + i, 1] = I10 * b0 + I11 * b1 + I12 * b2 + (w2 * y0 - w0 * y2)
-        ws[_N + i, 2] = I20 * b0 + I21 * b1 + I22 * b2 + (w0 * y1 - w1 * y0)
-        wp0, wp1, wp2 = w0, w1, w2
-        bp0, bp1, bp2 = b0, b1, b2
-        ap0, ap1, ap2 = a0, a1, a2
-    f0 = f1 = f2 = 0.0      # force and moment the child exerts, in the child's frame
-    n0 = n1 = n2 = 0.0
-    for i in range(2, -1, -1):
-        if i < 2:   # into frame i: R_{i+1} f_{i+1}, R_{i+1} n_{i+1} + p_{i+1} × R_{i+1} f_{i+1}
-            j = i + 1
-            g0 = Rs[j, 0, 0] * f0 + Rs[j, 0, 1] * f1 + Rs[j, 0, 2] * f2
-            g1 = Rs[j, 1, 0] * f0 + Rs[j, 1, 1] * f1 + Rs[j, 1, 2] * f2
-            g2 = Rs[j, 2, 0] * f0 + Rs[j, 2, 1] * f1 + Rs[j, 2, 2] * f2
-            p0, p1, p2 = rb[j, 9], rb[j, 10], rb[j, 11]
-            m0 = Rs[j, 0, 0] * n0 + Rs[j, 0, 1] * n1 + Rs[j, 0, 2] * n2 + (p1 * g2 - p2 * g1)
-            m1 = Rs[j, 1, 0] * n0 + Rs[j, 1, 1] * n1 + Rs[j, 1, 2] * n2 + (p2 * g0 - p0 * g2)
-            m2 = Rs[j, 2, 0] * n0 + Rs[j, 2, 1] * n1 + Rs[j, 2, 2] * n2 + (p0 * g1 - p1 * g0)
-            f0, f1, f2 = g0, g1, g2
-            n0, n1, n2 = m0, m1, m2
-        F0, F1, F2 = ws[_F + i, 0], ws[_F + i, 1], ws[_F + i, 2]
-        c0, c1, c2 = rb[i, 16], rb[i, 17], rb[i, 18]
-        n0 += ws[_N + i, 0] + (c1 * F2 - c2 * F1)
-        n1 += ws[_N + i, 1] + (c2 * F0 - c0 * F2)
-        n2 += ws[_N + i, 2] + (c0 * F1 - c1 * F0)
-        f0 += F0
-        f1 += F1
-        f2 += F2
-        tau[i] = rb[i, 12] * n0 + rb[i, 13] * n1 + rb[i, 14] * n2 + rb[i, 28] * qdd[i]
-
-
-@njit(cache=True, fastmath=False)
-def rigid_terms(rb, gravity, q, qd, H, W, bias, Rs, ws):
-    """H(q) (kg·m²), W = H⁻¹ and bias = C(q, q̇) q̇ + g(q) (N·m), written in place.
-
-    H column j = rnea(q, 0, e_j) without gravity (the CRBA's result by
-    Newton–Euler); W by the adjugate of the symmetric 3 × 3 H.  Rs (3, 3, 3)
-    and ws (WS_ROWS, 3) are scratch.
-    """
-    zero, e, col = ws[_ZERO], ws[_E], ws[_COL]
-    zero[:] = 0.0
-    joint_rotations(rb, q, Rs)
-    rnea(rb, gravity, Rs, qd, zero, True, bias, ws)
-    for j in range(3):
-        e[:] = 0.0
-        e[j] = 1.0
-        rnea(rb, gravity, Rs, zero, e, False, col, ws)
-        H[0, j] = col[0]
-        H[1, j] = col[1]
-        H[2, j] = col[2]
-    # symmetrise (Newton–Euler gives H to rounding; the physics is symmetric)
-    h01 = 0.5 * (H[0, 1] + H[1, 0])
-    h02 = 0.5 * (H[0, 2] + H[2, 0])
-    h12 = 0.5 * (H[1, 2] + H[2, 1])
-    H[0, 1] = H[1, 0] = h01
-    H[0, 2] = H[2, 0] = h02
-    H[1, 2] = H[2, 1] = h12
-    h00, h11, h22 = H[0, 0], H[1, 1], H[2, 2]
-    c00 = h11 * h22 - h12 * h12
-    c01 = h02 * h12 - h01 * h22
-    c02 = h01 * h12 - h02 * h11
-    det = h00 * c00 + h01 * c01 + h02 * c02
-    W[0, 0] = c00 / det
-    W[0, 1] = W[1, 0] = c01 / det
-    W[0, 2] = W[2, 0] = c02 / det
-    W[1, 1] = (h00 * h22 - h02 * h02) / det
-    W[1, 2] = W[2, 1] = (h01 * h02 - h00 * h12) / det
-    W[2, 2] = (h00 * h11 - h01 * h01) / det
-
-
-def rigid_terms_of(rb, gravity, q, qd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`rigid_terms` for callers outside the kernel: H (3, 3), H⁻¹ (3, 3), C q̇ + g (3,)."""
-    H, W, bias = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
-    rigid_terms(rb, gravity, np.asarray(q, dtype=float), np.asarray(qd, dtype=float), H, W, bias,
-                np.empty((3, 3, 3)), np.empty((WS_ROWS, 3)))
-    return H, W, bias
-
-
 # --------------------------------------------------------------------- joint parameters
 #: layout of the joint-parameter vector ``jp``
-JP_DAMP, JP_COUL, JP_LO, JP_HI, JP_KS, JP_KD, JP_GEO, JP_GRAV = 0, 3, 6, 9, 12, 13, 14, 17
-JP_SIZE = 20
+JP_DAMP, JP_COUL, JP_LO, JP_HI, JP_KS, JP_KD, JP_GEO = 0, 3, 6, 9, 12, 13, 14
+JP_SIZE = 17
 
 
-def joint_parameters(damping, coulomb, lower, upper, stop_stiffness, stop_damping, geometry, gravity) -> np.ndarray:
+def joint_parameters(damping, coulomb, lower, upper, stop_stiffness, stop_damping, geometry) -> np.ndarray:
     """``jp``: viscous D (N·m·s/rad), Coulomb (N·m), limits (rad), stop k (N·m/rad), c (N·m·s/rad),
-    l1, l2, h (m), gravity (m/s², base frame)."""
+    l1, l2, h (m)."""
     jp = np.empty(JP_SIZE)
-    jp[JP_GRAV:JP_GRAV + 3] = gravity
     jp[JP_DAMP:JP_DAMP + 3] = damping
     jp[JP_COUL:JP_COUL + 3] = coulomb
     jp[JP_LO:JP_LO + 3] = lower
@@ -380,13 +188,10 @@ def joint_parameters(damping, coulomb, lower, upper, stop_stiffness, stop_dampin
 
 
 # --------------------------------------------------------------------- the integrator
-#: rows of advance's scratch array: rnea's (WS_ROWS), then H, W, the tangential drag D_t, R_i, q_k / q̇_k / bias
-_K_H, _K_W, _K_DT, _K_RS, _K_Q, _K_V, _K_B = WS_ROWS, WS_ROWS + 3, WS_ROWS + 6, WS_ROWS + 9, WS_ROWS + 18, WS_ROWS + 19, WS_ROWS + 20
-_K_ROWS = WS_ROWS + 21
 
 
 @njit(cache=True, fastmath=False)
-def advance(xs, n, steps, per, h, rb, jp, surf, zone, law, tab, motion, hands):
+def advance(xs, n, steps, per, h, P, jp, surf, zone, law, tab, motion, hands):
     """Integrate n sub-steps from sub-step index ``steps`` (module docstring); q, q̇ updated in place.
 
     Parameters
@@ -397,7 +202,7 @@ def advance(xs, n, steps, per, h, rb, jp, surf, zone, law, tab, motion, hands):
         Sub-steps to take, sub-steps taken so far, sub-steps per control period.
     h : float
         Sub-step, s.
-    rb : from :func:`rigid_body_table`
+    P : the rigid model's parameter vector (:func:`device.models.omni_terms.rigid_params`)
     jp : from :func:`joint_parameters`
     surf, zone, law, tab : :class:`KernelTissue` arrays
     motion : ndarray (ns, n, 2)
@@ -413,31 +218,21 @@ def advance(xs, n, steps, per, h, rb, jp, surf, zone, law, tab, motion, hands):
     hi0, hi1, hi2 = jp[JP_HI], jp[JP_HI + 1], jp[JP_HI + 2]
     ks, kd = jp[JP_KS], jp[JP_KD]
     l1, l2, hb = jp[JP_GEO], jp[JP_GEO + 1], jp[JP_GEO + 2]
-    gravity = jp[JP_GRAV:JP_GRAV + 3]
     ns = surf.shape[0]
     nh = hands.shape[0]
-    work = np.empty((_K_ROWS, 3))
-    ws = work[:WS_ROWS]
-    H = work[_K_H:_K_H + 3]
-    W = work[_K_W:_K_W + 3]
-    Dt = work[_K_DT:_K_DT + 3]
-    Rs = work[_K_RS:_K_RS + 9].reshape((3, 3, 3))
-    qv, vv, bias = work[_K_Q], work[_K_V], work[_K_B]
+    Dt = np.empty((3, 3))
     # contacts of the period: a = J_kᵀ n (3), δ_k + s_k, s_k, law row, surface row
     con = np.empty((max(ns, 1), 7))
     i = 0
     while i < n:
         k = min(per - (steps + i) % per, n - i)     # sub-steps left in this control period
         # ---- frozen terms at (q_k, q̇_k)
-        qv[0], qv[1], qv[2] = q0, q1, q2
-        vv[0], vv[1], vv[2] = v0, v1, v2
-        rigid_terms(rb, gravity, qv, vv, H, W, bias, Rs, ws)
-        w00, w01, w02 = W[0, 0], W[0, 1], W[0, 2]
-        w10, w11, w12 = W[1, 0], W[1, 1], W[1, 2]
-        w20, w21, w22 = W[2, 0], W[2, 1], W[2, 2]
-        t0 = xs[6] - bias[0]
-        t1 = xs[7] - bias[1]
-        t2 = xs[8] - bias[2]
+        # the model's compiled terms (device.models.omni_terms: Newton–Euler from the Pinocchio model)
+        w00, w01, w02, w10, w11, w12, w20, w21, w22 = sym3_inverse(rigid_H9(P, q0, q1, q2))   # W = H⁻¹
+        b0, b1, b2 = rigid_nle3(P, q0, q1, q2, v0, v1, v2)                                  # b = C q̇ + g
+        t0 = xs[6] - b0
+        t1 = xs[7] - b1
+        t2 = xs[8] - b2
         nc = 0
         has_dt = False
         px = py = pz = 0.0
@@ -593,20 +388,23 @@ def warm_up() -> None:
         return
     from device.tissue.laws import Material, Zone
 
-    rb = np.zeros((3, RB_COLS))
-    for i in range(3):
-        rb[i, 0] = rb[i, 4] = rb[i, 8] = 1.0
-        rb[i, 14] = 1.0
-        rb[i, 15] = 0.1
-        rb[i, 19] = rb[i, 23] = rb[i, 27] = 1e-4
+    from device.models.omni_terms import RIGID_PARAM_SIZE
+
+    P = np.zeros(RIGID_PARAM_SIZE)
+    for j in range(3):                   # three unit-axis, 0.1 kg bodies: any representable chain will do
+        o = 30 * j
+        P[o] = P[o + 4] = P[o + 8] = 1.0
+        P[o + 14] = 1.0
+        P[o + 15] = 0.1
+        P[o + 19] = P[o + 23] = P[o + 27] = 1e-4
+    P[92] = -9.81
     laws = [LinearLaw(100.0), CubicLaw(1e6), LinearCubicLaw(100.0, 1e6), HuntCrossleyLaw(100.0),
             TabulatedLaw(1e-3, (0.0, 0.1, 0.3))]
     zones = [Zone(f"z{i}", Material(f"m{i}", law), (0.0, 0.0), 0.01) for i, law in enumerate(laws)]
     tissue = KernelTissue([TissueSurface(point=(0.0, 0.0, 0.3), zones=zones, tangential_damping=1.0)])
     jp = joint_parameters(np.zeros(3), np.full(3, 0.01), np.full(3, -1.0), np.full(3, 1.0), 1.0, 0.1,
-                          (0.1, 0.1, 0.1), (0.0, 0.0, -9.81))
+                          (0.1, 0.1, 0.1))
     xs = np.array([0.0, 0.3, -1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    advance(xs, 2, 0, 10, 1e-4, rb, jp, tissue.surf, tissue.zone, tissue.law, tissue.tab,
+    advance(xs, 2, 0, 10, 1e-4, P, jp, tissue.surf, tissue.zone, tissue.law, tissue.tab,
             np.zeros((1, 2, 2)), np.zeros((1, 5)))
-    rigid_terms_of(rb, jp[JP_GRAV:JP_GRAV + 3], xs[:3], xs[3:6])
     _WARM = True
