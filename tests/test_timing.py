@@ -50,6 +50,10 @@ def test_a_stall_skips_the_missed_periods_instead_of_running_them_back_to_back()
     k = (nxt - 100.0) / 1e-3
     assert abs(k - round(k)) < 1e-6 and round(k) == 12    # on the grid t0 + k·dt: cycle 12 (1 + 1 late + 9 skipped + 1)
     assert loop.overruns == 1
+    s = loop.summary()                                   # what a node reports
+    assert s["overruns"] == 1 and s["skipped_periods"] == 9
+    assert s["worst_late_starts"][0]["late_ms"] == pytest.approx(9.5, abs=1e-6)   # 10.5 ms stall − its own period
+    assert s["worst_late_starts"][0]["t"] == pytest.approx(late, abs=1e-12)
 
 
 def test_stage_times_split_each_cycle_and_keep_only_the_newest():

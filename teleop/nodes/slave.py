@@ -361,10 +361,7 @@ class Slave:
                                      flags=int(machine.mode))
             self.stats["cycles"] += 1
             stages.add(m0, m1, m2, m3, m4, m5, m6, perf())
-        self.stats["overruns"] = loop.overruns
-        self.stats["skipped_periods"] = loop.skipped
-        self.stats["cycle_start_lateness_us"] = loop.lateness.summary()
-        self.stats["worst_late_starts"] = [{"late_ms": 1e3 * late, "t": t} for late, t in loop.worst if late > 0]
+        self.stats.update(loop.summary())
         machine.stop("loop ended")
 
     def stop(self) -> None:
