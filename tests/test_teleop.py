@@ -292,3 +292,19 @@ def test_the_zones_listing_is_the_kept_json_joined():
         assert doc["zones"] == zones and slave.zone_entries == zones
     finally:
         slave.zones.close()
+
+
+def test_a_palpation_stopped_by_safe_hold_is_answered_with_a_structured_reason():
+    """The identify reply of a palpation that safe-hold stopped says so in a field (the operator re-asks on it)."""
+    from device.backends.sim import SimConfig, SimulatedOmni
+    from teleop.nodes.slave import Slave, SlaveConfig
+
+    sim = SimulatedOmni(SimConfig())
+    slave = Slave(None, P.Keys("aborted"), sim, SlaveConfig(), sim=sim)
+    try:
+        slave.machine.on_palpation_aborted("token", "safe-hold: no sample for 17.0 ms")
+        token, reply = slave.results.get_nowait()
+        assert token == "token"
+        assert reply["ok"] is False and reply["stopped_by"] == "safe-hold" and reply["error"].startswith("safe-hold")
+    finally:
+        slave.zones.close()

@@ -312,7 +312,7 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
         t_q = time.monotonic()
         reply = op.query(op.keys.identify, f"label={label}", timeout=30.0)
         retried = 0
-        while not reply.get("ok") and str(reply.get("error", "")).startswith("safe-hold") and retried < retries:
+        while not reply.get("ok") and reply.get("stopped_by") == "safe-hold" and retried < retries:
             # a safe-hold stopped the palpation (the slave saw the master silent): re-arm and palpate again,
             # as a person would; the retry is logged and counted
             retried += 1

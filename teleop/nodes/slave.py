@@ -88,7 +88,8 @@ class Slave:
         log.info("%s, observer %s, dt = %.3f ms", describe(self.model), config.observer, config.dt * 1e3)
         self.observer = make_observer(config.observer, self.model, config.dt)
         self.machine = ModeMachine(self.model, config, on_mode=self._on_mode, on_palpation=self._identify_in_worker,
-                                   on_palpation_aborted=lambda query, error: self.results.put((query, error_doc(error))))
+                                   on_palpation_aborted=lambda query, error: self.results.put(
+                                       (query, error_doc(error, stopped_by="safe-hold"))))
         self.n = self.machine.n
         self.zones = ZoneWorker(config.library)   # identification and classification, in a child process
         #: the registry's entries as compact JSON (a parsed entry took ~5× the memory: ~24 kB a zone)
