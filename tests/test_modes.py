@@ -373,7 +373,8 @@ def test_the_slave_answers_every_request_with_a_versioned_document():
         slave.machine.pending = (identify2 := FakeQuery(), "A")
         slave.machine.on_palpation_aborted(identify2, "safe-hold: no sample for 16.0 ms")
         slave.deliver_results()
-        assert identify2.reply_doc == {"schema_version": 1, "ok": False, "error": "safe-hold: no sample for 16.0 ms"}
+        assert identify2.reply_doc == {"schema_version": 1, "ok": False, "error": "safe-hold: no sample for 16.0 ms",
+                                  "stopped_by": "safe-hold"}
         assert identify2.dropped and slave.machine.pending is None
         listing = FakeQuery()
         slave._on_zones(listing)
