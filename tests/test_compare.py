@@ -3,8 +3,16 @@
 from __future__ import annotations
 
 import json
+import math
 
-from teleop.experiments.observers import KNOBS, OBSERVER_ORDER, compare
+import pytest
+
+from device.models.by_name import make_model
+from device.models.rigid import RigidOmniModel
+from estimation.observers.interface import make_observer
+from teleop.experiments.executor import open_executor
+from teleop.experiments.observers import KNOBS, OBSERVER_ORDER, compare, default_knob, score, simulate_tuning_trials, tune
+from teleop.experiments.trials import CASES, run_observer, simulate_trial
 
 
 def test_short_comparison_writes_tables_and_figures(tmp_path):
@@ -26,3 +34,43 @@ def test_short_comparison_writes_tables_and_figures(tmp_path):
         assert ideal[name]["rms_fn"] < 0.05, name
     assert ideal["fto-paper"]["rms_fn"] < 0.01
     assert ideal["fto-paper"]["rms_fn"] < doc["results"]["quantised"]["fto-paper"]["rms_fn"]
+
+
+# ---------------------------------------------------------------- the baselines' defaults are their tuned values
+@pytest.fixture(scope="module")
+def default_tuning():
+    """What ``palpate compare-observers`` tunes with its defaults: 2 quantised trials of 3.5 s, 9 points, rigid."""
+    with open_executor("local", jobs=2) as ex:
+        return tune(simulate_tuning_trials(2, 3.5, seed=0, executor=ex), "rigid", executor=ex)
+
+
+def test_the_default_knobs_are_the_tuned_values(default_tuning):
+    half_step = math.log(KNOBS["eso"][1][1] / KNOBS["eso"][1][0]) / 2     # every grid: 9 points over a factor 64
+    for name, t in default_tuning.items():
+        assert t["default"] == default_knob(name, RigidOmniModel(), 1e-3)
+        if name == "fto":
+            # the documented rule: the paper's gains, (s + 20)^3; the tuner's pole is the grid point nearest 20 rad/s
+            assert t["default"] == pytest.approx(20.0)
+            assert abs(math.log(t["chosen"] / t["default"])) < half_step
+        else:
+            # the baselines' defaults are the tuner's grid value, rounded to 3 significant digits
+            assert t["default"] == pytest.approx(t["chosen"], rel=5e-3), name
+        # and the scan has a clear minimum there: both neighbours at least 10 % worse
+        k = t["grid"].index(t["chosen"])
+        assert 0 < k < len(t["grid"]) - 1, name
+        assert min(t["rms_fn"][k - 1], t["rms_fn"][k + 1]) > 1.1 * t["rms_fn"][k], name
+
+
+def test_every_observer_at_its_defaults_is_near_its_best_on_an_independent_trial():
+    """On a fresh quantised trial (a seed no tuning uses) each observer at its default parameters is within 1.5x
+    of the lowest error any value of its knob's grid reaches on that very trial (docs/observers.md has the same
+    check with the Appendix-A model: ratios 1.00-1.01)."""
+    trial = simulate_trial(CASES["quantised"], seed=4321, duration=3.0)
+    model = make_model("rigid", for_simulator=True)
+    with open_executor("local", jobs=2) as ex:
+        best = tune([trial], "rigid", executor=ex)
+    for name, t in best.items():
+        run = run_observer(make_observer(name, model, trial.dt), trial)
+        at_default = score(trial, run.f, run.v, run.seconds_per_update).rms_fn
+        assert at_default <= 1.5 * min(t["rms_fn"]), (name, at_default, min(t["rms_fn"]))
+        assert at_default < 0.025, name     # N: within 25 mN in steady contact (the ESO's old default: ~170 mN)

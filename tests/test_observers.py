@@ -7,9 +7,9 @@ import pytest
 
 from device.models.paper import PaperOmniModel
 from device.models.rigid import RigidOmniModel
-from teleop.experiments.observers import contact_masks, score
-from estimation.observers.fto import FiniteTimeObserver, FTOGains
+from estimation.observers.fto import ESO_DEFAULT_POLE, FiniteTimeObserver, FTOGains
 from estimation.observers.interface import Flags, cartesian_maps, make_observer
+from teleop.experiments.observers import contact_masks, score
 from teleop.experiments.trials import CASES, run_observer, simulate_trial
 
 
@@ -143,12 +143,12 @@ def test_kalman_baseline_runs_filterpy(model, quantised_trial, monkeypatch):
 
 
 def test_observers_agree_on_a_noise_free_case(model, ideal_trial):
+    """Every observer at its default parameters (the tuned values, tests/test_compare.py)."""
     tr = ideal_trial
-    settings = {"fto": {}, "eso": {"pole": 226.0}, "kalman": {"bandwidth": 27.0}, "ekf": {"bandwidth": 27.0}, "momentum": {"gain": 113.0}}
     _, steady, _ = contact_masks(tr.truth_fn, tr.dt)
     fn = {}
-    for name, kw in settings.items():
-        run = run_observer(make_observer(name, model, tr.dt, **kw), tr)
+    for name in ("fto", "eso", "kalman", "ekf", "momentum"):
+        run = run_observer(make_observer(name, model, tr.dt), tr)
         fn[name] = run.f @ tr.n
         err = fn[name][steady] - tr.truth_fn[steady]
         assert np.sqrt(np.mean(err**2)) < 0.015, name  # N, each against the truth
@@ -177,6 +177,19 @@ def test_flags_for_singularity_indefinite_H_and_bad_input(model):
     obs2.update(np.array([0.0, 0.45, -1.55]), np.zeros(3))
     blown = obs2.update(np.array([0.0, 0.45, -1.55]), np.array([1e12, 0.0, 0.0]))
     assert blown.flags & Flags.DIVERGED and np.all(blown.f == 0)
+
+
+def test_eso_defaults_to_its_tuned_pole_and_takes_overrides(model):
+    default = make_observer("eso", model, 1e-3)
+    assert default.gains == FTOGains.from_pole(ESO_DEFAULT_POLE, alpha=1.0) and ESO_DEFAULT_POLE == 226.0
+    assert make_observer("eso", model, 1e-3, pole=20.0).gains == FTOGains(alpha=1.0)   # the paper's gains, linear
+    partial = make_observer("eso", model, 1e-3, K1=300.0).gains                        # the rest from the default
+    assert partial.K1 == (300.0,) * 3 and partial.K3 == default.gains.K3 and partial.alpha == 1.0
+    reference = make_observer("eso", model, 1e-3, compiled=False)
+    assert not reference.compiled and reference.gains == default.gains
+    # the FTO's default stays the paper's (s + 20)^3 with alpha = 3/4
+    assert make_observer("fto", model, 1e-3).gains == FTOGains()
+    assert make_observer("kalman", model, 1e-3).bandwidth == 27.0 and make_observer("momentum", model, 1e-3).gain == 113.0
 
 
 def test_unknown_observer_and_bad_gains():

@@ -11,8 +11,10 @@ With ⌈z⌋^a = |z|^a sign(z) per joint, q̃1 = q1 − q̂1 and exponents
 ζ̂ converges to −H⁻¹ τ_e, so (11) carries a minus sign the printed paper lost
 (docs/method.md, eq 8–11 and Readings).
 α = 1 is the linear extended-state observer (ESO) the authors tune with;
-the default gains K1 = 60, K2 = 1200, K3 = 8000 are the coefficients of
-(s + 20)³, a triple pole at −20 rad/s in the linear case.
+the FTO's default gains, the paper's K1 = 60, K2 = 1200, K3 = 8000, are the
+coefficients of (s + 20)³, a triple pole at −20 rad/s in the linear case.
+The ESO's default is its own tuned pole, :data:`ESO_DEFAULT_POLE`: with the
+paper's gains and α = 1 it lags a contact by ~0.15 s (docs/observers.md).
 
 Discretisation: forward Euler at the loop period, every right-hand side
 evaluated at the previous state and the newest measurement (docs/observers.md);
@@ -37,6 +39,12 @@ from estimation.observers.interface import (
     Flags,
     Observer,
 )
+
+
+#: The ESO's default pole λ of (s + λ)³, rad/s: the value ``palpate compare-observers`` tunes with its
+#: defaults (2 tuning trials of the quantised case, rigid model, 1 kHz; the grid point 226.3 rounded),
+#: 10–15 times lower error than the paper's λ = 20 with α = 1 (docs/observers.md, tests/test_compare.py).
+ESO_DEFAULT_POLE = 226.0
 
 
 @dataclass(frozen=True)
@@ -180,6 +188,11 @@ class FiniteTimeObserver(Observer):
 
             fto_kernel.warm_up(self._cfg)
 
+    @classmethod
+    def parameter_names(cls) -> tuple[str, ...]:
+        """The constructor's parameters and the gains' keywords (pole, alpha, K1, K2, K3)."""
+        return (*super().parameter_names(), "pole", "alpha", "K1", "K2", "K3")
+
     @staticmethod
     def _gains_from_kwargs(gains, *, pole: float | None = None, alpha: float | None = None, K1=None, K2=None, K3=None):
         base = gains or FTOGains()
@@ -265,10 +278,22 @@ class FiniteTimeObserver(Observer):
 
 
 class ExtendedStateObserver(FiniteTimeObserver):
-    """The linear ESO: the FTO with α = 1 (all exponents one)."""
+    """The linear ESO: the FTO with α = 1 (all exponents one).
+
+    Parameters as :class:`FiniteTimeObserver`, but ``gains`` defaults to
+    ``FTOGains.from_pole(ESO_DEFAULT_POLE, 1.0)``, the ESO's tuned pole (226 rad/s:
+    K1 = 678, K2 ≈ 1.53e5, K3 ≈ 1.15e7), not the paper's FTO gains; ``pole=λ``
+    or ``K1``/``K2``/``K3`` keywords override it.
+    """
 
     name = "eso"
 
-    def __init__(self, model: RobotModel, dt: float, gains: FTOGains | None = None, substeps: int = 1, **kw) -> None:
+    def __init__(self, model: RobotModel, dt: float, gains: FTOGains | None = None, substeps: int = 1, *,
+                 compiled: bool | None = None, **kw) -> None:
         kw["alpha"] = 1.0
-        super().__init__(model, dt, gains, substeps, **kw)
+        super().__init__(model, dt, gains or FTOGains.from_pole(ESO_DEFAULT_POLE, 1.0), substeps, compiled=compiled, **kw)
+
+    @classmethod
+    def parameter_names(cls) -> tuple[str, ...]:
+        """As the FTO's, without ``alpha`` (the ESO's is 1)."""
+        return tuple(n for n in super().parameter_names() if n != "alpha")

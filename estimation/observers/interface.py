@@ -214,6 +214,15 @@ class Observer(ABC):
         """Tuning parameters, JSON-ready."""
         return {}
 
+    @classmethod
+    def parameter_names(cls) -> tuple[str, ...]:
+        """The keyword parameters the constructor takes after ``(model, dt)`` (what ``--set`` may set)."""
+        import inspect
+
+        sig = inspect.signature(cls.__init__)
+        return tuple(n for n, p in sig.parameters.items()
+                     if n not in ("self", "model", "dt") and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL))
+
 
 OBSERVERS = {
     "fto": "estimation.observers.fto:FiniteTimeObserver",
@@ -232,4 +241,9 @@ def make_observer(name: str, model: RobotModel, dt: float, **params) -> Observer
         module, _, cls = OBSERVERS[name].partition(":")
     except KeyError:
         raise ValueError(f"unknown observer {name!r}; choose one of {', '.join(OBSERVERS)}") from None
-    return getattr(importlib.import_module(module), cls)(model, dt, **params)
+    kind = getattr(importlib.import_module(module), cls)
+    unknown = sorted(set(params) - set(kind.parameter_names()))
+    if unknown:
+        raise ValueError(f"the {name} observer has no parameter {', '.join(map(repr, unknown))}; "
+                         f"its parameters: {', '.join(kind.parameter_names())}")
+    return kind(model, dt, **params)

@@ -23,8 +23,10 @@ block_size=3)``, ζ a Wiener process): a Kalman filter on this triple
 integrator with white process noise q and measurement noise r has the
 bandwidth ω ≈ (q/r)^(1/6), so Q follows from R and the force bandwidth the
 estimate must follow, f_b: ω = 2π f_b, q = r ω⁶, i.e. σ² = R dt² ω⁶ per
-sample.  Default f_b = 30 Hz (ω ≈ 190 rad/s: contact transients of tens of
-ms); f_b is the tuning knob.  τ̂_e = −H(q) ζ̂.
+sample.  f_b is the tuning knob; its default, :data:`DEFAULT_BANDWIDTH` = 27 Hz
+(ω ≈ 170 rad/s: contact transients of tens of ms), is the value
+``palpate compare-observers`` tunes with its defaults (docs/observers.md).
+τ̂_e = −H(q) ζ̂.
 """
 
 from __future__ import annotations
@@ -38,6 +40,11 @@ from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 from device.models.interface import RobotModel
 
 from estimation.observers.interface import Flags, Observer
+
+#: Default force bandwidth f_b, Hz: what ``palpate compare-observers`` tunes with its defaults (2 tuning trials of
+#: the quantised case, rigid model, 1 kHz: the grid point 26.9 Hz, for the Kalman filter and the EKF alike).
+DEFAULT_BANDWIDTH = 27.0
+
 
 def noise_model(dt: float, resolution, bandwidth: float):
     """(R, Q) by the documented rule (module docstring): R = Δq²/12, σ² = R dt² (2π f_b)⁶."""
@@ -63,12 +70,13 @@ class KalmanObserver(Observer):
     resolution : array_like (3,), rad
         Encoder resolution used for R (default: the Omni's 0.055 mm at the tip).
     bandwidth : float
-        Force bandwidth f_b of the noise rule, Hz (sets Q from R).
+        Force bandwidth f_b of the noise rule, Hz (sets Q from R); default
+        :data:`DEFAULT_BANDWIDTH`, the tuned value.
     """
 
     name = "kalman"
 
-    def __init__(self, model: RobotModel, dt: float, resolution=None, bandwidth: float = 30.0) -> None:
+    def __init__(self, model: RobotModel, dt: float, resolution=None, bandwidth: float = DEFAULT_BANDWIDTH) -> None:
         super().__init__(model, dt)
         if not (bandwidth > 0 and math.isfinite(bandwidth)):
             raise ValueError(f"Kalman bandwidth must be positive (Hz), got {bandwidth!r}")

@@ -8,7 +8,9 @@ obeys ṙ = K_O (−τ_e − r): r → −τ_e with a first-order lag 1/K_O, and
 τ̂_e = −r.  It needs no acceleration but does need a velocity: here q̇ is
 the model-free filtered difference of :mod:`estimation.observers.differentiator`
 (bandwidth ω_v), which is also its velocity estimate.  Discretised with the
-integral advanced by forward Euler at the sample period.
+integral advanced by forward Euler at the sample period.  The default gain,
+:data:`DEFAULT_GAIN` = 113 rad/s, is the value ``palpate compare-observers``
+tunes with its defaults (docs/observers.md).
 """
 
 from __future__ import annotations
@@ -20,6 +22,10 @@ from device.models.interface import RobotModel
 from estimation.observers.differentiator import FilteredDifferentiator
 from estimation.observers.interface import Flags, Observer
 
+#: Default K_O, rad/s: what ``palpate compare-observers`` tunes with its defaults (2 tuning trials of the quantised
+#: case, rigid model, 1 kHz: the grid point 113.1 rad/s); about half the error of the earlier 30 rad/s.
+DEFAULT_GAIN = 113.0
+
 
 class MomentumObserver(Observer):
     """Momentum observer fed with a filtered-difference velocity.
@@ -29,14 +35,14 @@ class MomentumObserver(Observer):
     model : RobotModel
     dt : float
     gain : float
-        K_O, rad/s (per joint, equal).
+        K_O, rad/s (per joint, equal); default :data:`DEFAULT_GAIN`, the tuned value.
     velocity_bandwidth : float, optional
         ω_v of the differentiator, rad/s; default 3 K_O (at least 60 rad/s).
     """
 
     name = "momentum"
 
-    def __init__(self, model: RobotModel, dt: float, gain: float = 30.0, velocity_bandwidth: float | None = None) -> None:
+    def __init__(self, model: RobotModel, dt: float, gain: float = DEFAULT_GAIN, velocity_bandwidth: float | None = None) -> None:
         super().__init__(model, dt)
         if not gain > 0:
             raise ValueError(f"momentum observer gain must be positive (rad/s), got {gain!r}")

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from device.models.by_name import MODEL_NAMES, PARAMS_HELP
 from device.tissue.materials import PAPER_SILICONES, PAPER_TABLE1
+from teleop.experiments.executor import EXECUTOR_HELP, LOCAL
 from teleop.experiments.paper import calibrate_silicones, experiment, format_value
 
 
@@ -17,7 +18,8 @@ def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=32, help="training trials per material; as many test trials (default 32)")
     p.add_argument("--materials", nargs="+", help=f"materials (default: the paper's four: {', '.join(PAPER_SILICONES)})")
     p.add_argument("--out", default="experiment", help="output folder (default ./experiment)")
-    p.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    p.add_argument("--jobs", type=int, help="local worker processes (default: all cores)")
+    p.add_argument("--executor", default=LOCAL, metavar="local|dask://HOST:PORT", help=EXECUTOR_HELP)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--separate-test-sets", action="store_true", help="fresh test trials for each classifier input (the paper's protocol)")
     p.add_argument("--model", default="rigid", choices=list(MODEL_NAMES), help="model of the FTO and controller (default rigid)")
@@ -32,7 +34,7 @@ def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_experiment(args: argparse.Namespace) -> int:
     if args.calibrate:
-        doc = calibrate_silicones(args.calibrate, jobs=args.jobs, progress=not args.quiet)
+        doc = calibrate_silicones(args.calibrate, jobs=args.jobs, progress=not args.quiet, executor=args.executor)
         for m, v in doc["materials"].items():
             c = v["calibration"]
             print(f"{m:15s} k3 = {v['law']['k3']:.4g} N/m^3, b = {v['law']['b']:.3g} N.s/m, sd(log k3) = "
@@ -41,9 +43,9 @@ def run_experiment(args: argparse.Namespace) -> int:
         print(f"written: {args.calibrate}")
         return 0
     doc = experiment(args.out, args.materials, args.trials, args.seed, args.jobs, args.separate_test_sets, args.model,
-                     not args.quiet, args.library_out, args.rate, args.params)
+                     not args.quiet, args.library_out, args.rate, args.params, executor=args.executor)
     a = doc["analysis"]
-    print(f"{a['n_ok']}/{a['n_trials']} trials completed in {doc['wall_time_s']:.1f} s; report: {Path(args.out) / 'report.md'}")
+    print(f"{a['n_ok']}/{a['n_trials']} trials completed in {doc['wall_time_s']:.1f} s ({doc['executor']}); report: {Path(args.out) / 'report.md'}")
     print("Table 1 (means, per mm)      " + "  ".join(f"{m}: k_l {a['table1'][m]['k_l']:.4f} k_nl {a['table1'][m]['k_nl']:.4f}" for m in doc["materials"]))
     for cname, vals in a["tables345"].items():
         print(f"{cname:14s} % correct: " + "  ".join(f"{m} {format_value(v, 4)}" for m, v in vals.items()))

@@ -12,8 +12,12 @@ Procedure (docs/observers.md):
    gain K_O (its differentiator at 3 K_O).  Each knob is scanned over the same
    number of log-spaced values on separate tuning trials of the ``quantised``
    case (seeds never used for scoring) and the value with the lowest RMS
-   normal-force error is kept.  The FTO is also scored with the paper's
-   gains (``fto-paper``), untuned.
+   normal-force error is kept (:func:`tune`).  The FTO is also scored with the
+   paper's gains (``fto-paper``), untuned.  The baselines' default knobs
+   (ESO, Kalman, EKF, momentum) are the values this tuning finds with the
+   command's defaults, and the FTO's default is the paper's gains, next to
+   its tuned pole (tests/test_compare.py holds them to that); the report
+   prints each default beside the tuned value.
 3. **Scoring** on fresh trials of every case: RMS and max error of the normal
    force and of the 3-D force in steady contact (the 0.3 s after each
    contact onset and the 0.1 s before each release excluded: transients are
@@ -21,6 +25,12 @@ Procedure (docs/observers.md):
    cross-correlation, settling time after the first contact onset, RMS
    tip-velocity error, mean compute time per update.  Ground truth is used
    here only.
+
+Every step is a map of a module-level function over work units, run by the
+executor of :mod:`teleop.experiments.executor` (``--executor local`` or
+``dask://HOST:PORT``); the result document is the same bit for bit with
+either, apart from the measured compute times (``us_per_update``) and the
+``executor`` line.
 """
 
 from __future__ import annotations
@@ -28,7 +38,6 @@ from __future__ import annotations
 import json
 import math
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,16 +45,24 @@ import numpy as np
 
 from device.models.by_name import describe, make_model
 from estimation.observers.interface import make_observer
+from teleop.experiments.executor import LOCAL, StudyExecutor, open_executor
 from teleop.experiments.trials import CASES, TrialRecord, observer_model, run_observer, simulate_trial
 
-#: knob name, scan grid, and how the knob becomes constructor arguments
+
+def _pole(params: dict) -> float:
+    return float(params["K1"][0]) / 3.0      # K1 = 3λ
+
+
+#: knob name, scan grid, how the knob becomes constructor arguments, and how to read it from ``Observer.params()``
 KNOBS = {
-    "fto": ("pole_rad_s", np.geomspace(5, 320, 9), lambda v: {"pole": v}),
-    "eso": ("pole_rad_s", np.geomspace(10, 640, 9), lambda v: {"pole": v}),
-    "kalman": ("bandwidth_hz", np.geomspace(2, 128, 9), lambda v: {"bandwidth": v}),
-    "ekf": ("bandwidth_hz", np.geomspace(2, 128, 9), lambda v: {"bandwidth": v}),
-    "momentum": ("gain_rad_s", np.geomspace(5, 320, 9), lambda v: {"gain": v}),
+    "fto": ("pole_rad_s", np.geomspace(5, 320, 9), lambda v: {"pole": v}, _pole),
+    "eso": ("pole_rad_s", np.geomspace(10, 640, 9), lambda v: {"pole": v}, _pole),
+    "kalman": ("bandwidth_hz", np.geomspace(2, 128, 9), lambda v: {"bandwidth": v}, lambda p: float(p["bandwidth_hz"])),
+    "ekf": ("bandwidth_hz", np.geomspace(2, 128, 9), lambda v: {"bandwidth": v}, lambda p: float(p["bandwidth_hz"])),
+    "momentum": ("gain_rad_s", np.geomspace(5, 320, 9), lambda v: {"gain": v}, lambda p: float(p["gain"])),
 }
+#: the 'quantised' case's tuning trials have seeds TUNING_SEED + seed + i (never scored)
+TUNING_SEED = 10_000
 OBSERVER_ORDER = ("fto-paper", "fto", "eso", "kalman", "ekf", "momentum")
 SKIP = 0.1  # s of initialisation excluded from every metric
 TRANSIENT = 0.3  # s after each contact onset excluded from the steady-contact force metrics
@@ -139,20 +156,26 @@ def _build(name: str, model, dt: float, knob_value: float | None):
     return make_observer(name, model, dt, **kwargs)
 
 
-# ---------------------------------------------------------------- work units (run in worker processes)
+def default_knob(name: str, model, dt: float) -> float:
+    """The knob value of observer ``name`` built with its default parameters (KNOBS' reading of its params())."""
+    return KNOBS[name][3](make_observer(name, model, dt).params())
+
+
+# ---------------------------------------------------------------- work units (run by the executor's workers)
 def _simulate(args) -> TrialRecord:
     case_name, seed, duration = args
     return simulate_trial(CASES[case_name], seed, duration=duration)
 
 
-def _tune_one(args) -> tuple[str, float, float]:
-    name, value, trials, (model_name, params) = args
+def _tune_one(args) -> tuple[str, list[float]]:
+    """One observer's RMS normal-force error on one trial for every value of its scan."""
+    name, values, trial, (model_name, params) = args
+    model = observer_model(CASES[trial.case], make_model(model_name, params=params, for_simulator=True))
     errs = []
-    for trial in trials:
-        model = observer_model(CASES[trial.case], make_model(model_name, params=params, for_simulator=True))
+    for value in values:
         run = run_observer(_build(name, model, trial.dt, value), trial)
         errs.append(score(trial, run.f, run.v, run.seconds_per_update).rms_fn)
-    return name, float(value), float(np.mean(errs))
+    return name, errs
 
 
 def _evaluate(args):
@@ -167,6 +190,58 @@ def _evaluate(args):
     return trial, out, traces
 
 
+def simulate_tuning_trials(count: int = 2, duration: float = 3.5, seed: int = 0,
+                           executor: StudyExecutor | None = None, progress: bool = False) -> list[TrialRecord]:
+    """The tuning trials of :func:`compare`: the ``quantised`` case, seeds TUNING_SEED + seed + i (never scored)."""
+    from tqdm import tqdm
+
+    specs = [("quantised", TUNING_SEED + seed + i, duration) for i in range(count)]
+    mapper = executor.map if executor else map
+    return list(tqdm(mapper(_simulate, specs), total=len(specs), desc="tuning trials", disable=not progress))
+
+
+def tune(trials: list[TrialRecord], model_name: str = "rigid", params: str | None = None, knob_points: int = 9,
+         executor: StudyExecutor | None = None, progress: bool = False, names=None) -> dict:
+    """Scan each observer's knob on ``trials``; keep the value with the lowest mean RMS normal-force error.
+
+    Parameters
+    ----------
+    trials : list of TrialRecord
+    model_name, params : str
+        The observers' model and its parameter set (:func:`device.models.by_name.make_model`).
+    knob_points : int
+        Points of every 9-point grid used (fewer: thinned equally, for quick runs).
+    executor : StudyExecutor, optional
+        Runs one unit per observer and trial (default: in this process).
+    names : iterable of str, optional
+        Observers to tune (default: all of :data:`KNOBS`).
+
+    Returns
+    -------
+    dict
+        Per observer: ``knob``, ``grid``, ``rms_fn`` (N, mean over the trials, one per grid value),
+        ``chosen`` (the grid value with the lowest error) and ``default`` (the knob of the observer's
+        default parameters, :func:`default_knob`).
+    """
+    from tqdm import tqdm
+
+    names = list(names or KNOBS)
+    pick = np.unique(np.round(np.linspace(0, 8, max(1, min(9, knob_points)))).astype(int))
+    grids = {name: [float(v) for v in KNOBS[name][1][pick]] for name in names}
+    units = [(name, grids[name], trial, (model_name, params)) for name in names for trial in trials]
+    mapper = executor.map if executor else map
+    errs: dict[str, list] = {name: [] for name in names}
+    for name, e in tqdm(mapper(_tune_one, units), total=len(units), desc="tuning", disable=not progress):
+        errs[name].append(e)
+    base = make_model(model_name, params=params, for_simulator=True)
+    out = {}
+    for name in names:
+        mean = [float(np.mean([e[j] for e in errs[name]])) for j in range(len(grids[name]))]
+        out[name] = {"knob": KNOBS[name][0], "grid": grids[name], "rms_fn": mean,
+                     "chosen": grids[name][int(np.argmin(mean))], "default": default_knob(name, base, trials[0].dt)}
+    return out
+
+
 def compare(
     out_dir: str | Path,
     trials_per_case: int = 3,
@@ -179,10 +254,13 @@ def compare(
     progress: bool = True,
     knob_points: int = 9,
     params: str | None = None,
+    executor: str = LOCAL,
 ) -> dict:
     """Run the whole comparison; write JSON, PNG and a Markdown table into ``out_dir``.
 
     ``knob_points`` < 9 thins every observer's tuning grid equally (for quick runs).
+    ``executor`` is ``local`` (``jobs`` processes, default 2) or ``dask://HOST:PORT``
+    (:mod:`teleop.experiments.executor`).
     """
     from tqdm import tqdm
 
@@ -194,28 +272,19 @@ def compare(
     unknown = [c for c in cases if c not in CASES]
     if unknown:
         raise ValueError(f"unknown case(s) {unknown}; available: {', '.join(CASES)}")
-    jobs = jobs or min(2, os.cpu_count() or 1)
-    pool = ProcessPoolExecutor(jobs) if jobs > 1 else None
-    mapper = pool.map if pool else map
-    try:
-        # tuning trials: 'quantised' case, seeds 10_000+ (never scored)
-        tune_specs = [("quantised", 10_000 + seed + i, duration) for i in range(tuning_trials)]
-        tune_trials = list(mapper(_simulate, tune_specs))
-        pick = np.unique(np.round(np.linspace(0, 8, max(1, min(9, knob_points)))).astype(int))
-        grid = [(name, float(v), tune_trials, (model_name, params)) for name in KNOBS for v in KNOBS[name][1][pick]]
-        tuning: dict[str, list] = {name: [] for name in KNOBS}
-        for name, value, err in tqdm(mapper(_tune_one, grid), total=len(grid), desc="tuning", disable=not progress):
-            tuning[name].append((value, err))
-        tuned = {name: min(vals, key=lambda ve: ve[1])[0] for name, vals in tuning.items()}
+    model_text = describe(make_model(model_name, params=params, for_simulator=True))   # fails early on a bad --params
+    with open_executor(executor, jobs or min(2, os.cpu_count() or 1)) as ex:
+        tuning = tune(simulate_tuning_trials(tuning_trials, duration, seed, ex, progress), model_name, params, knob_points,
+                      ex, progress)
+        tuned = {name: t["chosen"] for name, t in tuning.items()}
         # scoring trials: seeds seed*1000 + case index*100 + i
         specs = [(c, seed * 1000 + list(CASES).index(c) * 100 + i, duration) for c in cases for i in range(trials_per_case)]
-        trials = list(tqdm(mapper(_simulate, specs), total=len(specs), desc="trials", disable=not progress))
+        trials = list(tqdm(ex.map(_simulate, specs), total=len(specs), desc="trials", disable=not progress))
         results = list(
-            tqdm(mapper(_evaluate, [(t, tuned, (model_name, params)) for t in trials]), total=len(trials), desc="observers", disable=not progress)
+            tqdm(ex.map(_evaluate, [(t, tuned, (model_name, params)) for t in trials]), total=len(trials), desc="observers",
+                 disable=not progress)
         )
-    finally:
-        if pool:
-            pool.shutdown()
+        ran_on = ex.description
     # aggregate: mean over trials per case and observer
     table: dict[str, dict[str, dict]] = {}
     for case in cases:
@@ -231,16 +300,14 @@ def compare(
             table[case][name] = agg
     doc = {
         "model": model_name,
-        "model_params": describe(make_model(model_name, params=params, for_simulator=True)),
+        "model_params": model_text,
         "trials_per_case": trials_per_case,
         "tuning_trials": tuning_trials,
         "duration_s": duration,
         "seed": seed,
+        "executor": ran_on,
         "cases": {c: CASES[c].description for c in cases},
-        "tuning": {
-            name: {"knob": KNOBS[name][0], "grid": [v for v, _ in tuning[name]], "rms_fn": [e for _, e in tuning[name]], "chosen": tuned[name]}
-            for name in KNOBS
-        },
+        "tuning": tuning,
         "results": table,
     }
     (out_dir / "compare_observers.json").write_text(json.dumps(doc, indent=2) + "\n")
@@ -261,7 +328,9 @@ def markdown_table(doc: dict) -> str:
         f"Model: {doc.get('model_params', doc['model'])}; {doc['trials_per_case']} scored trials per case of {doc['duration_s']} s; "
         f"tuned on {doc['tuning_trials']} separate trials.",
         "",
-        "Tuned knobs: " + ", ".join(f"{n} {t['knob']} = {t['chosen']:.3g}" for n, t in doc["tuning"].items()),
+        "Tuned knobs (default in brackets): "
+        + ", ".join(f"{n} {t['knob']} = {t['chosen']:.3g}" + (f" ({t['default']:.3g})" if "default" in t else "")
+                    for n, t in doc["tuning"].items()),
         "",
         "| case | observer | RMS F_n (N) | max F_n (N) | RMS |F| (N) | max |F| (N) | lag (ms) | settling (ms) | RMS v (mm/s) | µs/update |",
         "|---|---|---|---|---|---|---|---|---|---|",

@@ -16,6 +16,13 @@ Outputs in ``--out``: ``report.md`` (every table beside the paper's),
 ``results.json``, ``trials.csv``, ``tissue_library.json`` and figures
 ``fig2_force.png``, ``fig3_indentation.png``, ``fig4_k_l.png``, ``fig5_k_nl.png``,
 ``scatter.png``.
+
+The palpations are independent work units (:func:`run_trial` of a
+:class:`TrialSpec`, every draw seeded by the spec), run by the executor of
+:mod:`teleop.experiments.executor`: this machine's processes (``--executor
+local``, the default) or a Dask cluster (``--executor dask://HOST:PORT``).
+The results are the same bit for bit with either; only ``created``,
+``wall_time_s``, ``jobs`` and ``executor`` differ.
 """
 
 from __future__ import annotations
@@ -24,9 +31,7 @@ import csv
 import datetime as _dt
 import json
 import math
-import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +44,7 @@ from device.tissue.laws import DEFAULT_SURFACE_POINT, TissueSurface, Zone
 from device.tissue.materials import PAPER_LABELS, PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2, get_material, list_materials
 from estimation.observers.interface import make_observer
 from teleop.control.palpation import Palpation, PalpationConfig, identify_palpation
+from teleop.experiments.executor import LOCAL, StudyExecutor, open_executor
 
 PARAMS = ("k_l", "b_l", "k_nl", "b_nl")
 #: paper Tables 3–5, percent correct (Gel, 00-50, DS10, DS30)
@@ -162,8 +168,13 @@ def run_protocol(
     progress: bool = True,
     dt: float = 2e-3,
     params: str | None = None,
+    executor: StudyExecutor | None = None,
 ) -> list[dict]:
-    """All trials of the protocol (parallel across processes), in a stable order."""
+    """All trials of the protocol, in a stable order.
+
+    Run by ``executor`` (:func:`teleop.experiments.executor.open_executor`), or by ``jobs`` local processes
+    (default: all cores) when it is None.
+    """
     from tqdm import tqdm
 
     specs = []
@@ -173,20 +184,11 @@ def run_protocol(
         specs += [TrialSpec(mat, base + i, "train", dt=dt, model=model, params=params, keep_record=(i == 0)) for i in range(trials)]
         roles = [f"test{i // trials}" if separate_test_sets else "test" for i in range(n_test)]
         specs += [TrialSpec(mat, base + 5_000 + i, roles[i], dt=dt, model=model, params=params) for i in range(n_test)]
-    jobs = jobs or (os.cpu_count() or 1)
-    bar = tqdm(total=len(specs), unit="trial", desc="palpations", disable=not progress)
-    results = []
-    if jobs > 1:
-        with ProcessPoolExecutor(jobs) as pool:
-            for r in pool.map(_run, specs, chunksize=4):
-                results.append(r)
-                bar.update()
-    else:
-        for s in specs:
-            results.append(_run(s))
-            bar.update()
-    bar.close()
-    return results
+    if executor is None:
+        with open_executor(LOCAL, jobs) as ex:
+            return run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt, params, ex)
+    return list(tqdm(executor.map(_run, specs, chunksize=4), total=len(specs), unit="trial", desc="palpations",
+                     disable=not progress))
 
 
 def _mm(name: str, value: float) -> float:
@@ -288,8 +290,8 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
         "# palpate experiment — the paper's protocol on the simulated Omni",
         "",
         f"{doc['trials_per_material']} training + {doc['test_trials_per_material']} test trials per material, seed {doc['seed']}, "
-        f"{a['n_ok']}/{a['n_trials']} trials completed, wall time {doc['wall_time_s']:.1f} s on {doc['jobs']} process(es) "
-        f"({doc['created']}).",
+        f"{a['n_ok']}/{a['n_trials']} trials completed, wall time {doc['wall_time_s']:.1f} s on "
+        f"{doc.get('executor', str(doc['jobs']) + ' process(es)')} ({doc['created']}).",
         "",
         "Protocol: start 1.5–2.5 mm above the sample (±2 mm laterally), approach at 5 mm/s until the estimated force "
         "exceeds 0.05 N on 5 consecutive samples, eq 18 force control (k_Fi = 5, gravity compensation) tracking eq 22 "
@@ -380,11 +382,14 @@ def write_figures(results: list[dict], out: Path, materials: list[str]) -> None:
 
 
 def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_test_sets=False, model="rigid",
-               progress=True, library_out=None, rate: float = 500.0, params: str | None = None) -> dict:
+               progress=True, library_out=None, rate: float = 500.0, params: str | None = None,
+               executor: str = LOCAL) -> dict:
     """The paper's protocol (module docstring): trials, analysis, library, figures and report in ``out_dir``.
 
     ``model`` and ``params`` choose the FTO's and the controller's dynamic
     model and its parameter set (:func:`device.models.by_name.make_model`).
+    ``executor``: ``local`` (``jobs`` processes, default all cores) or
+    ``dask://HOST:PORT`` (:mod:`teleop.experiments.executor`).
     """
     materials = list(materials or PAPER_SILICONES)
     known = set(list_materials())
@@ -393,15 +398,17 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
         raise ConfigError(f"unknown material(s) {bad}; available: {', '.join(sorted(known))}")
     if trials < 2:
         raise ConfigError("--trials must be at least 2 (a spread needs two)")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = jobs or (os.cpu_count() or 1)
-    wall = time.perf_counter()
     if not 100.0 <= rate <= 5000.0:
         raise ConfigError(f"--rate must be within 100-5000 Hz, got {rate}")
     model_text = describe(make_model(model, params=params, for_simulator=True))   # fails early on a bad --params
-    results = run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt=1.0 / rate, params=params)
-    wall = time.perf_counter() - wall
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with open_executor(executor, jobs) as ex:
+        wall = time.perf_counter()
+        results = run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt=1.0 / rate,
+                               params=params, executor=ex)
+        wall = time.perf_counter() - wall
+        jobs, ran_on = ex.workers, ex.description
     analysis = analyse(results, materials, separate_test_sets)
     doc = {
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -410,6 +417,7 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
         "test_trials_per_material": trials * (3 if separate_test_sets else 1),
         "seed": seed,
         "jobs": jobs,
+        "executor": ran_on,
         "wall_time_s": wall,
         "model": model,
         "model_params": model_text,
@@ -449,11 +457,18 @@ CALIBRATION_NOTE = (
 )
 
 
-def calibrate_silicones(out_path, trials: int = 8, iterations: int = 3, seed: int = 90_000, jobs=None, progress=True) -> dict:
+def calibrate_silicones(out_path, trials: int = 8, iterations: int = 3, seed: int = 90_000, jobs=None, progress=True,
+                        executor: str = LOCAL) -> dict:
     """Scale each silicone's k3 until k_l and k_nl miss Table 1 by equal and opposite factors; set the variability.
 
-    Writes the JSON that :func:`device.tissue.materials.silicone_laws` reads.
+    Writes the JSON that :func:`device.tissue.materials.silicone_laws` reads.  ``executor`` and ``jobs`` as
+    for :func:`experiment`.
     """
+    with open_executor(executor, jobs) as ex:
+        return _calibrate_silicones(out_path, trials, iterations, seed, ex, progress)
+
+
+def _calibrate_silicones(out_path, trials: int, iterations: int, seed: int, ex: StudyExecutor, progress: bool) -> dict:
     from device.tissue.laws import CubicLaw, Material
     from device.tissue.materials import silicone_laws
 
@@ -469,10 +484,8 @@ def calibrate_silicones(out_path, trials: int = 8, iterations: int = 3, seed: in
             for m in PAPER_SILICONES
             for i in range(trials)
         ]
-        jobs_ = jobs or (os.cpu_count() or 1)
-        with ProcessPoolExecutor(jobs_) as pool:
-            res = list(tqdm(pool.map(_run, specs, chunksize=2), total=len(specs), desc=f"calibration {it + 1}/{iterations}",
-                            disable=not progress))
+        res = list(tqdm(ex.map(_run, specs, chunksize=2), total=len(specs), desc=f"calibration {it + 1}/{iterations}",
+                        disable=not progress))
         step = {}
         for m in PAPER_SILICONES:
             ok = [r["estimated"] for r in res if r["material"] == m and r["ok"]]
