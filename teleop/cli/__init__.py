@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "view": ("teleop.cli.view", "view", "live 3-D meshcat view of a session"),
     "record": ("teleop.cli.record", "record", "record every session topic to an MCAP file"),
     "replay": ("teleop.cli.record", "replay", "republish an MCAP recording over Zenoh"),
+    "recover": ("teleop.cli.record", "recover", "complete the .part of a recorder that was killed (keeps every intact chunk)"),
     "plot": ("teleop.cli.plot", "plot", "PNG figures of a recording"),
 }
 

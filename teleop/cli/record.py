@@ -1,22 +1,26 @@
-"""``palpate record`` and ``palpate replay``: the command lines of :mod:`teleop.record` (docs/recording.md).
+"""``palpate record``, ``palpate replay`` and ``palpate recover``: the command lines of :mod:`teleop.record`.
 
 ``palpate record -o FILE.mcap`` runs :func:`teleop.record.recorder.record`
 until Ctrl-C, SIGTERM or ``--duration``; ``palpate replay FILE.mcap`` runs
 :func:`teleop.record.replay.replay`.  Both stop cleanly on SIGINT/SIGTERM:
-the recorder finishes and renames its file.
+the recorder finishes and renames its file.  ``palpate recover FILE.part
+-o FILE.mcap`` completes the file of a recorder that was killed
+(:func:`teleop.record.reader.recover_recording`).  Each command imports its
+module only when it runs, so ``palpate record`` subscribes as early as it
+can (docs/recording.md, "Start-up").
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
+import time
 
 from device.errors import ConfigError
-from teleop.record.recorder import record
-from teleop.record.replay import replay
 from teleop.transport.session import add_zenoh_arguments, options_from_args
 
 
@@ -38,29 +42,60 @@ class _StopOnSignals:
             signal.signal(sig, handler)
 
 
+def _process_age() -> float | None:
+    """Seconds since this process started (Linux ``/proc``), None where that cannot be read."""
+    try:
+        with open("/proc/self/stat") as fh:
+            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime (clock ticks)
+        with open("/proc/uptime") as fh:
+            uptime = float(fh.read().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def add_record_arguments(p: argparse.ArgumentParser) -> None:
+    from teleop.record.writer import DEFAULT_CHUNK_SECONDS, MAX_CHUNK_SECONDS
+
     p.add_argument("-o", "--output", required=True, metavar="FILE.mcap", help="MCAP file to write")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)")
     p.add_argument("--poll-zones", type=float, default=1.0, metavar="HZ",
                    help="rate of slave/zones queries recorded (default 1 Hz; 0: once at the end)")
     p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"], help="chunk compression (default zstd)")
+    p.add_argument("--chunk-seconds", type=float, default=DEFAULT_CHUNK_SECONDS, metavar="S",
+                   help=f"flush the open chunk to the file at least every S seconds: the most a crash of the "
+                        f"recorder loses (default {DEFAULT_CHUNK_SECONDS:g}; up to {MAX_CHUNK_SECONDS:g})")
     add_zenoh_arguments(p)
 
 
 def run_record(args: argparse.Namespace) -> int:
+    from teleop.record.recorder import record
+    from teleop.record.writer import MAX_CHUNK_SECONDS
+
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
     if not (args.poll_zones >= 0 and math.isfinite(args.poll_zones)):
         raise ConfigError(f"--poll-zones must be ≥ 0 Hz, got {args.poll_zones}")
+    if not (0 < args.chunk_seconds <= MAX_CHUNK_SECONDS):
+        raise ConfigError(f"--chunk-seconds must be in (0, {MAX_CHUNK_SECONDS:g}] s, got {args.chunk_seconds}")
     conf = options_from_args(args).config()
+    if not args.zenoh_config:
+        # peer mode waits 500 ms in zenoh.open for peers that do not answer yet (a session still starting);
+        # the recorder keeps connecting in the background instead, and they connect to its listen endpoint
+        conf.insert_json5("scouting/delay", "0")
     stop = threading.Event()
+    t_main = time.monotonic()
 
     def ready(writer) -> None:
-        print(f"recording palpate/{args.session}/** to {writer.path} (Ctrl-C to stop)", flush=True)
+        age = _process_age()
+        since = age if age is not None else time.monotonic() - t_main
+        print(f"recording palpate/{args.session}/** to {writer.path} (subscribed {since:.2f} s after start; "
+              f"flushed every {writer.chunk_seconds:g} s; Ctrl-C to stop)", flush=True)
 
     with _StopOnSignals(stop):
         summary = record(conf, args.session, args.output, duration=args.duration, stop=stop,
-                         poll_zones=args.poll_zones, compression=args.compression, on_ready=ready)
+                         poll_zones=args.poll_zones, compression=args.compression, on_ready=ready,
+                         chunk_seconds=args.chunk_seconds)
     print(f"wrote {summary.path}: {summary.messages} messages in {summary.duration:.1f} s"
           f"{', scene attached' if summary.scene else ''}")
     for topic, c in sorted(summary.channels.items()):
@@ -86,6 +121,8 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_replay(args: argparse.Namespace) -> int:
+    from teleop.record.replay import replay
+
     if not (args.speed > 0 and math.isfinite(args.speed)):
         raise ConfigError(f"--speed must be a positive number, got {args.speed}")
     conf = options_from_args(args).config()
@@ -101,4 +138,37 @@ def run_replay(args: argparse.Namespace) -> int:
                          wait=args.wait, on_ready=ready)
     print(f"published {summary.messages} messages in {summary.duration:.1f} s"
           f"{f' ({summary.late} more than 5 ms late)' if summary.late else ''}")
+    return 0
+
+
+def add_recover_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", metavar="FILE.part",
+                   help="unfinished or damaged MCAP file, e.g. the .part left by a recorder that was killed")
+    p.add_argument("-o", "--output", metavar="FILE.mcap",
+                   help="complete MCAP file to write (default: FILE.part without '.part')")
+    p.add_argument("--force", action="store_true", help="overwrite the output if it exists")
+    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"],
+                   help="chunk compression of the output (default zstd)")
+
+
+def run_recover(args: argparse.Namespace) -> int:
+    from teleop.record.reader import recover_recording
+
+    output = args.output
+    if output is None:
+        if not args.recording.endswith(".part"):
+            raise ConfigError(f"give the output with -o FILE.mcap ({args.recording} does not end in .part)")
+        output = args.recording[: -len(".part")]
+    s = recover_recording(args.recording, output, overwrite=args.force, compression=args.compression)
+    where = "the whole file" if s.complete else f"{s.bytes_used} of {s.size} bytes"
+    print(f"wrote {s.output}: {s.messages} messages from {s.chunks} intact chunks of {s.source} ({where}), "
+          f"{s.attachments} attachments, {s.metadata} metadata records")
+    for topic, n in sorted(s.channels.items()):
+        print(f"  {topic}: {n}")
+    if s.stopped:
+        print(f"palpate recover: dropped the tail of {s.source} ({s.size - s.bytes_used} bytes): {s.stopped}",
+              file=sys.stderr)
+    if s.orphans:
+        print(f"palpate recover: warning: {s.orphans} messages had no channel record and were dropped",
+              file=sys.stderr)
     return 0

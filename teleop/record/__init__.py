@@ -24,18 +24,26 @@ re-exports the reading API (and the Zenoh-free writer); import the recorder
 and the replay from their modules.
 """
 
-from teleop.record.adapters import RecordedPalpation, joint_log_from_recording, palpation_records_from_recording
-from teleop.record.reader import SessionRecording, Stream, read_recording
-from teleop.record.schema import binary_schema
-from teleop.record.writer import RecordingWriter
+import importlib
 
-__all__ = [
-    "RecordedPalpation",
-    "RecordingWriter",
-    "SessionRecording",
-    "Stream",
-    "binary_schema",
-    "joint_log_from_recording",
-    "palpation_records_from_recording",
-    "read_recording",
-]
+#: the re-exported names and their modules, imported on first use (``palpate record`` needs neither the
+#: adapters nor the identification code they pull in: scipy alone takes 0.45 s to import)
+_EXPORTS = {
+    "RecordedPalpation": "teleop.record.adapters",
+    "joint_log_from_recording": "teleop.record.adapters",
+    "palpation_records_from_recording": "teleop.record.adapters",
+    "SessionRecording": "teleop.record.reader",
+    "Stream": "teleop.record.reader",
+    "read_recording": "teleop.record.reader",
+    "binary_schema": "teleop.record.schema",
+    "RecordingWriter": "teleop.record.writer",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'teleop.record' has no attribute {name!r}")
+    value = globals()[name] = getattr(importlib.import_module(module), name)
+    return value

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from device.errors import DataFormatError, ProtocolError
+from device.errors import ConfigError, DataFormatError, ProtocolError
 
 from teleop.transport import protocol as P
 from teleop.record.schema import (
@@ -182,39 +182,194 @@ def unit_vector(v) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _read_records(path: Path):
-    """All records of an MCAP file in one validating pass; raises DataFormatError naming the problem."""
-    from mcap.exceptions import McapError
-    from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+#: bytes: the largest record, and the largest uncompressed chunk, the reader loads.  A palpate chunk is
+#: at most ~1 MiB; a longer length field is corruption, refused before anything that size is allocated.
+MAX_RECORD_BYTES = 256 * 2**20
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
+
+class _BadRecord(Exception):
+    """An MCAP record that cannot be read: ``kind`` is "truncated" or "corrupt", ``offset`` where it starts."""
+
+    def __init__(self, kind: str, detail: str, offset: int) -> None:
+        super().__init__(detail)
+        self.kind, self.detail, self.offset = kind, detail, offset
+
+
+class _BoundedReads:
+    """A read-only view of an open file for mcap's reader that checks each read before it allocates.
+
+    A record's fields carry their own lengths, which a corrupt file can set
+    to anything, and the reader allocates what it asks for; here a read past
+    the end of the file ends as ``EndOfFile`` (truncated) and a read longer
+    than :data:`MAX_RECORD_BYTES` as corrupt, before any buffer is made.
+    """
+
+    def __init__(self, fh) -> None:
+        self._fh = fh
+        self._pos = fh.tell()
+        self._size = os.fstat(fh.fileno()).st_size
+
+    def read(self, n: int = -1) -> bytes:
+        from mcap.exceptions import EndOfFile, McapError
+
+        left = self._size - self._pos
+        if n is None or n < 0:
+            n = left
+        if n > MAX_RECORD_BYTES:
+            raise McapError(f"a field claims {n} bytes, more than the {MAX_RECORD_BYTES >> 20} MiB limit")
+        if n > left:
+            raise EndOfFile()
+        data = self._fh.read(n)
+        self._pos += len(data)
+        return data
+
+    def tell(self) -> int:
+        return self._pos
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+
+_strict_reader_class = None
+
+
+def _strict_stream_reader(fh):
+    """mcap's ``StreamReader`` (CRCs validated, records bounded by :data:`MAX_RECORD_BYTES`, chunks emitted whole).
+
+    One addition: opcode 0x00, which no MCAP writer emits, ends the reading
+    as corrupt instead of being skipped as an unknown record (a zero-filled
+    tail, e.g. after a power loss, would otherwise be walked nine bytes at a
+    time).
+    """
+    global _strict_reader_class
+    if _strict_reader_class is None:
+        from mcap.exceptions import McapError
+        from mcap.stream_reader import StreamReader
+
+        class _StrictStreamReader(StreamReader):
+            def _read_record(self, opcode: int, length: int):
+                if opcode == 0:
+                    raise McapError("invalid record opcode 0x00 (zero-filled data)")
+                return super()._read_record(opcode, length)
+
+        _strict_reader_class = _StrictStreamReader
+    return _strict_reader_class(fh, emit_chunks=True, validate_crcs=True, record_size_limit=MAX_RECORD_BYTES)
+
+
+def _iter_records(fh):
+    """The records of an open MCAP file in file order, each chunk broken up into its records.
+
+    Yields ``(record, end, in_chunk)``: ``end`` is the file offset after
+    the top-level record it came from, ``in_chunk`` whether that was a
+    chunk.  A chunk is checked (size bound, CRC of its uncompressed data)
+    before any of its records is yielded, so every yielded record comes from
+    a complete, intact chunk.  Reads are bounded (:class:`_BoundedReads`).
+    Reading stops at the Footer; a record that cannot be read raises
+    :class:`_BadRecord`.
+    """
+    from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+    from mcap.records import Chunk
+    from mcap.stream_reader import CRCValidationError, breakup_chunk
+
+    fh = _BoundedReads(fh)
+    size = fh.size
+    start = fh.tell() + len(MCAP_MAGIC)  # the reader checks the magic first
+    it = iter(_strict_stream_reader(fh).records)
+    while True:
+        try:
+            rec = next(it)
+            if isinstance(rec, Chunk):
+                if rec.uncompressed_size > MAX_RECORD_BYTES:
+                    raise _BadRecord("corrupt", f"a chunk claims {rec.uncompressed_size} uncompressed bytes, more "
+                                     f"than the {MAX_RECORD_BYTES >> 20} MiB limit", start)
+                inner, in_chunk = breakup_chunk(rec, validate_crc=True), True
+            else:
+                inner, in_chunk = [rec], False
+        except StopIteration:
+            return
+        except _BadRecord:
+            raise
+        except EndOfFile:
+            detail = ("the file ends inside a record" if fh.tell() > start
+                      else "the file ends after a complete record, without the data end and footer")
+            raise _BadRecord("truncated", detail, start) from None
+        except RecordLengthLimitExceeded as exc:
+            raise _BadRecord("corrupt", str(exc), start) from None
+        except MemoryError:
+            raise _BadRecord("corrupt", "a record too large to load", start) from None
+        except Exception as exc:  # CRC (ValueError), struct, UTF-8, zstd/lz4 errors: library-specific types
+            if fh.tell() >= size and not isinstance(exc, CRCValidationError):  # a record ran past the end
+                raise _BadRecord("truncated", "the file ends inside a record", start) from None
+            if isinstance(exc, (McapError, CRCValidationError)):
+                detail = str(exc)
+            elif isinstance(exc, struct.error):
+                detail = f"unreadable record fields ({exc})"
+            elif isinstance(exc, UnicodeDecodeError):
+                detail = "a text field is not UTF-8"
+            else:
+                detail = f"{type(exc).__name__}: {exc}"
+            raise _BadRecord("corrupt", detail[:200], start) from None
+        end = fh.tell()
+        for r in inner:
+            yield r, end, in_chunk
+        start = end
+
+
+def _open_mcap(path: Path):
+    """Open ``path`` for reading after checking its magic; raises DataFormatError naming the problem."""
     try:
         fh = open(path, "rb")
     except FileNotFoundError:
         part = path.with_name(path.name + ".part")
-        hint = f" ({part} exists: the recorder did not finish; try 'mcap recover')" if part.exists() else ""
+        hint = (f" ({part} exists: the recorder did not finish; recover it with "
+                f"'palpate recover {part} -o {path}')") if part.exists() else ""
         raise DataFormatError(f"{path}: no such file{hint}") from None
+    except IsADirectoryError:
+        raise DataFormatError(f"{path}: is a directory, not a recording") from None
     except OSError as exc:
         raise DataFormatError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    magic = fh.read(8)
+    if magic != MCAP_MAGIC:
+        fh.close()
+        what = "an empty file" if not magic else "not an MCAP file (bad magic)"
+        raise DataFormatError(f"{path}: {what}; expected a recording written by 'palpate record'")
+    fh.seek(0)
+    return fh
+
+
+def _read_records(path: Path):
+    """All records of an MCAP file in one validating pass; raises DataFormatError naming the problem.
+
+    Memory: the messages themselves (grouped by channel) plus one record at
+    a time, each bounded by :data:`MAX_RECORD_BYTES`.
+    """
+    from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
+
     header = None
-    schemas, channels, messages, attachments, metadata = {}, {}, [], [], []
+    schemas, channels, attachments, metadata = {}, {}, [], []
+    by_channel: dict[int, list] = {}
+    n = 0
     ended = footer = False
-    with fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
-            size = os.path.getsize(path)
-            what = "an empty file" if size == 0 else "not an MCAP file (bad magic)"
-            raise DataFormatError(f"{path}: {what}; expected a recording written by 'palpate record'")
-        fh.seek(0)
+    with _open_mcap(path) as fh:
         try:
-            for rec in StreamReader(fh, validate_crcs=True).records:
-                if isinstance(rec, Header):
+            for rec, _, _ in _iter_records(fh):
+                if isinstance(rec, Message):
+                    msgs = by_channel.get(rec.channel_id)
+                    if msgs is None:
+                        if rec.channel_id not in channels:
+                            raise DataFormatError(f"{path}: corrupt MCAP file (a message refers to unknown channel "
+                                                  f"{rec.channel_id})")
+                        msgs = by_channel[rec.channel_id] = []
+                    msgs.append(rec)
+                    n += 1
+                elif isinstance(rec, Header):
                     header = rec
                 elif isinstance(rec, Schema):
                     schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
                     channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    messages.append(rec)
                 elif isinstance(rec, Attachment):
                     attachments.append(rec)
                 elif isinstance(rec, Metadata):
@@ -223,20 +378,14 @@ def _read_records(path: Path):
                     ended = True
                 elif isinstance(rec, Footer):
                     footer = True
-        except (McapError, ValueError, struct.error, EOFError, MemoryError) as exc:
-            msg = str(exc) or type(exc).__name__
-            raise DataFormatError(f"{path}: corrupt or truncated MCAP file ({msg}) after {len(messages)} messages; "
-                                  f"'mcap recover' may salvage it") from None
-        except Exception as exc:  # zstd/lz4 decompression errors have library-specific types
-            raise DataFormatError(f"{path}: corrupt MCAP file ({type(exc).__name__}: {exc})") from None
+        except _BadRecord as bad:
+            raise DataFormatError(f"{path}: {bad.kind} MCAP file at byte {bad.offset} ({bad.detail}) after {n} "
+                                  f"messages; 'palpate recover {path} -o OUT.mcap' keeps what precedes it") from None
     if not (ended and footer):
         raise DataFormatError(f"{path}: truncated MCAP file (no {'data end' if not ended else 'footer'} record "
-                              f"after {len(messages)} messages): the writer did not finish it; "
-                              f"'mcap recover' may salvage it")
-    for m in messages:
-        if m.channel_id not in channels:
-            raise DataFormatError(f"{path}: corrupt MCAP file (a message refers to unknown channel {m.channel_id})")
-    return header, schemas, channels, messages, attachments, metadata
+                              f"after {n} messages): the writer did not finish it; "
+                              f"'palpate recover {path} -o OUT.mcap' keeps every complete chunk")
+    return header, schemas, channels, by_channel, attachments, metadata
 
 
 def _binary_stream(topic, name, enc, mtype, msgs) -> Stream:
@@ -314,7 +463,7 @@ def read_recording(path) -> SessionRecording:
         recording (names the file and the problem).
     """
     path = Path(path)
-    header, schemas, channels, messages, attachments, metadata = _read_records(path)
+    header, schemas, channels, by_channel, attachments, metadata = _read_records(path)
     meta = {m.name: dict(m.metadata) for m in metadata}
     ours = header is not None and header.profile == PROFILE
     palpate_channels = [c for c in channels.values() if c.message_encoding == BINARY_ENCODING
@@ -324,9 +473,8 @@ def read_recording(path) -> SessionRecording:
         raise DataFormatError(f"{path}: not a palpate recording (MCAP profile {prof!r}, channels "
                               f"{sorted(c.topic for c in channels.values())[:5]}); record one with 'palpate record'")
     session = meta.get("palpate", {}).get("session")
-    by_channel: dict[int, list] = {cid: [] for cid in channels}
-    for m in sorted(messages, key=lambda m: m.log_time):  # stable: arrival order within equal times
-        by_channel[m.channel_id].append(m)
+    for msgs in by_channel.values():
+        msgs.sort(key=lambda m: m.log_time)  # stable: arrival order within equal times
     streams: dict[str, Stream] = {}
     for cid, ch in channels.items():
         name = relative_name(ch.topic, session)
@@ -337,9 +485,9 @@ def read_recording(path) -> SessionRecording:
                 mtype = P.MsgType[mt] if mt else STREAM_TYPES[name]
             except KeyError:
                 raise DataFormatError(f"{path}: channel {ch.topic} has unknown message type {mt!r}") from None
-            s = _binary_stream(ch.topic, name, enc, mtype, by_channel[cid])
+            s = _binary_stream(ch.topic, name, enc, mtype, by_channel.get(cid, []))
         else:
-            s = _other_stream(ch.topic, name, enc, by_channel[cid])
+            s = _other_stream(ch.topic, name, enc, by_channel.get(cid, []))
         streams[name] = s
     atts = {a.name: bytes(a.data) for a in attachments}
     scene = None
@@ -349,3 +497,156 @@ def read_recording(path) -> SessionRecording:
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise DataFormatError(f"{path}: attachment {SCENE_ATTACHMENT} is not valid JSON ({exc})") from None
     return SessionRecording(path, session, streams, meta, atts, scene)
+
+
+# ---------------------------------------------------------------- salvaging an unfinished recording
+@dataclass
+class RecoverSummary:
+    """What :func:`recover_recording` kept.
+
+    Attributes
+    ----------
+    source, output : Path
+    messages : int
+        Messages written to ``output`` (every message of every intact chunk of ``source``).
+    chunks : int
+        Intact chunks read.
+    channels : dict of str to int
+        Messages per topic.
+    attachments, metadata : int
+        Records of each kind copied.
+    bytes_used, size : int
+        Bytes of ``source`` that were read intact, and its size (bytes).
+    complete : bool
+        ``source`` had its data-end record: nothing was lost.
+    stopped : str or None
+        Why reading stopped before the end (e.g. ``truncated at byte 123: the
+        file ends inside a record``), None when complete.
+    orphans : int
+        Messages dropped because their channel record was not in the intact part.
+    """
+
+    source: Path
+    output: Path
+    messages: int
+    chunks: int
+    channels: dict[str, int]
+    attachments: int
+    metadata: int
+    bytes_used: int
+    size: int
+    complete: bool
+    stopped: str | None
+    orphans: int = 0
+
+
+def recover_recording(source, output, *, overwrite: bool = False, compression: str = "zstd") -> RecoverSummary:
+    """Write every intact record of a damaged or unfinished MCAP file (e.g. a ``.part``) to a complete one.
+
+    The source is read with mcap's own stream reader (:func:`_iter_records`:
+    chunk CRCs validated, records bounded by :data:`MAX_RECORD_BYTES`) up to
+    its data-end record or the first record that cannot be read (the open
+    chunk of a killed recorder, a zero-filled or garbage tail); everything
+    before it — schemas, channels, the messages of every intact chunk,
+    attachments, metadata — is written with mcap's ``Writer`` to ``output``,
+    which gets a summary and indexes, so any MCAP reader opens it.  A
+    metadata record ``palpate.recovered`` says what was kept.  The output is
+    written beside its final name and renamed when complete.
+
+    Parameters
+    ----------
+    source, output : str or Path
+    overwrite : bool
+        Replace an existing ``output``.
+    compression : "zstd" | "lz4" | "none"
+        Chunk compression of ``output``.
+
+    Raises
+    ------
+    DataFormatError
+        ``source`` is missing or not an MCAP file, or holds not even a header.
+    ConfigError
+        ``output`` is ``source``, exists (without ``overwrite``), or its folder does not exist.
+    """
+    from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
+    from mcap.writer import CompressionType, Writer
+
+    source, output = Path(source), Path(output)
+    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    if compression not in comp:
+        raise ConfigError(f"compression must be one of {', '.join(comp)}, got {compression!r}")
+    if output.exists() and source.exists() and output.resolve() == source.resolve():
+        raise ConfigError(f"the output {output} is the file to recover: give another name, e.g. "
+                          f"{source.name.removesuffix('.part')}")
+    if output.is_dir():
+        raise ConfigError(f"{output} is a directory; give a file name such as session.mcap")
+    if output.exists() and not overwrite:
+        raise ConfigError(f"{output} exists: choose another output or allow overwriting (--force)")
+    if not output.parent.exists():
+        raise ConfigError(f"{output.parent} does not exist: create the folder or choose another output")
+    tmp = output.with_name(output.name + ".recovering")
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    per_topic: dict[int, int] = {}
+    topics: dict[int, str] = {}
+    chunk_ends: set[int] = set()
+    n = atts = metas = orphans = used = 0
+    stopped, complete = None, False
+    with _open_mcap(source) as fh:
+        size = os.fstat(fh.fileno()).st_size
+        try:
+            with open(tmp, "wb") as out:
+                w = None
+                try:
+                    for rec, end, in_chunk in _iter_records(fh):
+                        if isinstance(rec, (DataEnd, Footer)):
+                            complete, used = True, end
+                            break
+                        if isinstance(rec, Header):
+                            if w is None:
+                                w = Writer(out, compression=comp[compression])
+                                w.start(profile=rec.profile, library=rec.library)
+                        elif w is None:
+                            raise _BadRecord("corrupt", f"the first record is a {type(rec).__name__}, not a header", 8)
+                        elif isinstance(rec, Schema):
+                            if rec.id not in schema_ids:
+                                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                        elif isinstance(rec, Channel):
+                            if rec.id not in channel_ids:
+                                cid = w.register_channel(rec.topic, rec.message_encoding,
+                                                         schema_ids.get(rec.schema_id, 0), dict(rec.metadata))
+                                channel_ids[rec.id], topics[cid], per_topic[cid] = cid, rec.topic, 0
+                        elif isinstance(rec, Message):
+                            cid = channel_ids.get(rec.channel_id)
+                            if cid is None:
+                                orphans += 1
+                            else:
+                                w.add_message(cid, log_time=rec.log_time, data=rec.data,
+                                              publish_time=rec.publish_time, sequence=rec.sequence)
+                                per_topic[cid] += 1
+                                n += 1
+                        elif isinstance(rec, Attachment):
+                            w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+                            atts += 1
+                        elif isinstance(rec, Metadata):
+                            w.add_metadata(rec.name, dict(rec.metadata))
+                            metas += 1
+                        if in_chunk:
+                            chunk_ends.add(end)
+                        used = end
+                except _BadRecord as bad:
+                    stopped = f"{bad.kind} at byte {bad.offset}: {bad.detail}"
+                if w is None:
+                    raise DataFormatError(f"{source}: nothing to recover: {stopped or 'no header record'}")
+                w.add_metadata("palpate.recovered", {"source": str(source), "source_bytes": str(size),
+                                                     "bytes_used": str(used), "messages": str(n),
+                                                     "complete": str(complete).lower(), "stopped": stopped or ""})
+                w.finish()
+                out.flush()
+                os.fsync(out.fileno())
+            os.replace(tmp, output)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+    return RecoverSummary(source, output, n, len(chunk_ends), {topics[c]: k for c, k in per_topic.items()}, atts,
+                          metas, used, size, complete, stopped, orphans)

@@ -6,7 +6,11 @@ answers (stored as the attachment ``sim/scene.json``), polls ``slave/zones``
 at ``poll_zones`` Hz onto the pseudo-stream ``slave/zones`` (the last reply
 also as the attachment ``slave/zones.json``), and records liveliness changes
 of ``palpate/<session>/alive/*`` on the pseudo-stream ``alive``.  Zenoh
-callbacks only queue; one thread writes.
+callbacks only queue; one thread writes, and flushes the open chunk at
+least every ``chunk_seconds`` (:class:`~teleop.record.writer.RecordingWriter`),
+so a recorder killed at any moment leaves a ``.part`` that ``palpate
+recover`` completes, losing at most the samples of the last
+``chunk_seconds``.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import zenoh
 from teleop.transport import protocol as P
 from teleop.transport.query import try_ask
 from teleop.record.schema import ALIVE_STREAM, SCENE_ATTACHMENT, ZONES_ATTACHMENT, ZONES_STREAM
-from teleop.record.writer import RecordingWriter
+from teleop.record.writer import DEFAULT_CHUNK_SECONDS, RecordingWriter
 
 
 @dataclass
@@ -45,7 +49,8 @@ class RecordSummary:
 
 
 def record(conf, session: str, path, *, duration: float | None = None, stop: threading.Event | None = None,
-           poll_zones: float = 1.0, compression: str = "zstd", on_ready=None) -> RecordSummary:
+           poll_zones: float = 1.0, compression: str = "zstd", on_ready=None,
+           chunk_seconds: float = DEFAULT_CHUNK_SECONDS, fsync: bool = True) -> RecordSummary:
     """Record ``palpate/<session>/**`` to an MCAP file until ``stop`` is set or ``duration`` s have passed.
 
     Parameters
@@ -62,11 +67,15 @@ def record(conf, session: str, path, *, duration: float | None = None, stop: thr
         Rate of ``slave/zones`` queries recorded on the ``slave/zones`` channel (0: only once at the end).
     on_ready : callable, optional
         Called with the writer once the subscriptions are declared.
+    chunk_seconds : s
+        Longest wait of a sample before it is flushed to the file (the most a crash loses).
+    fsync : bool
+        fsync the file at every flush (survives a power loss too).
     """
     keys = P.Keys(session)
     stop = stop or threading.Event()
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    writer = RecordingWriter(path, session, compression=compression)
+    writer = RecordingWriter(path, session, compression=compression, chunk_seconds=chunk_seconds, fsync=fsync)
     got_scene = threading.Event()
 
     def on_sample(sample) -> None:
@@ -119,6 +128,7 @@ def record(conf, session: str, path, *, duration: float | None = None, stop: thr
                 try:
                     item = inbox.get(timeout=0.05)
                 except queue.Empty:
+                    writer.tick()  # a quiet session still gets its last samples flushed
                     continue
                 write(item)
             stop.set()

@@ -11,7 +11,16 @@ them per channel (:class:`ChannelStats`) and stores them in the
 
 The file is written as ``FILE.part`` and renamed to ``FILE`` only once it is
 complete (:meth:`RecordingWriter.close`), so a ``FILE`` is never truncated.
-No Zenoh here: :mod:`teleop.record.recorder` feeds the writer.
+
+Crash safety: chunks are closed by time as well as by size.  The open chunk
+is finished, written and (by default) fsynced at most ``chunk_seconds``
+after the previous flush (:meth:`RecordingWriter.tick`, called on every
+sample and by the recorder's idle loop), so a writer killed at any moment
+(SIGKILL, power loss with ``fsync``) leaves a ``.part`` whose every complete
+chunk holds what was written up to the last flush;
+:func:`teleop.record.reader.recover_recording` (``palpate recover``) turns
+it into a complete file.  No Zenoh here: :mod:`teleop.record.recorder`
+feeds the writer.
 """
 
 from __future__ import annotations
@@ -52,6 +61,12 @@ def _palpate_version() -> str:
         return "unknown"
 
 
+#: s: default longest wait of a sample in the open chunk (the most a crash can lose)
+DEFAULT_CHUNK_SECONDS = 0.5
+MAX_CHUNK_SECONDS = 60.0
+#: bytes (uncompressed): a chunk is finished when it grows past this, whatever its age
+DEFAULT_CHUNK_BYTES = 1024 * 1024
+
 
 @dataclass
 class ChannelStats:
@@ -86,9 +101,21 @@ class RecordingWriter:
     compression : "zstd" | "lz4" | "none"
     metadata : dict of str, optional
         Extra entries of the ``palpate`` metadata record.
+    chunk_seconds : s
+        Longest time a written sample waits in the open chunk: the chunk is
+        finished and flushed to the file at most this long after the
+        previous flush (given :meth:`tick` runs, as :meth:`add` does), so a
+        crash loses at most the samples of the last ``chunk_seconds``.
+    chunk_bytes : bytes
+        A chunk is also finished when its uncompressed size exceeds this.
+    fsync : bool
+        ``os.fsync`` after every flush, so that a power loss too keeps every
+        flushed chunk (a killed process needs only the flush).
     """
 
-    def __init__(self, path, session: str, compression: str = "zstd", metadata: dict | None = None) -> None:
+    def __init__(self, path, session: str, compression: str = "zstd", metadata: dict | None = None, *,
+                 chunk_seconds: float = DEFAULT_CHUNK_SECONDS, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+                 fsync: bool = True) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.keys = P.Keys(session)  # validates the name
@@ -97,13 +124,33 @@ class RecordingWriter:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
             raise ConfigError(f"compression must be one of {', '.join(comp)}, got {compression!r}")
+        if not (isinstance(chunk_seconds, (int, float)) and 0 < chunk_seconds <= MAX_CHUNK_SECONDS):
+            raise ConfigError(f"chunk_seconds must be in (0, {MAX_CHUNK_SECONDS:g}] s, got {chunk_seconds!r}")
+        if not (isinstance(chunk_bytes, int) and 1024 <= chunk_bytes <= 64 * 2**20):
+            raise ConfigError(f"chunk_bytes must be an integer in [1024, {64 * 2**20}], got {chunk_bytes!r}")
+        if not hasattr(Writer, "flush"):
+            from mcap.writer import __version__ as mcap_version
+
+            raise ConfigError(f"mcap {mcap_version} has no Writer.flush(), which crash-safe recording needs; "
+                              f"upgrade it (pip install -U mcap; 1.6.0 has it)")
         if self.path.is_dir():
             raise ConfigError(f"{self.path} is a directory; give a file name such as session.mcap")
         if not self.path.parent.exists():
             raise ConfigError(f"{self.path.parent} does not exist: create the folder or choose another output")
         self.part = self.path.with_name(self.path.name + ".part")
-        self._fh = open(self.part, "wb")
-        self._writer = Writer(self._fh, compression=comp[compression])
+        self.chunk_seconds = float(chunk_seconds)
+        self.fsync = bool(fsync)
+        #: flushes so far (each finishes the open chunk, if it holds a sample)
+        self.flushes = 0
+        #: time.monotonic() of the last flush, s
+        self.last_flush = time.monotonic()
+        self._unflushed = 0
+        try:
+            self._fh = open(self.part, "xb")
+        except FileExistsError:
+            raise ConfigError(f"{self.part} exists (an unfinished recording): salvage it with 'palpate recover "
+                              f"{self.part} -o OTHER.mcap' or delete it, then record again") from None
+        self._writer = Writer(self._fh, chunk_size=chunk_bytes, compression=comp[compression])
         self._writer.start(profile=PROFILE, library=f"palpate {_palpate_version()}")
         self._schemas: dict[object, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
@@ -121,9 +168,11 @@ class RecordingWriter:
             "publish_time": "binary: sender timestamp (sender's CLOCK_MONOTONIC), ns; json/raw: receive time",
             "started_monotonic_ns": str(self.started_monotonic_ns),
             "started_unix_ns": str(self.started_unix_ns),
+            "chunk_seconds": repr(self.chunk_seconds),
         }
         meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
         self._writer.add_metadata("palpate", meta)
+        self.flush()  # header and metadata are in the file before the first sample
 
     # ------------------------------------------------------------ channels
     def _schema_id(self, key) -> int:
@@ -183,6 +232,8 @@ class RecordingWriter:
                     st._last_seq = seq
         self._writer.add_message(cid, log_time=int(log_time_ns), data=bytes(data), publish_time=publish, sequence=seq)
         st.messages += 1
+        self._unflushed += 1
+        self.tick()
 
     def add_json(self, stream: str, doc, log_time_ns: int) -> None:
         """Write a JSON document on the recorder's pseudo-stream ``stream`` (e.g. ``slave/zones``)."""
@@ -190,12 +241,39 @@ class RecordingWriter:
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/json",
                        log_time_ns: int | None = None) -> None:
+        """Write an attachment (outside the chunks) and flush it to the file."""
         t = time.monotonic_ns() if log_time_ns is None else int(log_time_ns)
         self._writer.add_attachment(create_time=time.time_ns(), log_time=t, name=name, media_type=media_type,
                                     data=bytes(data))
+        self.flush()
 
     def add_metadata(self, name: str, data: dict) -> None:
+        """Write a metadata record (outside the chunks) and flush it to the file."""
         self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        self.flush()
+
+    # ------------------------------------------------------------ crash safety
+    def flush(self) -> None:
+        """Finish the open chunk (if it holds a sample), write everything to the file and fsync it."""
+        if self.closed:
+            return
+        self._writer.flush()
+        if self.fsync:
+            os.fsync(self._fh.fileno())
+        self.flushes += 1
+        self._unflushed = 0
+        self.last_flush = time.monotonic()
+
+    def tick(self, now: float | None = None) -> bool:
+        """Flush if samples have waited since a flush ``chunk_seconds`` ago or longer; True if it flushed.
+
+        ``now`` is ``time.monotonic()`` (s) when not given.  Call it at least
+        every few tens of ms when no sample arrives (the recorder does).
+        """
+        if self._unflushed and (time.monotonic() if now is None else now) - self.last_flush >= self.chunk_seconds:
+            self.flush()
+            return True
+        return False
 
     def close(self) -> Path:
         """Write the statistics and the summary, close the file and rename it to its final name."""
