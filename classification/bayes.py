@@ -44,21 +44,46 @@ Unknown tissue
     reduces to χ²_d when n is unknown or large.  An in-distribution sample is
     therefore flagged with probability ≈ α (exactly α for the full variant
     when the Gaussian model holds and the best class is the true one).
+Calibration
+    ``temperature = T`` tempers the likelihood, ``P(c | x) ∝ π_c p(x | c)^(1/T)``.
+    The naive product of eq 21 multiplies the evidence of correlated
+    features as if it were independent (k_l and k_nl of one record have a
+    within-class correlation above 0.99), so its posteriors are too
+    confident; :func:`fit_temperature` picks T ≥ 1 by minimising the
+    negative log-likelihood of out-of-fold posteriors
+    (:func:`cross_validated_log_likelihood`), and :func:`calibration_summary`
+    measures a posterior's calibration on labelled held-out samples:
+    reliability bins (:func:`calibration_curve`), the expected calibration
+    error (:func:`expected_calibration_error`), log loss and Brier score.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 import math
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-from scipy import stats
+from scipy import optimize, stats
 from scipy.special import logsumexp
 
 from device.errors import ConfigError, DataFormatError, NotFittedError
 
-__all__ = ["FullCovarianceGaussianClassifier", "GaussianBayesClassifier", "check_features"]
+__all__ = [
+    "CalibrationCurve",
+    "FullCovarianceGaussianClassifier",
+    "GaussianBayesClassifier",
+    "calibration_curve",
+    "calibration_summary",
+    "check_features",
+    "check_temperature",
+    "cross_validated_log_likelihood",
+    "expected_calibration_error",
+    "fit_temperature",
+    "stratified_folds",
+    "tempered_log_posterior",
+]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -103,16 +128,287 @@ def check_features(X, *, n_features: int | None = None, what: str = "X") -> np.n
     return A
 
 
+def check_temperature(temperature) -> float:
+    """A posterior temperature as a float; ConfigError unless finite and > 0."""
+    try:
+        T = float(temperature)
+    except (TypeError, ValueError):
+        raise ConfigError(f"temperature must be a number > 0, got {temperature!r}") from None
+    if not (math.isfinite(T) and T > 0.0):
+        raise ConfigError(f"temperature must be a finite number > 0, got {temperature!r}")
+    return T
+
+
+def tempered_log_posterior(log_likelihood, log_prior, temperature: float = 1.0) -> np.ndarray:
+    """``log P(c | x)`` with ``P(c | x) ∝ π_c p(x | c)^(1/T)``.
+
+    Parameters
+    ----------
+    log_likelihood : array_like, shape (n, k)
+        ``log p(x | c)`` per sample and class.
+    log_prior : array_like, shape (k,)
+        ``log π_c``.
+    temperature : float > 0
+
+    Returns
+    -------
+    ndarray, shape (n, k)
+        Normalised log posteriors.
+    """
+    T = check_temperature(temperature)
+    jll = np.asarray(log_likelihood, float) / T + np.asarray(log_prior, float)[None, :]
+    return jll - logsumexp(jll, axis=1, keepdims=True)
+
+
+def stratified_folds(y, k: int, seed: int = 0) -> np.ndarray:
+    """Fold index (0..k−1) of each sample, stratified by class and seeded.
+
+    Each class's samples are shuffled (``default_rng(seed)``) and dealt
+    round-robin, so every fold holds ⌊n_c/k⌋ or ⌈n_c/k⌉ of each class.
+
+    Raises
+    ------
+    ConfigError
+        ``k`` not an integer ≥ 2.
+    """
+    y = np.asarray(y)
+    if int(k) != k or k < 2:
+        raise ConfigError(f"folds must be an integer >= 2, got {k!r}")
+    rng = np.random.default_rng(seed)
+    out = np.empty(y.size, int)
+    offset = 0
+    for c in np.unique(y):
+        idx = rng.permutation(np.flatnonzero(y == c))
+        out[idx] = (np.arange(idx.size) + offset) % int(k)
+        offset += idx.size
+    return out
+
+
+def cross_validated_log_likelihood(make, X, y, fold_of) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Out-of-fold class log-likelihoods: for each fold, fit ``make()`` on the others.
+
+    Parameters
+    ----------
+    make : callable
+        Returns a fresh unfitted classifier (its temperature is ignored here).
+    X : array_like, shape (n, d)
+    y : array_like, shape (n,)
+    fold_of : array_like of int, shape (n,)
+        Fold of each sample (``arange(n)``: leave-one-out).
+
+    Returns
+    -------
+    log_likelihood : ndarray, shape (n, k)
+        ``log p(x_i | c)`` from the classifier that did not see sample i.
+    log_prior : ndarray, shape (k,)
+        The classifiers' log priors (those of the last fold; equal by default).
+    classes : ndarray, shape (k,)
+        Column order (sorted labels).
+
+    Raises
+    ------
+    DataFormatError
+        A fold leaves a class with too few samples to fit (from ``fit``) or
+        with none at all.
+    """
+    X = check_features(X)
+    y = np.asarray(y)
+    fold_of = np.asarray(fold_of)
+    classes = np.unique(y)
+    ll = np.empty((y.size, classes.size))
+    log_prior = np.zeros(classes.size)
+    for f in np.unique(fold_of):
+        te = fold_of == f
+        clf = make().fit(X[~te], y[~te])
+        if clf.classes_.size != classes.size:
+            raise DataFormatError(f"fold {f} leaves no training sample of some class")
+        ll[te] = clf.log_likelihood(X[te])
+        log_prior = np.log(clf.class_prior_)
+    return ll, log_prior, classes
+
+
+def _class_index(y_true, classes) -> np.ndarray:
+    index = {c: i for i, c in enumerate(np.asarray(classes).tolist())}
+    try:
+        return np.array([index[c] for c in np.asarray(y_true).tolist()], int)
+    except KeyError as exc:
+        raise DataFormatError(f"label {exc.args[0]!r} is not one of the classes {list(index)}") from None
+
+
+def fit_temperature(log_likelihood, y_true, classes, log_prior=None, *,
+                    bounds: tuple[float, float] = (1.0, 100.0)) -> float:
+    """Posterior temperature minimising the negative log-likelihood of held-out labels.
+
+    Minimises ``−Σ_i log P_T(y_i | x_i)`` over T in ``bounds``, with
+    ``P_T(c | x) ∝ π_c p(x | c)^(1/T)`` (temperature scaling, Guo et al.
+    2017, applied to a generative classifier's likelihoods).  The loss is
+    convex in 1/T, so the bounded scalar search finds the global minimum.
+
+    Parameters
+    ----------
+    log_likelihood : array_like, shape (n, k)
+        Out-of-sample ``log p(x_i | c)`` (e.g. :func:`cross_validated_log_likelihood`).
+    y_true : array_like, shape (n,)
+        True labels.
+    classes : array_like, shape (k,)
+        Labels of the columns.
+    log_prior : array_like, shape (k,), optional
+        Default: equal priors.
+    bounds : (float, float)
+        Range of T.  The lower bound 1 (default) only ever softens: on
+        separable held-out samples the loss keeps falling as T → 0, and a
+        sharpened posterior would be over-confident on the next sample.
+
+    Returns
+    -------
+    float
+    """
+    ll = np.asarray(log_likelihood, float)
+    if ll.ndim != 2 or ll.shape[0] == 0 or not np.all(np.isfinite(ll)):
+        raise DataFormatError(f"log_likelihood must be a finite (n, k) array, got shape {ll.shape}")
+    idx = _class_index(y_true, classes)
+    if idx.size != ll.shape[0]:
+        raise DataFormatError(f"{idx.size} labels for {ll.shape[0]} rows of log-likelihoods")
+    lp = np.full(ll.shape[1], -math.log(ll.shape[1])) if log_prior is None else np.asarray(log_prior, float)
+    lo, hi = (check_temperature(b) for b in bounds)
+    if not lo <= hi:
+        raise ConfigError(f"temperature bounds must be increasing, got {bounds!r}")
+    if lo == hi:
+        return lo
+    rows = np.arange(idx.size)
+
+    def nll(beta):  # β = 1/T
+        jll = beta * ll + lp[None, :]
+        return float(np.mean(logsumexp(jll, axis=1) - jll[rows, idx]))
+
+    res = optimize.minimize_scalar(nll, bounds=(1.0 / hi, 1.0 / lo), method="bounded",
+                                   options={"xatol": 1e-6})
+    # the bounded search never evaluates the ends exactly: keep an end when it is no worse
+    best = min((1.0 / hi, 1.0 / lo, float(res.x)), key=nll)
+    return float(1.0 / best)
+
+
+@dataclass(frozen=True)
+class CalibrationCurve:
+    """Reliability diagram data: top-class confidence against accuracy, per bin.
+
+    Attributes
+    ----------
+    edges : ndarray, shape (b + 1,)
+        Bin edges on [0, 1] (equal width).
+    count : ndarray of int, shape (b,)
+        Samples per bin.
+    confidence : ndarray, shape (b,)
+        Mean top-class probability in each bin (NaN for an empty bin).
+    accuracy : ndarray, shape (b,)
+        Fraction of those samples whose top class is right (NaN when empty).
+    """
+
+    edges: np.ndarray
+    count: np.ndarray
+    confidence: np.ndarray
+    accuracy: np.ndarray
+
+    @property
+    def ece(self) -> float:
+        """Expected calibration error ``Σ_b (n_b/n) |acc_b − conf_b|``."""
+        n = self.count.sum()
+        used = self.count > 0
+        return float(np.sum(self.count[used] / n * np.abs(self.accuracy[used] - self.confidence[used])))
+
+
+def _proba_and_index(y_true, proba, classes):
+    P = np.asarray(proba, float)
+    if P.ndim != 2 or P.shape[0] == 0 or P.shape[1] != len(classes):
+        raise DataFormatError(f"proba must have shape (n, {len(classes)}), got {P.shape}")
+    if not np.all(np.isfinite(P)) or np.any(P < 0):
+        raise DataFormatError("proba contains negative or non-finite values")
+    idx = _class_index(y_true, classes)
+    if idx.size != P.shape[0]:
+        raise DataFormatError(f"{idx.size} labels for {P.shape[0]} rows of probabilities")
+    return P, idx
+
+
+def calibration_curve(y_true, proba, classes, *, n_bins: int = 10) -> CalibrationCurve:
+    """Top-label reliability bins of posterior probabilities.
+
+    Parameters
+    ----------
+    y_true : array_like, shape (n,)
+        True labels.
+    proba : array_like, shape (n, k)
+        Posteriors, columns in ``classes`` order.
+    classes : array_like, shape (k,)
+    n_bins : int
+        Equal-width bins on [0, 1]; a confidence of exactly 1 falls in the last.
+
+    Returns
+    -------
+    CalibrationCurve
+    """
+    if int(n_bins) != n_bins or n_bins < 1:
+        raise ConfigError(f"n_bins must be an integer >= 1, got {n_bins!r}")
+    P, idx = _proba_and_index(y_true, proba, classes)
+    conf = P.max(axis=1)
+    correct = (np.argmax(P, axis=1) == idx).astype(float)
+    edges = np.linspace(0.0, 1.0, int(n_bins) + 1)
+    b = np.minimum(np.floor(conf * int(n_bins)).astype(int), int(n_bins) - 1)  # bin i holds [i/b, (i+1)/b)
+    count = np.bincount(b, minlength=int(n_bins))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_conf = np.bincount(b, conf, int(n_bins)) / count
+        acc = np.bincount(b, correct, int(n_bins)) / count
+    return CalibrationCurve(edges, count, np.where(count > 0, mean_conf, np.nan), np.where(count > 0, acc, np.nan))
+
+
+def expected_calibration_error(y_true, proba, classes, *, n_bins: int = 10) -> float:
+    """Top-label expected calibration error, ``Σ_b (n_b/n) |acc_b − conf_b|`` (0 = calibrated).
+
+    Parameters as for :func:`calibration_curve`.
+    """
+    return calibration_curve(y_true, proba, classes, n_bins=n_bins).ece
+
+
+def calibration_summary(y_true, proba, classes, *, n_bins: int = 10) -> dict[str, Any]:
+    """Calibration and accuracy of posteriors on labelled samples (JSON-ready).
+
+    Returns
+    -------
+    dict
+        ``n``, ``accuracy`` (top class right), ``mean_confidence`` (mean top
+        probability), ``ece`` (:func:`expected_calibration_error`),
+        ``log_loss`` (mean −ln P(true class), probabilities floored at 1e-300),
+        ``brier`` (mean Σ_c (P_c − 1[c = true])²) and ``bins``
+        (``edges``, ``count``, ``confidence``, ``accuracy``; None for empty bins).
+    """
+    P, idx = _proba_and_index(y_true, proba, classes)
+    curve = calibration_curve(y_true, P, classes, n_bins=n_bins)
+    rows = np.arange(idx.size)
+    onehot = np.zeros_like(P)
+    onehot[rows, idx] = 1.0
+    nan_none = lambda a: [None if not np.isfinite(v) else float(v) for v in a]  # noqa: E731
+    return {
+        "n": int(idx.size),
+        "accuracy": float(np.mean(np.argmax(P, axis=1) == idx)),
+        "mean_confidence": float(np.mean(P.max(axis=1))),
+        "ece": curve.ece,
+        "log_loss": float(np.mean(-np.log(np.maximum(P[rows, idx], 1e-300)))),
+        "brier": float(np.mean(np.sum((P - onehot) ** 2, axis=1))),
+        "bins": {"edges": curve.edges.tolist(), "count": curve.count.tolist(),
+                 "confidence": nan_none(curve.confidence), "accuracy": nan_none(curve.accuracy)},
+    }
+
+
 class _GaussianClassifierBase(ABC):
     """Shared machinery: statistics → log-likelihood → posterior → label."""
 
     _kind = "base"
 
     def __init__(self, *, priors=None, unknown_threshold: float | None = None,
-                 unknown_label: Any = "unknown"):
+                 unknown_label: Any = "unknown", temperature: float = 1.0):
         self.priors = priors
         self.unknown_threshold = unknown_threshold
         self.unknown_label = unknown_label
+        self.temperature = temperature
 
     # -- fitting ------------------------------------------------------------
     def fit(self, X, y, feature_names: Sequence[str] | None = None):
@@ -208,6 +504,7 @@ class _GaussianClassifierBase(ABC):
         variances = np.einsum("kii->ki", covs)
         if np.any(variances < 0):
             raise DataFormatError("negative variance in the class statistics")
+        check_temperature(self.temperature)
         if self.unknown_threshold is not None:
             a = float(self.unknown_threshold)
             if not 0.0 < a < 1.0:
@@ -277,9 +574,12 @@ class _GaussianClassifierBase(ABC):
         return -0.5 * (D2 + logdet[None, :] + self.n_features_in_ * _LOG_2PI)
 
     def predict_log_proba(self, X) -> np.ndarray:
-        """Log posterior ``log P(c | x)``, shape (n, k), columns in ``classes_`` order."""
-        jll = self.log_likelihood(X) + np.log(self.class_prior_)[None, :]
-        return jll - logsumexp(jll, axis=1, keepdims=True)
+        """Log posterior ``log P(c | x)``, shape (n, k), columns in ``classes_`` order.
+
+        With ``temperature`` T the likelihood is tempered,
+        ``P(c | x) ∝ π_c p(x | c)^(1/T)`` (T = 1: eqs 19–21 as they stand).
+        """
+        return tempered_log_posterior(self.log_likelihood(X), np.log(self.class_prior_), self.temperature)
 
     def predict_proba(self, X) -> np.ndarray:
         """Posterior ``P(c | x)``, shape (n, k)."""
@@ -332,7 +632,9 @@ class _GaussianClassifierBase(ABC):
 
     def __repr__(self) -> str:
         fitted = f", classes={len(self.classes_)}" if hasattr(self, "classes_") else ""
-        return f"{type(self).__name__}(priors={self.priors!r}, unknown_threshold={self.unknown_threshold!r}{fitted})"
+        temp = f", temperature={self.temperature!r}" if self.temperature != 1.0 else ""
+        return (f"{type(self).__name__}(priors={self.priors!r}, unknown_threshold={self.unknown_threshold!r}"
+                f"{temp}{fitted})")
 
 
 class GaussianBayesClassifier(_GaussianClassifierBase):
@@ -348,6 +650,11 @@ class GaussianBayesClassifier(_GaussianClassifierBase):
         Novelty p-value below which :meth:`predict` returns ``unknown_label``.
     unknown_label : object
         Label for unknown tissue (default ``"unknown"``).
+    temperature : float > 0
+        Posterior temperature T, ``P(c | x) ∝ π_c p(x | c)^(1/T)`` (default 1:
+        eq 21 as it stands).  T > 1 softens an over-confident posterior (see
+        :func:`fit_temperature`); the predicted class, with equal priors, and
+        the novelty p-value do not depend on it.
 
     Attributes
     ----------
@@ -366,8 +673,10 @@ class GaussianBayesClassifier(_GaussianClassifierBase):
     _kind = "naive"
 
     def __init__(self, *, priors=None, var_smoothing: float = 1e-9,
-                 unknown_threshold: float | None = None, unknown_label: Any = "unknown"):
-        super().__init__(priors=priors, unknown_threshold=unknown_threshold, unknown_label=unknown_label)
+                 unknown_threshold: float | None = None, unknown_label: Any = "unknown",
+                 temperature: float = 1.0):
+        super().__init__(priors=priors, unknown_threshold=unknown_threshold, unknown_label=unknown_label,
+                         temperature=temperature)
         self.var_smoothing = var_smoothing
 
     def _fit_densities(self, covs):
@@ -392,7 +701,7 @@ class FullCovarianceGaussianClassifier(_GaussianClassifierBase):
 
     Parameters
     ----------
-    priors, unknown_threshold, unknown_label
+    priors, unknown_threshold, unknown_label, temperature
         As for :class:`GaussianBayesClassifier`.
     shrinkage : float in [0, 1]
         Weight moved from the sample covariance to its diagonal (0 = full
@@ -415,8 +724,10 @@ class FullCovarianceGaussianClassifier(_GaussianClassifierBase):
     _kind = "full"
 
     def __init__(self, *, priors=None, shrinkage: float = 0.0, reg_covar: float = 1e-9,
-                 unknown_threshold: float | None = None, unknown_label: Any = "unknown"):
-        super().__init__(priors=priors, unknown_threshold=unknown_threshold, unknown_label=unknown_label)
+                 unknown_threshold: float | None = None, unknown_label: Any = "unknown",
+                 temperature: float = 1.0):
+        super().__init__(priors=priors, unknown_threshold=unknown_threshold, unknown_label=unknown_label,
+                         temperature=temperature)
         self.shrinkage = shrinkage
         self.reg_covar = reg_covar
 

@@ -8,6 +8,13 @@ where the numbers came from.  It saves to a versioned JSON file
 (:data:`SCHEMA_VERSION`; see docs/classification.md for the schema) and turns
 into a fitted classifier with :meth:`TissueLibrary.to_classifier`.
 
+A library built from samples also carries its classifiers' posterior
+temperatures (:class:`Calibration`), fitted by cross-validation on its own
+trials (:meth:`TissueLibrary.from_samples`) or on labelled held-out
+estimates (:meth:`TissueLibrary.calibrate`), so that the class probabilities
+of :meth:`~TissueLibrary.to_classifier` mean what they say when classes
+overlap (docs/classification.md, "Calibrated probabilities").
+
 Units are explicit strings of the form ``"<N or N·s>/<m or mm>[^e]"``.
 :func:`unit_factor` converts between metre and millimetre forms, so a library
 built from the paper's per-millimetre tables can classify SI estimates
@@ -17,6 +24,7 @@ built from the paper's per-millimetre tables can classify SI estimates
 from __future__ import annotations
 
 import datetime as _dt
+import itertools
 import json
 import re
 from dataclasses import asdict, dataclass, field
@@ -28,10 +36,21 @@ import numpy as np
 from device.errors import ConfigError, DataFormatError
 from device.tissue.materials import PAPER_SILICONES, PAPER_TABLE1, PAPER_TABLE2
 
-from classification.bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier, check_features
+from classification.bayes import (
+    FullCovarianceGaussianClassifier,
+    GaussianBayesClassifier,
+    calibration_summary,
+    check_features,
+    check_temperature,
+    cross_validated_log_likelihood,
+    fit_temperature,
+    stratified_folds,
+    tempered_log_posterior,
+)
 
 __all__ = [
     "SCHEMA_VERSION",
+    "Calibration",
     "Provenance",
     "TissueClass",
     "TissueLibrary",
@@ -45,6 +64,11 @@ SCHEMA_VERSION = 1
 _TYPE_TAG = "palpate.tissue_library"
 
 _PAPER_FEATURES = ("k_l", "b_l", "k_nl", "b_nl")
+_KINDS = ("naive", "full")
+#: Folds of the cross-validation that calibrates a library built from samples (fewer when a class is smaller).
+CALIBRATION_FOLDS = 10
+#: A library of at most this many features calibrates every feature subset; a larger one its singles and all.
+_ALL_SUBSETS_UP_TO = 5
 _PAPER_UNITS_MM = ("N/mm", "N·s/mm", "N/mm^3", "N·s/mm")
 
 
@@ -110,6 +134,60 @@ class Provenance:
     notes: str = ""
 
 
+@dataclass(frozen=True)
+class Calibration:
+    """Posterior temperature of one classifier of a library over one set of features.
+
+    ``to_classifier(kind, features)`` uses ``temperature`` T:
+    ``P(c | x) ∝ π_c p(x | c)^(1/T)`` (:func:`classification.bayes.fit_temperature`).
+
+    Attributes
+    ----------
+    kind : {"naive", "full"}
+    features : tuple of str
+        The classifier's features (the match ignores their order).
+    temperature : float
+        T ≥ 1 when fitted here.
+    n_samples : int
+        Held-out samples it was fitted on.
+    method : str
+        How (e.g. ``"10-fold cross-validation of the training trials"``).
+    ece_before, ece_after : float or None
+        Expected calibration error (10 bins) of those held-out posteriors at T = 1 and at T.
+    log_loss_before, log_loss_after : float or None
+        Their mean −ln P(true class) at T = 1 and at T.
+    """
+
+    kind: str
+    features: tuple[str, ...]
+    temperature: float
+    n_samples: int = 0
+    method: str = ""
+    ece_before: float | None = None
+    ece_after: float | None = None
+    log_loss_before: float | None = None
+    log_loss_after: float | None = None
+
+    def matches(self, kind: str, features: Sequence[str]) -> bool:
+        """True when this calibration is the one of ``kind`` over ``features`` (any order)."""
+        return self.kind == kind and set(self.features) == set(features) and len(self.features) == len(features)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "features": list(self.features), "temperature": self.temperature,
+                "n_samples": self.n_samples, "method": self.method, "ece_before": self.ece_before,
+                "ece_after": self.ece_after, "log_loss_before": self.log_loss_before,
+                "log_loss_after": self.log_loss_after}
+
+
+def _fit_calibration(ll, log_prior, classes, y, kind, features, method) -> Calibration:
+    """A :class:`Calibration` from held-out log-likelihoods (n, k) and their labels."""
+    T = fit_temperature(ll, y, classes, log_prior)
+    before = calibration_summary(y, np.exp(tempered_log_posterior(ll, log_prior, 1.0)), classes)
+    after = calibration_summary(y, np.exp(tempered_log_posterior(ll, log_prior, T)), classes)
+    return Calibration(kind, tuple(features), T, len(y), method, before["ece"], after["ece"],
+                       before["log_loss"], after["log_loss"])
+
+
 @dataclass(frozen=True, eq=False)
 class TissueClass:
     """Statistics of one tissue class over its training trials.
@@ -140,10 +218,13 @@ class TissueLibrary:
     feature_units : sequence of str, length d, optional
         Unit of each feature (``""`` when unknown).
     provenance : Provenance, optional
+    calibrations : sequence of Calibration, optional
+        Posterior temperatures of its classifiers (at most one per kind and feature set).
     """
 
     def __init__(self, feature_names: Sequence[str], classes: Sequence[TissueClass],
-                 feature_units: Sequence[str] | None = None, provenance: Provenance | None = None):
+                 feature_units: Sequence[str] | None = None, provenance: Provenance | None = None,
+                 calibrations: Sequence[Calibration] = ()):
         self.feature_names = tuple(str(n) for n in feature_names)
         d = len(self.feature_names)
         if d == 0 or len(set(self.feature_names)) != d:
@@ -177,6 +258,22 @@ class TissueLibrary:
                 raise DataFormatError(f"class {c.name!r}: n_trials must be >= 1, got {c.n_trials!r}")
             checked.append(TissueClass(str(c.name), mean, std, cov, n))
         self.classes = tuple(checked)
+        cals: list[Calibration] = []
+        for cal in calibrations:
+            if cal.kind not in _KINDS:
+                raise DataFormatError(f"calibration kind must be one of {list(_KINDS)}, got {cal.kind!r}")
+            unknown = [f for f in cal.features if f not in self.feature_names]
+            if not cal.features or unknown or len(set(cal.features)) != len(cal.features):
+                raise DataFormatError(f"calibration of {cal.kind!r} names features {list(cal.features)};"
+                                      f" the library has {list(self.feature_names)}")
+            try:
+                check_temperature(cal.temperature)
+            except ConfigError as exc:
+                raise DataFormatError(f"calibration of {cal.kind!r} over {list(cal.features)}: {exc}") from None
+            if any(c.matches(cal.kind, cal.features) for c in cals):
+                raise DataFormatError(f"two calibrations of {cal.kind!r} over {sorted(cal.features)}")
+            cals.append(cal)
+        self.calibrations = tuple(cals)
 
     # -- access -----------------------------------------------------------------
     @property
@@ -196,6 +293,52 @@ class TissueLibrary:
         return (f"TissueLibrary(features={list(self.feature_names)}, classes={list(self.class_names)},"
                 f" source={self.provenance.source!r})")
 
+    def calibration_for(self, kind: str, features: Sequence[str] | None = None) -> Calibration | None:
+        """The calibration of classifier ``kind`` over ``features`` (default all), or None."""
+        feats = [self.feature_names[i] for i in self._feature_index(features)]
+        for cal in self.calibrations:
+            if cal.matches(kind, feats):
+                return cal
+        return None
+
+    def with_calibration(self, calibration: Calibration) -> "TissueLibrary":
+        """This library with ``calibration`` added, replacing one of the same kind and features."""
+        keep = [c for c in self.calibrations if not c.matches(calibration.kind, calibration.features)]
+        return TissueLibrary(self.feature_names, self.classes, self.feature_units, self.provenance,
+                             keep + [calibration])
+
+    def calibrate(self, X, y, kind: str = "naive", features: Sequence[str] | None = None,
+                  method: str = "held-out labelled estimates") -> "TissueLibrary":
+        """Fit the posterior temperature of one classifier on labelled held-out estimates.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, len(features))
+            Estimates the library was not built from, in library units,
+            columns in ``features`` order.
+        y : array_like, shape (n,)
+            Their true classes (library class names).
+        kind : {"naive", "full"}
+        features : sequence of str, optional
+            Default all library features.
+        method : str
+            Recorded in the calibration (where X comes from).
+
+        Returns
+        -------
+        TissueLibrary
+            A copy with that calibration (:meth:`with_calibration`).
+        """
+        feats = [self.feature_names[i] for i in self._feature_index(features)]
+        clf = self.to_classifier(kind, feats, temperature=1.0)
+        X = check_features(X, n_features=len(feats))
+        y = np.asarray(y)
+        if y.shape != (X.shape[0],):
+            raise DataFormatError(f"labels and rows differ: X has {X.shape[0]} row(s), y has shape {y.shape}")
+        ll = clf.log_likelihood(X)
+        return self.with_calibration(
+            _fit_calibration(ll, np.log(clf.class_prior_), clf.classes_, y, kind, feats, method))
+
     def _feature_index(self, features: Sequence[str] | None) -> list[int]:
         if features is None:
             return list(range(len(self.feature_names)))
@@ -213,12 +356,14 @@ class TissueLibrary:
     def subset(self, features: Sequence[str]) -> "TissueLibrary":
         """Library restricted to ``features`` (in that order)."""
         idx = self._feature_index(features)
+        names = [self.feature_names[i] for i in idx]
         return TissueLibrary(
-            [self.feature_names[i] for i in idx],
+            names,
             [TissueClass(c.name, c.mean[idx], c.std[idx],
                          None if c.covariance is None else c.covariance[np.ix_(idx, idx)], c.n_trials)
              for c in self.classes],
-            [self.feature_units[i] for i in idx], self.provenance)
+            [self.feature_units[i] for i in idx], self.provenance,
+            [cal for cal in self.calibrations if set(cal.features) <= set(names)])
 
     def to_units(self, units: Sequence[str] | str) -> "TissueLibrary":
         """Library with features converted to ``units``.
@@ -242,7 +387,7 @@ class TissueLibrary:
             [TissueClass(c.name, c.mean * a, c.std * a,
                          None if c.covariance is None else c.covariance * np.outer(a, a), c.n_trials)
              for c in self.classes],
-            units, self.provenance)
+            units, self.provenance, self.calibrations)  # a temperature does not depend on units
 
     def features_from(self, results, features: Sequence[str] | None = None) -> np.ndarray:
         """Feature vector of one trial from identification results, in library units.
@@ -277,8 +422,8 @@ class TissueLibrary:
     # -- construction ---------------------------------------------------------------
     @classmethod
     def from_samples(cls, X, y, feature_names: Sequence[str], provenance: Provenance | None = None,
-                     feature_units: Sequence[str] | None = None) -> "TissueLibrary":
-        """Per-class statistics of labelled samples.
+                     feature_units: Sequence[str] | None = None, calibrate: bool = True) -> "TissueLibrary":
+        """Per-class statistics of labelled samples, and their classifiers' calibration.
 
         Parameters
         ----------
@@ -289,6 +434,14 @@ class TissueLibrary:
         feature_names : sequence of str, length d
         provenance : Provenance, optional
         feature_units : sequence of str, optional
+        calibrate : bool
+            Fit the posterior temperature of the naive and the full classifier
+            over every feature subset (a library of more than five features:
+            each feature alone and all of them) by stratified
+            :data:`CALIBRATION_FOLDS`-fold cross-validation of these samples
+            (fewer folds when a class has fewer trials; seed 0).  A classifier
+            that a fold cannot fit (too few trials per class) is left
+            uncalibrated (T = 1).
 
         Notes
         -----
@@ -307,7 +460,8 @@ class TissueLibrary:
                 raise DataFormatError(f"class {c!r} has 1 trial; at least 2 are needed for its spread")
             cov = np.atleast_2d(np.cov(Xc, rowvar=False, ddof=1))
             classes.append(TissueClass(str(c), Xc.mean(axis=0), np.sqrt(np.diag(cov)), cov, Xc.shape[0]))
-        return cls(feature_names, classes, feature_units, provenance)
+        cals = _cross_validated_calibrations(X, y.astype(str), list(feature_names)) if calibrate else []
+        return cls(feature_names, classes, feature_units, provenance, cals)
 
     @classmethod
     def from_table(cls, means: Mapping[str, Sequence[float]], stds: Mapping[str, Sequence[float]],
@@ -347,6 +501,8 @@ class TissueLibrary:
             Features to use, in order (default all).
         **params
             Classifier parameters (priors, unknown_threshold, shrinkage, …).
+            ``temperature`` defaults to the library's calibration of this
+            kind over these features (:meth:`calibration_for`), 1 without one.
 
         Raises
         ------
@@ -354,6 +510,9 @@ class TissueLibrary:
             Unknown kind or feature; ``"full"`` on a library without covariances.
         """
         lib = self.subset(features) if features is not None else self
+        if "temperature" not in params:
+            cal = lib.calibration_for(kind) if kind in _KINDS else None
+            params["temperature"] = cal.temperature if cal is not None else 1.0
         if kind == "naive":
             klass = GaussianBayesClassifier
             cov = np.array([c.std**2 for c in lib.classes])
@@ -386,6 +545,7 @@ class TissueLibrary:
                  "covariance": None if c.covariance is None else c.covariance.tolist()}
                 for c in self.classes
             ],
+            "calibration": [cal.to_dict() for cal in self.calibrations],
         }
 
     @classmethod
@@ -434,9 +594,37 @@ class TissueLibrary:
             if n is not None and (not isinstance(n, int) or isinstance(n, bool)):
                 raise bad(f"{where}.n_trials must be an integer or null, got {n!r}")
             classes.append(TissueClass(str(c["name"]), mean, std, cov, n))
+        cal_rows = data.get("calibration") or []
+        if not isinstance(cal_rows, list):
+            raise bad("'calibration' must be a list")
+        cals = []
+        fields_ = set(Calibration.__dataclass_fields__)
+        for i, row in enumerate(cal_rows):
+            where = f"calibration[{i}]"
+            if not isinstance(row, Mapping) or not {"kind", "features", "temperature"} <= set(row):
+                raise bad(f"{where} needs 'kind', 'features' and 'temperature'")
+            extra = set(row) - fields_
+            if extra:
+                raise bad(f"{where} has unknown field(s) {sorted(extra)}")
+            if not isinstance(row["features"], list) or not all(isinstance(f, str) for f in row["features"]):
+                raise bad(f"{where}.features must be a list of feature names")
+            t = row["temperature"]
+            if isinstance(t, bool) or not isinstance(t, (int, float)):
+                raise bad(f"{where}.temperature must be a number, got {t!r}")
+            opt = {}
+            for k in ("ece_before", "ece_after", "log_loss_before", "log_loss_after"):
+                v = row.get(k)
+                if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                    raise bad(f"{where}.{k} must be a number or null, got {v!r}")
+                opt[k] = None if v is None else float(v)
+            n_s = row.get("n_samples", 0)
+            if isinstance(n_s, bool) or not isinstance(n_s, int):
+                raise bad(f"{where}.n_samples must be an integer, got {n_s!r}")
+            cals.append(Calibration(str(row["kind"]), tuple(row["features"]), float(t), n_s,
+                                    str(row.get("method") or ""), **opt))
         try:
             return cls(data["feature_names"], classes, data.get("feature_units"),
-                       Provenance(**{k: str(prov.get(k) or "") for k in known}))
+                       Provenance(**{k: str(prov.get(k) or "") for k in known}), cals)
         except DataFormatError as exc:
             raise bad(str(exc)) from None
 
@@ -466,6 +654,36 @@ class TissueLibrary:
         except json.JSONDecodeError as exc:
             raise DataFormatError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
         return cls.from_dict(data, source=str(path))
+
+
+def _calibration_subsets(names: Sequence[str]) -> list[tuple[str, ...]]:
+    d = len(names)
+    if d <= _ALL_SUBSETS_UP_TO:
+        return [s for r in range(1, d + 1) for s in itertools.combinations(names, r)]
+    return [(n,) for n in names] + [tuple(names)]
+
+
+def _cross_validated_calibrations(X: np.ndarray, y: np.ndarray, names: list[str]) -> list[Calibration]:
+    """Calibrations of both kinds over the feature subsets, by stratified cross-validation of (X, y)."""
+    counts = np.unique(y, return_counts=True)[1]
+    if counts.size < 2 or counts.min() < 3:  # a fold must leave ≥ 2 trials of every class to fit on
+        return []
+    k = int(min(CALIBRATION_FOLDS, counts.min()))
+    fold_of = stratified_folds(y, k, seed=0)
+    method = f"{k}-fold cross-validation of the training trials (stratified, seed 0)"
+    makers = {"naive": GaussianBayesClassifier, "full": FullCovarianceGaussianClassifier}
+    out = []
+    for feats in _calibration_subsets(names):
+        cols = [names.index(f) for f in feats]
+        for kind in _KINDS:
+            try:
+                ll, lp, classes = cross_validated_log_likelihood(makers[kind], X[:, cols], y, fold_of)
+            except DataFormatError:
+                continue   # a fold cannot fit this classifier (e.g. a full covariance from ≤ d trials)
+            if not np.all(np.isfinite(ll)):
+                continue
+            out.append(_fit_calibration(ll, lp, classes, y, kind, feats, method))
+    return out
 
 
 def paper_library(units: str = "SI", features: Iterable[str] | None = None) -> TissueLibrary:

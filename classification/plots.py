@@ -13,7 +13,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["plot_confusion_matrix", "plot_parameter_distributions", "plot_parameter_scatter"]
+__all__ = ["plot_confusion_matrix", "plot_parameter_distributions", "plot_parameter_scatter", "plot_reliability_diagram"]
 
 
 def _figure(w: float, h: float):
@@ -180,4 +180,55 @@ def plot_parameter_scatter(X, labels, path, *, feature_names: Sequence[str] = ("
         ax.set_xscale("log")
         ax.set_yscale("log")
     ax.legend(fontsize=7, ncol=2 if len(classes) > 8 else 1)
+    return _save(fig, path)
+
+
+def plot_reliability_diagram(curves: Mapping[str, object], path, *, title: str | None = None) -> Path:
+    """Reliability diagram: accuracy against top-class confidence, one line per curve.
+
+    Parameters
+    ----------
+    curves : mapping label -> CalibrationCurve
+        :func:`classification.bayes.calibration_curve` results (e.g. before
+        and after calibration); the label gets the curve's ECE appended.
+    path : str or Path
+    title : str, optional
+
+    Returns
+    -------
+    Path
+
+    Notes
+    -----
+    The upper panel plots each non-empty bin's accuracy at its mean
+    confidence (marker area ∝ count) against the diagonal of perfect
+    calibration; the lower one the fraction of samples per bin.
+    """
+    if not curves:
+        raise ValueError("no calibration curves to plot")
+    fig = _figure(6.0, 6.4)
+    gs = fig.add_gridspec(2, 1, height_ratios=(3, 1), hspace=0.08)
+    ax = fig.add_subplot(gs[0])
+    axh = fig.add_subplot(gs[1], sharex=ax)
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="perfect calibration")
+    cols = _colors(len(curves))
+    n_curves = len(curves)
+    for i, ((label, c), col) in enumerate(zip(curves.items(), cols)):
+        used = np.asarray(c.count) > 0
+        n = max(int(np.sum(c.count)), 1)
+        conf, acc = np.asarray(c.confidence)[used], np.asarray(c.accuracy)[used]
+        ax.plot(conf, acc, "-", color=col, lw=1.2, label=f"{label} (ECE {c.ece:.3f})")
+        ax.scatter(conf, acc, s=12 + 400 * np.asarray(c.count)[used] / n, color=col, alpha=0.7, zorder=3)
+        edges = np.asarray(c.edges)
+        width = np.diff(edges) / (n_curves + 0.5)
+        axh.bar(edges[:-1] + (i + 0.25) * width, np.asarray(c.count) / n, width=width, align="edge", color=col)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_ylabel("accuracy of the top class")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.tick_params(labelbottom=False)
+    axh.set_xlabel("top-class probability (confidence)")
+    axh.set_ylabel("fraction")
+    if title:
+        ax.set_title(title)
     return _save(fig, path)

@@ -6,7 +6,8 @@ whether their mechanical parameters differ.  The rule (docs/classification.md):
 
 With a library (or a fitted classifier) — method ``"library"``
     Each zone's class posterior combines its trials as independent draws,
-    ``P(c | A) ∝ π_c Π_t p(a_t | c)``; the zones differ with probability
+    ``P(c | A) ∝ π_c Π_t p(a_t | c)^(1/T)`` (T the classifier's posterior
+    temperature, 1 unless calibrated); the zones differ with probability
     ``P(differ) = 1 − Σ_c P(c | A) P(c | B)`` (the chance that two
     independent class draws from the two posteriors disagree), and
     ``differs = P(differ) > threshold`` (default 0.5).  Drivers are the
@@ -430,8 +431,11 @@ def _compare_library(A, B, library, classifier, parameters, alpha, threshold):
         pooled = np.sqrt(np.mean(classifier.var_, axis=0))
     logprior = np.log(classifier.class_prior_)
 
+    temperature = float(getattr(classifier, "temperature", 1.0))
+
     def zone_posterior(X):
-        ll = classifier.log_likelihood(X).sum(axis=0) + logprior  # log π_c + Σ_t log p(a_t|c)
+        # log π_c + Σ_t log p(a_t|c) / T: each trial's evidence tempered as the classifier tempers one sample's
+        ll = classifier.log_likelihood(X).sum(axis=0) / temperature + logprior
         return np.exp(ll - logsumexp(ll))
 
     PA, PB = zone_posterior(XA), zone_posterior(XB)

@@ -249,6 +249,76 @@ def test_paper_library_and_table_units():
         unit_factor("N/m", "N/m^3")
     built = TissueLibrary.from_table({"a": [1.0], "b": [2.0]}, {"a": [0.1], "b": [0.1]}, ["k_l"], ["N/mm"])
     assert built.to_classifier().predict([[1.9]])[0] == "b"
+    # a table has no trials to calibrate on: its classifiers are untempered
+    assert lib.calibrations == () and lib.to_classifier("naive").temperature == 1.0
+
+
+# --------------------------------------------------------------------------
+# calibration stored in the library
+# --------------------------------------------------------------------------
+
+
+def test_library_calibrations_survive_json_subset_and_units(tmp_path):
+    """from_samples calibrates both kinds over every feature subset; the
+    temperatures round-trip through JSON bit for bit, follow subset() and
+    to_units(), and to_classifier applies them unless told otherwise."""
+    rng = np.random.default_rng(31)
+    X, y = draw(rng, 32)
+    X_si = X * [1e3, 1e9]
+    lib = TissueLibrary.from_samples(X_si, y, ["k_l", "k_nl"], feature_units=["N/m", "N/m^3"])
+    got = {(c.kind, tuple(sorted(c.features))) for c in lib.calibrations}
+    assert got == {(k, f) for k in ("naive", "full") for f in (("k_l",), ("k_nl",), ("k_l", "k_nl"))}
+    for c in lib.calibrations:
+        assert c.temperature >= 1.0 and c.n_samples == 128
+        assert c.log_loss_after <= c.log_loss_before + 1e-12   # the fit minimises it; T = 1 is a candidate
+    back = TissueLibrary.load(lib.save(tmp_path / "lib.json"))
+    assert back.calibrations == lib.calibrations
+    T = lib.calibration_for("naive", ["k_nl", "k_l"]).temperature   # any feature order
+    assert back.to_classifier("naive").temperature == T
+    assert back.to_classifier("naive", temperature=1.0).temperature == 1.0
+    mm = back.to_units("mm")
+    Xt = draw(rng, 50)[0]
+    np.testing.assert_allclose(mm.to_classifier("naive").predict_proba(Xt),
+                               back.to_classifier("naive").predict_proba(Xt * [1e3, 1e9]), rtol=1e-9, atol=1e-12)
+    sub = back.subset(["k_l"])
+    assert {c.features for c in sub.calibrations} == {("k_l",)}
+    assert sub.to_classifier("naive").temperature == lib.calibration_for("naive", ["k_l"]).temperature
+    # calibrate() on held-out labelled estimates replaces the kind's entry
+    Xh, yh = draw(rng, 200)
+    re = back.calibrate(Xh * [1e3, 1e9], yh, kind="naive", method="held-out draws")
+    cal = re.calibration_for("naive")
+    assert cal.method == "held-out draws" and cal.n_samples == 800 and 1.0 <= cal.temperature
+    assert len(re.calibrations) == len(back.calibrations)
+    # too few trials per class to cross-validate: no calibration, T = 1
+    tiny = TissueLibrary.from_samples(X_si[[0, 1, 32, 33]], y[[0, 1, 32, 33]], ["k_l", "k_nl"])
+    assert tiny.calibrations == () and tiny.to_classifier("naive").temperature == 1.0
+    assert TissueLibrary.from_samples(X_si, y, ["k_l", "k_nl"], calibrate=False).calibrations == ()
+
+
+def test_library_rejects_malformed_calibrations(tmp_path):
+    rng = np.random.default_rng(32)
+    X, y = draw(rng, 8)
+    d = TissueLibrary.from_samples(X, y, ["k_l", "k_nl"]).to_dict()
+    p = tmp_path / "cal.json"
+    cases = [
+        ({"kind": "naive", "features": ["k_l"], "temperature": -2.0}, r"cal.json: .*temperature must be a finite number > 0"),
+        ({"kind": "naive", "features": ["b_l"], "temperature": 2.0}, r"cal.json: calibration of 'naive' names features \['b_l'\]"),
+        ({"kind": "lda", "features": ["k_l"], "temperature": 2.0}, r"cal.json: calibration kind must be one of"),
+        ({"kind": "naive", "features": ["k_l"], "temperature": "2"}, r"calibration\[0\].temperature must be a number"),
+        ({"kind": "naive", "features": ["k_l"]}, r"calibration\[0\] needs 'kind', 'features' and 'temperature'"),
+        ({"kind": "naive", "features": ["k_l"], "temperature": 2.0, "colour": 1}, r"unknown field\(s\) \['colour'\]"),
+    ]
+    for row, match in cases:
+        p.write_text(json.dumps(dict(d, calibration=[row])))
+        with pytest.raises(DataFormatError, match=match):
+            TissueLibrary.load(p)
+    twice = {"kind": "naive", "features": ["k_l", "k_nl"], "temperature": 2.0}
+    p.write_text(json.dumps(dict(d, calibration=[twice, dict(twice, features=["k_nl", "k_l"])])))
+    with pytest.raises(DataFormatError, match="two calibrations of 'naive'"):
+        TissueLibrary.load(p)
+    # a library file without the field (written before calibration existed) loads, uncalibrated
+    p.write_text(json.dumps({k: v for k, v in d.items() if k != "calibration"}))
+    assert TissueLibrary.load(p).calibrations == ()
 
 
 # --------------------------------------------------------------------------

@@ -69,7 +69,12 @@ def test_a_zone_at_a_class_mean_is_that_class_and_not_novel(library_means):
     for name, (k_l, k_nl) in library_means.items():
         c = reg.classify(zone_at(k_l, k_nl, rng))
         assert c["class"] == c["most_likely"] == name
-        assert c["probabilities"][name] > 0.95   # Dragon Skin 10 and Ecoflex 00-50 overlap (k_l 508 vs 479 N/m)
+        # Dragon Skin 10 and Ecoflex 00-50 overlap (k_l 508 vs 479 N/m, about 2 class standard deviations): the
+        # calibrated posterior at either mean is near 0.87, not 1 (docs/classification.md, "Calibrated probabilities")
+        if name in ("dragon-skin-10", "ecoflex-00-50"):
+            assert 0.75 < c["probabilities"][name] < 0.95
+        else:
+            assert c["probabilities"][name] > 0.99
         assert c["novelty_p_value"] > 0.5          # D² ≈ 0 under its own class
 
 
