@@ -46,7 +46,7 @@ def main() -> None:
         lf = Path(tmp) / "bench.toml"
         src = find_launch_file("loopback").read_text()
         lf.write_text(src.replace('command = ["operator", "--report"', f'command = ["operator", "--visits", {", ".join(repr(v).replace(chr(39), chr(34)) for v in args.visits)}, "--report"'))
-        report = loopback(duration=300, seed=args.seed, launch_file=str(lf), stream=io.StringIO())
+        report = loopback(seed=args.seed, launch_file=str(lf), stream=io.StringIO())
     t = report["teleop"]
     procs = report["processes"]
     print(f"session: {len(report['zones'])} identifications, status {report['status']}, {report['wall_time_s']:.1f} s")

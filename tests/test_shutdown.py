@@ -152,7 +152,7 @@ def roles_seen(s: Session) -> set[str]:
 
 def test_ctrl_c_of_loopback_mid_identification_stops_everything_quietly(tmp_path):
     # the terminal's Ctrl-C: SIGINT to the foreground process group, while the operator waits for an identify reply
-    s = Session(tmp_path, "loopback", "--duration", "60")
+    s = Session(tmp_path, "loopback")
     try:
         s.wait_for(r"-> PALPATING")
         assert roles_seen(s) == {"master", "slave", "operator", "zone worker"}, {p: cmdline(p) for p in s.seen}
@@ -176,11 +176,40 @@ def test_sigterm_of_launch_stops_everything_quietly(tmp_path):
         s.close()
 
 
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])
+def test_supervisor_killed_or_hung_up_leaves_no_process_behind(tmp_path, sig):
+    # SIGKILL: the supervisor cannot stop anything; each child ends by itself (the kernel's parent-death
+    # signal, teleop.nodes.supervised) and stops cleanly: its statistics file is written, as on a SIGTERM
+    lf = tmp_path / "session.toml"
+    lf.write_text(find_launch_file("loopback").read_text())
+    s = Session(tmp_path, "launch", str(lf), "--run-dir", str(tmp_path))
+    try:
+        s.wait_for(r"-> TELEOP")
+        assert roles_seen(s) >= {"master", "slave", "operator"}, {p: cmdline(p) for p in s.seen}
+        code, seconds = s.signal_and_wait(sig, group=False)   # to the supervisor alone
+        left = {p: cmdline(p) for p in s.seen if running(p)}
+        assert not left, f"left behind {seconds:.1f} s after {signal.Signals(sig).name} of the supervisor: {left}"
+        assert seconds < EXIT_BOUND
+        assert code == (-sig if sig == signal.SIGKILL else 128 + sig)
+        assert (tmp_path / "master.json").is_file() and (tmp_path / "slave.json").is_file()  # stopped, not killed
+    finally:
+        s.close()
+
+
+def test_a_process_whose_supervisor_has_gone_does_not_start(tmp_path):
+    # the supervisor died between starting the process and the process arming its parent-death signal
+    env = dict(os.environ, PALPATE_SUPERVISOR_PID="1")   # init is never this test's parent
+    r = subprocess.run([sys.executable, "-m", "teleop.cli", "router", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 143, r.stderr
+    assert "supervisor has gone" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_normal_end_of_a_session_is_quiet(tmp_path):
     lf = tmp_path / "one.toml"
     lf.write_text(find_launch_file("loopback").read_text().replace(
         'command = ["operator", "--report"', 'command = ["operator", "--visits", "A", "--report"'))
-    s = Session(tmp_path, "loopback", "--launch-file", str(lf), "--duration", "60")
+    s = Session(tmp_path, "loopback", "--launch-file", str(lf))
     try:
         s.wait_for(r"-> TELEOP")
         s.wait_for(r"zone A: ")                     # the operator's last visit is done: the session ends now

@@ -6,6 +6,7 @@ name, and stops them (and its own Zenoh session) whatever happens.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -22,7 +23,7 @@ import zenoh
 from device.errors import ProtocolError
 from teleop.transport import protocol as P
 from teleop.nodes.launcher import LaunchFile, ProcessSpec, Supervisor
-from teleop.nodes.loopback import loopback
+from teleop.nodes.loopback import loopback, print_summary
 from teleop.transport.session import ZenohOptions, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -168,7 +169,7 @@ def test_loopback_session_identifies_classifies_and_reflects(tmp_path):
     lf = tmp_path / "short.toml"
     src = (ROOT / "launch" / "loopback.toml").read_text()
     lf.write_text(src.replace('command = ["operator", "--report"', 'command = ["operator", "--visits", "A", "B", "--report"'))
-    report = loopback(duration=60, report_path=str(tmp_path / "r.json"), seed=4, launch_file=str(lf),
+    report = loopback(report_path=str(tmp_path / "r.json"), seed=4, launch_file=str(lf),
                       stream=open(tmp_path / "loopback.log", "w"))
     assert report["status"] == 0, (tmp_path / "loopback.log").read_text()[-3000:]
     zones = {z["label"]: z for z in report["zones"]}
@@ -182,6 +183,39 @@ def test_loopback_session_identifies_classifies_and_reflects(tmp_path):
     assert t["messages"]["slave_rejected"] == 0 and t["messages"]["master_rejected"] == 0
     rtt = t["round_trip_master_publish_to_estimate_arrival_us"]
     assert rtt["n"] > 1000 and rtt["p50"] < 20_000   # µs: a sanity bound on a loaded 2-core machine, not a benchmark
+
+
+def test_loopback_duration_ends_the_session_when_it_says(tmp_path):
+    # --duration S: the zones again and again, and the operator's script ends by S (no visit is started that
+    # would not end by then); each visit it completed identified its zone
+    duration = 22.0
+    report = loopback(duration=duration, report_path=str(tmp_path / "r.json"), seed=5,
+                      stream=open(tmp_path / "loopback.log", "w"))
+    log = (tmp_path / "loopback.log").read_text()
+    assert report["status"] == 0, log[-3000:]
+    assert report["ended_by"] == "duration", log[-3000:]
+    op = report["processes"]["operator"]
+    # s: the script ends at the deadline (checked every 20 ms), counted from the operator's process start
+    assert duration - 0.1 <= op["seconds"] <= duration + 0.5, op["seconds"]
+    # s: the session, from the supervisor's start to its end: the deadline, then the stop (at most 2 + 4 + 4 s)
+    assert duration - 0.5 <= report["wall_time_s"] <= duration + 10.5, report["wall_time_s"]
+    assert 1 <= len(report["zones"]) and all(z["ok"] for z in report["zones"]), report["zones"]
+    summary = io.StringIO()
+    print_summary(report, summary)
+    assert "(--duration reached" in summary.getvalue()
+
+
+def test_operator_time_up_is_a_stop_not_an_error():
+    from teleop.nodes.operator import Operator, Stopped, TimeUp
+
+    op = Operator(None, P.Keys("t"))
+    op.check("nothing")                       # no deadline: nothing happens
+    op.deadline = time.monotonic() - 1e-3
+    with pytest.raises(TimeUp):
+        op.check("a reply")
+    assert issubclass(TimeUp, Stopped)        # every wait and query ends on it, as on a stop request
+    op.deadline = time.monotonic() + 60.0
+    op.check("a reply")
 
 
 @pytest.mark.parametrize("how", ["kill", "stop"])

@@ -25,8 +25,6 @@ thickness, friction and the probe's real shape are ignored).
 
 from __future__ import annotations
 
-import gzip
-import io
 import math
 import re
 from dataclasses import dataclass, field
@@ -37,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from device.errors import DataFormatError
+from device.textfiles import text_lines
 
 #: Default probe radius for the indentation scaling, m (a Ø4 mm flat tip).
 DEFAULT_PROBE_RADIUS = 2.0e-3
@@ -80,12 +79,6 @@ def phantom_dir() -> Path:
     return Path(str(resources.files("device") / "data" / "phantoms"))
 
 
-def _open_text(path: Path) -> io.TextIOBase:
-    if path.suffix == ".gz":
-        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8", errors="strict")
-    return open(path, encoding="utf-8")
-
-
 def _unit_value(text: str, unit: str, scale: float) -> float | None:
     m = re.match(r"\s*([-+0-9.eE]+)\s*" + re.escape(unit), text)
     return float(m.group(1)) * scale if m else None
@@ -107,39 +100,38 @@ def load_compression_curve(path: str | Path) -> CompressionCurve:
     rows: list[tuple[float, float, float]] = []
     header_line = None
     try:
-        with _open_text(path) as fh:
-            for lineno, raw in enumerate(fh, start=1):
-                line = raw.strip()
-                if not line:
+        for lineno, raw in text_lines(path, what="phantom compression CSV"):
+            line = raw.strip()
+            if not line:
+                continue
+            if header_line is None:
+                if line.lower().startswith("time"):
+                    cols = [c.strip().lower() for c in line.split(",")]
+                    if len(cols) < 3 or not cols[1].startswith("compression") or not cols[2].startswith("load"):
+                        raise DataFormatError(
+                            f"{path}:{lineno}: expected columns 'Time (s),Compression (mm),Load (N),...', got {line!r}"
+                        )
+                    header_line = lineno
+                    ncols = len(cols)
                     continue
-                if header_line is None:
-                    if line.lower().startswith("time"):
-                        cols = [c.strip().lower() for c in line.split(",")]
-                        if len(cols) < 3 or not cols[1].startswith("compression") or not cols[2].startswith("load"):
-                            raise DataFormatError(
-                                f"{path}:{lineno}: expected columns 'Time (s),Compression (mm),Load (N),...', got {line!r}"
-                            )
-                        header_line = lineno
-                        ncols = len(cols)
-                        continue
-                    m = _META.match(line)
-                    if m:
-                        meta[m.group(1).strip()] = m.group(2).strip()
-                    elif lineno == 1:
-                        meta["specimen"] = line.rstrip(";")
-                    continue
-                parts = line.split(",")
-                if len(parts) != ncols:
-                    raise DataFormatError(f"{path}:{lineno}: expected {ncols} columns, found {len(parts)}")
-                try:
-                    t, u, f = float(parts[0]), float(parts[1]), float(parts[2])
-                except ValueError:
-                    raise DataFormatError(f"{path}:{lineno}: non-numeric value in {line!r}") from None
-                if not (math.isfinite(t) and math.isfinite(u) and math.isfinite(f)):
-                    raise DataFormatError(f"{path}:{lineno}: non-finite value in {line!r}")
-                if rows and t <= rows[-1][0]:
-                    raise DataFormatError(f"{path}:{lineno}: time {t} s does not increase (previous {rows[-1][0]} s)")
-                rows.append((t, u, f))
+                m = _META.match(line)
+                if m:
+                    meta[m.group(1).strip()] = m.group(2).strip()
+                elif lineno == 1:
+                    meta["specimen"] = line.rstrip(";")
+                continue
+            parts = line.split(",")
+            if len(parts) != ncols:
+                raise DataFormatError(f"{path}:{lineno}: expected {ncols} columns, found {len(parts)}")
+            try:
+                t, u, f = float(parts[0]), float(parts[1]), float(parts[2])
+            except ValueError:
+                raise DataFormatError(f"{path}:{lineno}: non-numeric value in {line!r}") from None
+            if not (math.isfinite(t) and math.isfinite(u) and math.isfinite(f)):
+                raise DataFormatError(f"{path}:{lineno}: non-finite value in {line!r}")
+            if rows and t <= rows[-1][0]:
+                raise DataFormatError(f"{path}:{lineno}: time {t} s does not increase (previous {rows[-1][0]} s)")
+            rows.append((t, u, f))
     except (UnicodeDecodeError, OSError, EOFError) as exc:
         raise DataFormatError(f"{path}: cannot be read as a text CSV ({exc})") from None
     if header_line is None:

@@ -13,9 +13,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 
 from device.errors import PalpateError
+from teleop.nodes.supervised import SUPERVISOR_ENV, follow_supervisor
 
 #: command -> (module, function stem, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -78,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    # started by `palpate launch`: end when the supervisor dies
+    if SUPERVISOR_ENV in os.environ and follow_supervisor() == "supervisor gone":
+        print(f"palpate {args.command}: the launch supervisor has gone; not starting", file=sys.stderr)
+        return 143
     module, stem, _ = COMMANDS[args.command]
     run = getattr(importlib.import_module(module), f"run_{stem}")
     try:
@@ -89,6 +95,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"palpate {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if args.debug or not (type(exc).__module__ == "zenoh" and type(exc).__name__ == "ZError"):
+            raise
+        from teleop.transport.session import zenoh_message
+
+        # a session that cannot open: an endpoint in use or unreachable, a name that does not resolve, ...
+        print(f"palpate {args.command}: error: Zenoh: {zenoh_message(exc)} (check --listen, --connect and "
+              "--zenoh-config)", file=sys.stderr)
         return 2
 
 

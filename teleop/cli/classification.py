@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
 import math
 import sys
@@ -47,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from device.errors import ConfigError, DataFormatError, PalpateError
+from device.textfiles import text_lines
 
 __all__ = [
     "add_classify_arguments",
@@ -58,6 +58,9 @@ __all__ = [
     "run_phantoms",
     "run_train",
 ]
+
+#: the largest estimates JSON file read (larger is not an estimates file)
+MAX_JSON_BYTES = 256_000_000
 
 
 def _fail(cmd: str, msg: Any) -> int:
@@ -200,15 +203,26 @@ def read_estimates(path, require_labels: bool = True):
     feature_names, feature_units : list of str
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise DataFormatError(f"{path}: cannot read ({exc.strerror or exc})") from None
     if path.suffix.lower() == ".json":
+        try:
+            size = path.stat().st_size
+            if size > MAX_JSON_BYTES:
+                raise DataFormatError(f"{path}: {size / 1e6:.0f} MB, larger than an estimates file can be "
+                                      f"({MAX_JSON_BYTES / 1e6:.0f} MB)")
+            text = path.read_text(encoding="utf-8-sig")
+        except OSError as exc:
+            raise DataFormatError(f"{path}: cannot read ({exc.strerror or exc})") from None
+        except UnicodeDecodeError:
+            raise DataFormatError(f"{path}: not UTF-8 text: not an estimates JSON file") from None
         return _estimates_json(path, text, require_labels)
-    rows = list(csv.reader(io.StringIO(text)))
-    rows = [(i + 1, r) for i, r in enumerate(rows) if r and any(c.strip() for c in r)
-            and not r[0].lstrip().startswith("#")]
+    rows = []
+    try:
+        for lineno, line in text_lines(path, what="estimates CSV"):
+            r = next(csv.reader([line]), [])
+            if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#"):
+                rows.append((lineno, r))
+    except csv.Error as exc:
+        raise DataFormatError(f"{path}:{lineno}: not a CSV row ({exc})") from None
     if not rows:
         raise DataFormatError(f"{path}: empty")
     hline, header = rows[0]

@@ -6,9 +6,38 @@ The command line of :mod:`teleop.nodes.launcher`.
 from __future__ import annotations
 
 import argparse
+import importlib
 from pathlib import Path
 
+from device.errors import ConfigError
+from teleop.nodes.launch_file import ROLE_COMMANDS, LaunchFile
 from teleop.nodes.launcher import Supervisor, load_launch_file, with_observers
+
+
+class _RaisingParser(argparse.ArgumentParser):
+    """An argument parser whose errors are exceptions instead of an exit."""
+
+    def error(self, message: str):
+        raise ConfigError(message)
+
+
+def check_commands(lf: LaunchFile) -> LaunchFile:
+    """Parse each process's command with its sub-command's own parser (placeholders filled in): an option the
+    sub-command does not take, or a value it refuses, is a ConfigError naming the file and the process."""
+    from teleop.cli import COMMANDS
+
+    for i, p in enumerate(lf.processes):
+        command = ROLE_COMMANDS[p.role]
+        module, stem, _ = COMMANDS[command]
+        parser = _RaisingParser(prog=f"palpate {command}", add_help=False)
+        getattr(importlib.import_module(module), f"add_{stem}_arguments")(parser)
+        words = [w.format(seed="0", run_dir=".", session="check") for w in p.command[1:]]
+        try:
+            parser.parse_args(words)
+        except ConfigError as exc:
+            raise ConfigError(f"{lf.path}: [[process]] #{i + 1} ({p.role}) 'command': {exc} "
+                              f"(see 'palpate {command} --help')") from None
+    return lf
 
 
 def add_launch_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,7 +52,9 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_launch(args: argparse.Namespace) -> int:
-    lf = with_observers(load_launch_file(args.file), args.view, args.record)
+    if args.timeout is not None and not args.timeout > 0:
+        raise ConfigError(f"--timeout must be a positive number of seconds, got {args.timeout:g}")
+    lf = with_observers(check_commands(load_launch_file(args.file)), args.view, args.record)
     sup = Supervisor(lf, seed=args.seed, run_dir=args.run_dir, session=args.session)
     if args.dry_run:
         for role, cmd in sup.commands().items():

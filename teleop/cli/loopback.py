@@ -7,11 +7,16 @@ from __future__ import annotations
 
 import argparse
 
+from device.errors import ConfigError
+from teleop.cli.launch import check_commands
+from teleop.nodes.launcher import load_launch_file
 from teleop.nodes.loopback import loopback, print_summary
 
 
 def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=120.0, help="stop visiting new zones after this many seconds (default 120)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="run for S seconds, visiting the zones again and again: no visit starts that would not end by "
+                        "then, one still running is abandoned safely (default: visit each zone once, about 45 s)")
     p.add_argument("--report", metavar="FILE.json", help="write the full report here")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated tissues and noise")
     p.add_argument("--view", action="store_true", help="also start the meshcat viewer (prints its URL)")
@@ -20,6 +25,9 @@ def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_loopback(args: argparse.Namespace) -> int:
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration:g}")
+    check_commands(load_launch_file(args.launch_file))
     report = loopback(args.duration, args.report, args.seed, args.view, args.record, args.launch_file)
     print_summary(report)
     if args.report:

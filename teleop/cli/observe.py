@@ -27,12 +27,14 @@ import argparse
 import csv
 import math
 import sys
+from array import array
 from pathlib import Path
 
 import numpy as np
 
 from device.errors import DataFormatError
 from device.models.by_name import MODEL_NAMES, PARAM_SETS, describe, make_model
+from device.textfiles import text_lines
 from estimation.observers.interface import OBSERVERS, Flags
 from estimation.offline import ESTIMATE_COLUMNS, JointLog, run_offline
 from teleop.record.adapters import joint_log_from_recording
@@ -45,48 +47,52 @@ DEFAULT_PARAMS: dict[str, str | None] = {"paper": "sim", "rigid": None}
 
 
 def read_joint_csv(path: str | Path) -> JointLog:
-    """Read and validate an input CSV; errors name the file and line."""
+    """Read and validate an input CSV, streaming (8 bytes a value in memory); errors name the file and line."""
     path = Path(path)
+    where = [0]
+
+    def lines():
+        for lineno, line in text_lines(path, what="joint log CSV (t,q1,q2,q3,tau1,tau2,tau3)"):
+            where[0] = lineno
+            yield line
+
+    reader = csv.reader(lines())
     try:
-        fh = open(path, newline="", encoding="utf-8")
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: no such file") from None
-    with fh:
-        reader = csv.reader(fh)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise DataFormatError(f"{path}: empty file (expected a header row {','.join(IN_COLUMNS)})") from None
-        except UnicodeDecodeError:
-            raise DataFormatError(f"{path}: not a text CSV file") from None
-        missing = [c for c in IN_COLUMNS if c not in header]
-        if missing:
-            raise DataFormatError(f"{path}:1: header lacks column(s) {', '.join(missing)}; need {','.join(IN_COLUMNS)}")
-        idx = [header.index(c) for c in IN_COLUMNS]
-        rows = []
-        t_prev = -math.inf
-        try:
-            for lineno, row in enumerate(reader, start=2):
-                if not row or all(not c.strip() for c in row):
-                    continue
-                if len(row) != len(header):
-                    raise DataFormatError(f"{path}:{lineno}: {len(row)} columns, the header has {len(header)}")
-                try:
-                    vals = [float(row[i]) for i in idx]
-                except ValueError:
-                    raise DataFormatError(f"{path}:{lineno}: non-numeric value in {','.join(row)!r}") from None
-                bad = [IN_COLUMNS[j] for j, v in enumerate(vals) if not math.isfinite(v)]
-                if bad:
-                    raise DataFormatError(f"{path}:{lineno}: non-finite value in column(s) {', '.join(bad)}")
-                if vals[0] <= t_prev:
-                    raise DataFormatError(f"{path}:{lineno}: time {vals[0]} s does not increase (previous {t_prev} s)")
-                t_prev = vals[0]
-                rows.append(vals)
-        except UnicodeDecodeError:
-            raise DataFormatError(f"{path}: not a text CSV file") from None
-    if len(rows) < 2:
-        raise DataFormatError(f"{path}: needs at least 2 data rows, found {len(rows)}")
-    arr = np.array(rows)
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise DataFormatError(f"{path}: empty file (expected a header row {','.join(IN_COLUMNS)})") from None
+    except csv.Error as exc:
+        raise DataFormatError(f"{path}:{where[0]}: not a CSV row ({exc})") from None
+    missing = [c for c in IN_COLUMNS if c not in header]
+    if missing:
+        raise DataFormatError(f"{path}:1: header lacks column(s) {', '.join(missing)}; need {','.join(IN_COLUMNS)}")
+    idx = [header.index(c) for c in IN_COLUMNS]
+    values = array("d")
+    t_prev = -math.inf
+    try:
+        for row in reader:
+            lineno = where[0]
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(row) != len(header):
+                raise DataFormatError(f"{path}:{lineno}: {len(row)} columns, the header has {len(header)}")
+            try:
+                vals = [float(row[i]) for i in idx]
+            except ValueError:
+                raise DataFormatError(f"{path}:{lineno}: non-numeric value in {','.join(row)[:200]!r}") from None
+            bad = [IN_COLUMNS[j] for j, v in enumerate(vals) if not math.isfinite(v)]
+            if bad:
+                raise DataFormatError(f"{path}:{lineno}: non-finite value in column(s) {', '.join(bad)}")
+            if vals[0] <= t_prev:
+                raise DataFormatError(f"{path}:{lineno}: time {vals[0]} s does not increase (previous {t_prev} s)")
+            t_prev = vals[0]
+            values.extend(vals)
+    except csv.Error as exc:
+        raise DataFormatError(f"{path}:{where[0]}: not a CSV row ({exc})") from None
+    n = len(values) // len(IN_COLUMNS)
+    if n < 2:
+        raise DataFormatError(f"{path}: needs at least 2 data rows, found {n}")
+    arr = np.frombuffer(values, dtype=float).reshape(n, len(IN_COLUMNS)).copy()
     return JointLog(arr[:, 0], arr[:, 1:4], arr[:, 4:7])
 
 
@@ -113,17 +119,32 @@ def write_estimates_csv(path: str | Path, log: JointLog, out: np.ndarray) -> Pat
     return path
 
 
-def _parse_set(items: list[str] | None) -> dict:
-    """Observer parameters from ``--set KEY=VALUE`` options (numbers)."""
-    params = {}
+def settable_parameters(observer: str) -> tuple[str, ...]:
+    """The numeric parameters ``--set`` may give the observer ``observer``."""
+    import importlib
+
+    module, _, cls = OBSERVERS[observer].partition(":")
+    names = getattr(importlib.import_module(module), cls).parameter_names()
+    return tuple(n for n in names if n not in ("gains", "compiled"))   # objects and switches, not numbers
+
+
+def _parse_set(items: list[str] | None, observer: str) -> dict:
+    """Observer parameters from ``--set KEY=VALUE`` options (numbers; whole numbers as int), keys checked."""
+    params: dict = {}
+    allowed = settable_parameters(observer)
     for item in items or []:
         key, sep, value = item.partition("=")
+        key = key.strip()
         if not sep:
             raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        if key not in allowed:
+            raise ValueError(f"--set {key}: the {observer} observer has no such parameter; it has: {', '.join(allowed)}")
         try:
-            params[key] = float(value)
+            params[key] = int(value) if value.strip().lstrip("+-").isdigit() else float(value)
         except ValueError:
             raise ValueError(f"--set {key}: {value!r} is not a number") from None
+        if not math.isfinite(params[key]):
+            raise ValueError(f"--set {key}: {value!r} is not a finite number")
     return params
 
 
@@ -137,7 +158,7 @@ def add_observe_arguments(p: argparse.ArgumentParser) -> None:
                         "by 'palpate calibrate'. Default: sim for the paper model (data from a physical Omni needs "
                         "table-a1 or its own calibration), the URDF's inertias for the rigid model")
     p.add_argument("--dt", type=float, help="sample period, s (default: median spacing of t)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="observer parameter, e.g. pole=30 or alpha=1")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="observer parameter, e.g. pole=30 or alpha=1 (FTO/ESO: pole, alpha, K1, K2, K3, substeps; kalman/ekf: resolution, bandwidth; momentum: gain, velocity_bandwidth)")
     p.add_argument("-o", "--output", required=True, help="output CSV")
 
 
@@ -156,7 +177,7 @@ def run_observe(args: argparse.Namespace) -> int:
     if args.params is None:
         args.params = DEFAULT_PARAMS[args.model]
     model = make_model(args.model, params=args.params)
-    out = run_offline(log, args.observer, model, dt, **_parse_set(args.set))
+    out = run_offline(log, args.observer, model, dt, **_parse_set(args.set, args.observer))
     write_estimates_csv(args.output, log, out)
     flagged = int(np.count_nonzero(out[:, 12].astype(int) & ~int(Flags.INITIALISING)))
     print(f"{args.observer} ({describe(model)}, dt = {dt * 1e3:.3f} ms): {log.t.size} samples -> {args.output}; "

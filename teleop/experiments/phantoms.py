@@ -59,7 +59,6 @@ summary go to ``out_dir``.
 
 from __future__ import annotations
 
-import gzip
 import io
 import json
 import math
@@ -70,9 +69,10 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from classification.bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier
+from classification.bayes import FullCovarianceGaussianClassifier, GaussianBayesClassifier, stratified_folds
 from classification.library import Provenance, TissueLibrary, software_version
 from device.errors import ConfigError, DataFormatError, IdentificationError
+from device.textfiles import text_lines
 from device.tissue.measured import (
     CompressionCurve,
     describe_recipe,
@@ -179,19 +179,8 @@ class Recording:
 
 
 def _text(path: Path) -> str:
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise DataFormatError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError) as exc:
-            raise DataFormatError(f"{path}: corrupt gzip data ({exc})") from None
-    try:
-        return raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise DataFormatError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    """The file's text (gzip-compressed or not), read in bounded lines (device.textfiles)."""
+    return "\n".join(line for _, line in text_lines(path, what="t,x,v,f or phantom compression CSV"))
 
 
 def _parse_rows(name: str, lines: list[str], start: int, header: list[str]) -> np.ndarray:
@@ -297,25 +286,6 @@ def load_recording(path) -> Recording:
 # --------------------------------------------------------------------------
 # cross-validation helpers
 # --------------------------------------------------------------------------
-
-
-def stratified_folds(y, k: int, seed: int = 0) -> np.ndarray:
-    """Fold index (0..k−1) of each sample, stratified by class and seeded.
-
-    Each class's samples are shuffled (``default_rng(seed)``) and dealt
-    round-robin, so every fold holds ⌊n_c/k⌋ or ⌈n_c/k⌉ of each class.
-    """
-    y = np.asarray(y)
-    if int(k) != k or k < 2:
-        raise ConfigError(f"folds must be an integer >= 2, got {k!r}")
-    rng = np.random.default_rng(seed)
-    out = np.empty(y.size, int)
-    offset = 0
-    for c in np.unique(y):
-        idx = rng.permutation(np.flatnonzero(y == c))
-        out[idx] = (np.arange(idx.size) + offset) % k
-        offset += idx.size
-    return out
 
 
 def cross_validated_predictions(make: Callable[[], Any], X: np.ndarray, y: np.ndarray,

@@ -1,25 +1,16 @@
 """``palpate launch FILE``: start and supervise the processes of a launch file.
 
-A launch file (TOML, see launch/) names a session and lists processes::
-
-    [session]
-    name = "auto"                 # "auto": a unique name per run
-    [zenoh]
-    host = "127.0.0.1"            # endpoints tcp/<host>:<port>
-    multicast_scouting = false
-    [[process]]
-    role = "master"
-    command = ["master", "--device", "sim", "--seed", "{seed}"]
-    listen = "auto"               # a free port; or an endpoint "tcp/0.0.0.0:7447"; or "" (none)
-    connect = []                  # extra endpoints; peers of this file are connected automatically
-    until_exit = false            # true: the session ends when this process exits
+A launch file (TOML, see launch/ and :mod:`teleop.nodes.launch_file`, which
+checks it) names a session and lists processes.
 
 Each process runs ``python -m teleop.cli <command> --session S --listen …
 --connect …`` (a full mesh between the file's processes, so no router is
 needed on one machine).  ``{seed}``, ``{run_dir}`` and ``{session}`` in a
 command are replaced.  Output lines are prefixed with the role.  All
-processes stop together (SIGINT, then SIGTERM, then SIGKILL) when one fails,
-when an ``until_exit`` process ends, or on Ctrl-C.
+processes stop together (all but the master first, so the slave comes to
+rest while its master still streams; then SIGINT, SIGTERM and SIGKILL) when one fails, when an ``until_exit`` process ends, or on Ctrl-C,
+SIGTERM or SIGHUP; and each process ends by itself (SIGTERM from the kernel)
+when the supervisor dies, even by SIGKILL (:mod:`teleop.nodes.supervised`).
 
 Shutdown: each process runs in a process group of its own (a terminal's
 Ctrl-C reaches the supervisor only, which then stops the processes
@@ -44,87 +35,24 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
-from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
-from device.errors import ConfigError
+from teleop.nodes.launch_file import (  # noqa: F401  (the launcher's public names, re-exported)
+    LaunchFile,
+    ProcessSpec,
+    find_launch_file,
+    launch_dir,
+    load_launch_file,
+    with_observers,
+)
+from teleop.nodes.supervised import SUPERVISOR_ENV
 from teleop.transport.session import free_port
 
 ROLES_WITH_DEVICE = ("master", "slave")
+#: roles stopped after the others (the slave comes to rest while its master still streams)
+STOP_LAST = ("master",)
 #: the supervisor's signals that stop the session
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
-
-@dataclass
-class ProcessSpec:
-    role: str
-    command: list[str]
-    listen: str = "auto"
-    connect: list[str] = field(default_factory=list)
-    until_exit: bool = False
-    optional: bool = False
-
-
-@dataclass
-class LaunchFile:
-    path: str
-    session: str
-    host: str
-    multicast_scouting: bool
-    processes: list[ProcessSpec]
-
-
-def launch_dir() -> Path:
-    """The shipped launch files: teleop/launch_files in an install, launch/ in a checkout."""
-    installed = Path(str(resources.files("teleop"))) / "launch_files"
-    if installed.is_dir():
-        return installed
-    return Path(__file__).resolve().parents[2] / "launch"
-
-
-def find_launch_file(name: str) -> Path:
-    p = Path(name)
-    if p.is_file():
-        return p
-    candidate = launch_dir() / (name if name.endswith(".toml") else f"{name}.toml")
-    if candidate.is_file():
-        return candidate
-    raise ConfigError(f"launch file {name!r} not found (looked at {p} and {candidate}); shipped: "
-                      f"{', '.join(sorted(f.name for f in launch_dir().glob('*.toml')))}")
-
-
-def load_launch_file(path: str | Path) -> LaunchFile:
-    """Parse and validate a launch file; errors name the file and the key."""
-    path = find_launch_file(str(path))
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    session = doc.get("session", {}).get("name", "auto")
-    z = doc.get("zenoh", {})
-    procs = []
-    for i, p in enumerate(doc.get("process", [])):
-        where = f"{path}: [[process]] #{i + 1}"
-        if "role" not in p or "command" not in p:
-            raise ConfigError(f"{where} needs 'role' and 'command'")
-        cmd = p["command"]
-        if isinstance(cmd, str):
-            cmd = cmd.split()
-        if not (isinstance(cmd, list) and cmd and all(isinstance(c, str) for c in cmd)):
-            raise ConfigError(f"{where}: 'command' must be a list of strings (a palpate sub-command and its options)")
-        unknown = set(p) - {"role", "command", "listen", "connect", "until_exit", "optional"}
-        if unknown:
-            raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}")
-        procs.append(ProcessSpec(p["role"], cmd, p.get("listen", "auto"), list(p.get("connect", [])),
-                                 bool(p.get("until_exit", False)), bool(p.get("optional", False))))
-    if not procs:
-        raise ConfigError(f"{path}: no [[process]] entries")
-    roles = [p.role for p in procs]
-    if len(set(roles)) != len(roles):
-        raise ConfigError(f"{path}: roles must be unique, got {roles}")
-    return LaunchFile(str(path), session, z.get("host", "127.0.0.1"), bool(z.get("multicast_scouting", False)), procs)
 
 
 class Supervisor:
@@ -214,7 +142,7 @@ class Supervisor:
         """Start the processes (each in a process group of its own) and the threads that relay their output."""
         self._install_signal_handlers()
         atexit.register(self.stop)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_ENV: str(os.getpid())})
         for role, args in self.commands().items():
             proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
                                     start_new_session=True)
@@ -237,12 +165,26 @@ class Supervisor:
         return True
 
     def stop(self, grace: float = 4.0) -> None:
-        """SIGINT everyone, then SIGTERM, then SIGKILL (whole process groups, until each group has gone).
+        """Everyone but the master first (SIGINT; up to 2 s for the slave: its loop ends, torques zeroed, drives
+        disabled), then everyone: SIGINT, then SIGTERM, then SIGKILL (whole process groups, until each has gone).
 
-        Takes at most ``grace`` + 4 s (+ 1 s for the output threads); idempotent.
+        The master stops last so that the slave never sees its master go
+        silent while it still drives the arm; the operator stops with the
+        slave (so it does not take the slave's leaving for a failure).  Takes
+        at most ``grace`` + 6 s (+ 1 s for the output threads); idempotent.
         """
         self._stopping = True
         try:
+            first = {r: p for r, p in self.procs.items() if r not in STOP_LAST and self._group_alive(p)}
+            for p in first.values():
+                try:
+                    os.killpg(p.pid, signal.SIGINT)
+                except (ProcessLookupError, PermissionError):
+                    pass
+            slaves = [p for r, p in first.items() if r == "slave"]
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end and any(self._group_alive(p) for p in slaves):
+                time.sleep(0.02)
             for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
                 alive = [p for p in self.procs.values() if self._group_alive(p)]
                 if not alive:
@@ -307,15 +249,3 @@ class Supervisor:
             self._in_wait = False
             self.stop()
         return code
-
-
-
-
-def with_observers(lf: LaunchFile, view: bool, record: str | None) -> LaunchFile:
-    """Add the optional viewer and recorder processes."""
-    procs = list(lf.processes)
-    if record:
-        procs.append(ProcessSpec("recorder", ["record", "-o", record], listen="auto", optional=True))
-    if view:
-        procs.append(ProcessSpec("viewer", ["view"], listen="auto", optional=True))
-    return LaunchFile(lf.path, lf.session, lf.host, lf.multicast_scouting, procs)

@@ -15,12 +15,14 @@ simulator's true contact force).
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from device.errors import ConfigError
 from teleop.nodes.launcher import Supervisor, load_launch_file, with_observers
 from teleop.nodes.process import warm_up_compiled_core
 
@@ -96,7 +98,8 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
         "max_reflected_force_N": master.get("max_reflected_N"),
         "cpu_cores": cpu_report(master, slave),
     }
-    return {"schema_version": 1, "seed": seed, "status": status, "wall_time_s": wall, "zones": zones, "teleop": teleop,
+    return {"schema_version": 1, "seed": seed, "status": status, "wall_time_s": wall,
+            "ended_by": op.get("ended_by"), "cut_short": op.get("cut_short"), "zones": zones, "teleop": teleop,
             "processes": parts}
 
 
@@ -160,15 +163,34 @@ def print_summary(report: dict, stream=sys.stdout) -> None:
     n_right = sum(z["correct"] for z in report["zones"])
     w(f"{n_ok}/{len(report['zones'])} zones identified, {n_right} classified as their true material"
       + (f" ({retries} palpation{'s' if retries != 1 else ''} repeated after a safe-hold)" if retries else "")
-      + f"; {report['wall_time_s']:.1f} s\n")
+      + f"; {report['wall_time_s']:.1f} s"
+      + (f" (--duration reached{'; the visit of zone ' + report['cut_short'] + ' was cut short' if report.get('cut_short') else ''})"
+         if report.get("ended_by") == "duration" else "") + "\n")
 
 
-def loopback(duration: float = 120.0, report_path: str | None = None, seed: int = 0, view: bool = False,
+#: the longest a session without --duration may take before the supervisor stops it (a hang guard), s
+ONE_PASS_LIMIT = 600.0
+#: after --duration, the time the processes have to start up and to stop, s (a hang guard)
+STARTUP_AND_STOP = 60.0
+
+
+def loopback(duration: float | None = None, report_path: str | None = None, seed: int = 0, view: bool = False,
              record: str | None = None, launch_file: str = "loopback", stream=sys.stdout) -> dict:
+    """Run the main job; returns its report (see :func:`build_report`).
+
+    Parameters
+    ----------
+    duration : None: the operator visits each zone once and the session ends; a number S > 0: the operator
+        goes through the zones again and again and the session ends S seconds after the operator started
+        (``palpate operator --duration``: no visit starts that would not end by then; one still running is
+        abandoned and the slave, stopped first, zeroes its torques), s
+    """
+    if duration is not None and not (duration > 0 and math.isfinite(duration)):
+        raise ConfigError(f"--duration must be a positive number of seconds, got {duration:g}")
     lf = with_observers(load_launch_file(launch_file), view, record)
     with tempfile.TemporaryDirectory(prefix="palpate-loopback-") as tmp:
         run_dir = Path(tmp)
-        extra = {"operator": ["--duration", str(duration)]}
+        extra = {"operator": [] if duration is None else ["--duration", f"{duration:g}", "--repeat"]}
         sup = Supervisor(lf, seed=seed, run_dir=run_dir, extra=extra, stream=stream)
         t_warm = warm_up_compiled_core()
         if t_warm > 2.0:
@@ -177,7 +199,7 @@ def loopback(duration: float = 120.0, report_path: str | None = None, seed: int 
         stream.write(f"[loopback] session {sup.session!r}: master, slave and operator on loopback (seed {seed})\n")
         t0 = time.monotonic()
         sup.start()
-        status = sup.wait(timeout=duration + 90.0)
+        status = sup.wait(timeout=ONE_PASS_LIMIT if duration is None else duration + STARTUP_AND_STOP)
         wall = time.monotonic() - t0
         report = build_report(collect(run_dir), seed, wall, status)
     if report_path:

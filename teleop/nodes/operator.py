@@ -31,10 +31,12 @@ import contextlib
 import itertools
 import json
 import logging
+import os
 import signal
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -62,6 +64,29 @@ class Stopped(Exception):
     """The operator was asked to stop (SIGINT, SIGTERM or :meth:`Operator.stop`); not an error."""
 
 
+class TimeUp(Stopped):
+    """The script's time (``--duration``) ran out during a visit; not an error."""
+
+
+#: the length of a visit assumed before the first one has been timed, s (hover, touch, palpation, identification)
+FIRST_VISIT_ESTIMATE = 12.0
+
+
+def process_start() -> float:
+    """``time.monotonic()`` at this process's start (Linux: from /proc/self/stat), else now.
+
+    A launcher starts its processes together, so ``--duration`` counted from
+    here ends the session that long after it started, whatever time the
+    operator's imports and connections took.
+    """
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        age = time.clock_gettime(time.CLOCK_BOOTTIME) - int(fields[19]) / os.sysconf("SC_CLK_TCK")   # field 22: start
+    except (OSError, ValueError, IndexError, AttributeError):
+        return time.monotonic()
+    return time.monotonic() - min(max(age, 0.0), 60.0)
+
+
 def min_jerk(s: float) -> float:
     """Minimum-jerk profile 10s³ − 15s⁴ + 6s⁵ on s ∈ [0, 1]."""
     s = min(max(s, 0.0), 1.0)
@@ -80,6 +105,7 @@ class Operator:
         self._closed = threading.Event()
         self.alive: dict[str, bool] = {}   # role -> its liveliness token is there (a role never seen is absent)
         self.rearms = []
+        self.deadline: float | None = None   # time.monotonic() at which the script's time runs out (None: never)
 
     def declare(self):
         s, k = self.session, self.keys
@@ -105,9 +131,12 @@ class Operator:
         self.alive[role] = sample.kind == zenoh.SampleKind.PUT
 
     def check(self, what: str = "") -> None:
-        """Raise :class:`Stopped` after a stop request, :class:`PeerGoneError` once the master or the slave has gone."""
+        """Raise :class:`Stopped` after a stop request, :class:`TimeUp` once the script's time has run out,
+        :class:`PeerGoneError` once the master or the slave has gone."""
         if self._stop.is_set():
             raise Stopped(what)
+        if self.deadline is not None and time.monotonic() >= self.deadline:
+            raise TimeUp(what)
         for role in PEERS:
             if self.alive.get(role) is False:
                 raise PeerGoneError(f"operator: the {role} left the session{f' while waiting for {what}' if what else ''} "
@@ -238,17 +267,19 @@ class Operator:
             raise ValueError(f"the reply to {sel} is not JSON: {exc}") from None
 
 
-def run_script(op: Operator, visits: list[str] | None, duration: float, hover: float = 3e-3, touch: float = 2.5e-3,
-               repeat: bool = False, log_: dict | None = None, keep_replies: int | None = None,
-               retries: int = 1) -> dict:
+def run_script(op: Operator, visits: list[str] | None, duration: float | None = None, hover: float = 3e-3,
+               touch: float = 2.5e-3, repeat: bool = False, log_: dict | None = None, keep_replies: int | None = None,
+               retries: int = 1, t_start: float | None = None) -> dict:
     """Visit the zones (from the slave's scene) and identify each; returns the operator's log.
 
     Parameters
     ----------
     visits : the zone labels in order (None: the scene's visiting order, else its zones)
-    duration : no new visit starts after this many seconds, s
+    duration : the script ends this many seconds after ``t_start``, s (None: when the visits are done): no visit
+        starts that would not end by then (judged by the longest visit so far), and one still running then
+        is abandoned (:class:`TimeUp`; its palpation, if any, is the slave's to finish or to stop)
     hover, touch : height above and depth below the surface at each zone, m (slave frame)
-    repeat : go through ``visits`` again and again until ``duration``
+    repeat : go through ``visits`` again and again (until ``duration``, or until stopped)
     log_ : the log to fill in (so that a caller still has the visits done when a stop or an error ends the script)
     keep_replies : keep the slave's full identification reply in only the newest this many visits (the
         others keep the class and the stiffnesses: the log of an hours-long session stays small); None: all
@@ -256,15 +287,17 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
 
     Raises
     ------
-    Stopped, PeerGoneError, TimeoutError : see :meth:`Operator.check`, :meth:`Operator.query`
+    Stopped, TimeUp, PeerGoneError, TimeoutError : see :meth:`Operator.check`, :meth:`Operator.query`
     """
     from device.models.by_name import make_model
 
     log_ = {} if log_ is None else log_
     log_.setdefault("visits", [])
     log_["rearms"] = op.rearms
+    t_start = time.monotonic() if t_start is None else t_start
+    if duration is not None:
+        op.deadline = t_start + duration
     model = make_model("rigid")
-    t_start = time.monotonic()
     with op.feeling_master():
         op.wait_for(lambda: op.master_tip(model) is not None, 20.0, "the master's state")
         op._goal = op.master_tip(model)
@@ -291,11 +324,15 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
         if label not in zones:
             raise PalpateError(f"the phantom has no zone {label!r}; zones: {sorted(zones)}")
     plan = itertools.cycle(order) if repeat else iter(order)
+    longest = FIRST_VISIT_ESTIMATE
     for label in plan:
-        if time.monotonic() - t_start > duration:
-            if not repeat:
-                log.warning("duration reached: skipping the remaining zones")
+        if op.deadline is not None and time.monotonic() + longest > op.deadline:
+            left = op.deadline - time.monotonic()
+            log.info("%.1f s of the %g s left, less than a visit takes (%.1f s): holding the stylus above the "
+                     "phantom until the end", max(left, 0.0), duration, longest)
+            log_["ended_by"] = "duration"
             break
+        log_["in_progress"] = label
         z = zones[label]
         center = np.asarray(z["center"])
         above = to_master(center - n * hover)
@@ -331,11 +368,22 @@ def run_script(op: Operator, visits: list[str] | None, duration: float, hover: f
         else:
             log.warning("zone %s: identification failed: %s", label, reply.get("error"))
         log_["visits"].append(entry)
+        del log_["in_progress"]
+        longest = max(longest, entry["visit_seconds"]) if len(log_["visits"]) > 1 else entry["visit_seconds"]
         if keep_replies is not None and len(log_["visits"]) > keep_replies:
             old = log_["visits"][-keep_replies - 1]
             old["reply"] = compact_reply(old["reply"])
         op.ensure_teleop(15.0)   # wait for the re-sync (and re-arm a safe-hold) before moving on
-    op.move(to_master(np.asarray(scene["surface"]["point"]) - n * 0.02), 1.0)
+    log_.setdefault("ended_by", "visits done")
+    if op.deadline is None or time.monotonic() + 1.0 < op.deadline:
+        op.move(to_master(np.asarray(scene["surface"]["point"]) - n * 0.02), 1.0)   # lift the stylus off
+    if log_["ended_by"] == "duration":   # the session lasts what --duration says
+        try:
+            while True:
+                op.check("the end of --duration")
+                time.sleep(CHECK_PERIOD)
+        except TimeUp:
+            pass
     log_["seconds"] = time.monotonic() - t_start
     return log_
 
@@ -361,10 +409,13 @@ class OperatorConfig(Settings):
     """The scripted operator's plan."""
 
     visits: tuple[str, ...] | None = setting(None, "zone labels in order (default: the phantom's zones)", metavar="LABEL")
-    duration: float = setting(120.0, "stop visiting new zones after this many seconds", unit="s", bounds=(0.0, None),
-                              open_low=True)
+    duration: float | None = setting(None, "end the script this many seconds after the operator's process started: no "
+                                     "visit starts that would not end by then (the stylus waits above the phantom), "
+                                     "one still running is abandoned (default: when every zone has been visited)",
+                                     unit="s", bounds=(0.0, None), open_low=True)
     report: str | None = setting(None, "write the operator's log (JSON) here", metavar="FILE")
-    repeat: bool = setting(False, "visit the zones again and again, in order, until --duration (long sessions)")
+    repeat: bool = setting(False, "visit the zones again and again, in order, until --duration or until stopped "
+                           "(long sessions)")
 
 
 @dataclass(frozen=True)
@@ -383,6 +434,7 @@ def main(process: OperatorProcess) -> int:
     visits done so far is written either way, also when an error ends the
     script (the error then propagates: a one-line message from the CLI).
     """
+    t_start = process_start()   # --duration counts from here
     config = process.operator
     keys = P.Keys(process.session)
     result: dict = {"visits": []}
@@ -394,7 +446,15 @@ def main(process: OperatorProcess) -> int:
         op.declare()
         try:
             run_script(op, list(config.visits) if config.visits else None, config.duration, repeat=config.repeat,
-                       log_=result, keep_replies=KEEP_REPLIES if config.repeat else None)
+                       log_=result, keep_replies=KEEP_REPLIES if config.repeat else None, t_start=t_start)
+            status = 0 if all(v["reply"].get("ok") for v in result["visits"]) else 3
+        except TimeUp:
+            label = result.pop("in_progress", None)
+            log.info("time up (--duration %g s) after %d visit(s)%s", config.duration, len(result["visits"]),
+                     f"; the visit of zone {label} was cut short" if label else "")
+            result["ended_by"] = "duration"
+            result["cut_short"] = label
+            result["seconds"] = time.monotonic() - t_start
             status = 0 if all(v["reply"].get("ok") for v in result["visits"]) else 3
         except Stopped:
             log.info("stopped after %d visit(s)", len(result["visits"]))

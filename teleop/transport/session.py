@@ -10,9 +10,12 @@ router is needed on one machine; for several machines see launch/router.toml.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
+import re
 import socket
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -41,13 +44,16 @@ class ZenohOptions:
     def __post_init__(self):
         if self.mode not in ("peer", "client", "router"):
             raise ConfigError(f"zenoh mode must be peer, client or router, got {self.mode!r}")
-        for ep in (*self.listen, *self.connect):
-            if "/" not in ep:
-                raise ConfigError(f"zenoh endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+        for ep in self.listen:
+            check_endpoint(ep, "--listen")
+        for ep in self.connect:
+            check_endpoint(ep, "--connect")
+        if self.config_file is not None:
+            check_config_file(self.config_file)
 
     def config(self) -> zenoh.Config:
         """The zenoh.Config these options describe."""
-        conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        conf = check_config_file(self.config_file) if self.config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast_scouting)))
         if self.listen:
@@ -57,6 +63,59 @@ class ZenohOptions:
         for k, v in self.extra.items():
             conf.insert_json5(k, json.dumps(v))
         return conf
+
+
+#: the link protocols of Zenoh 1.x endpoints; those with an IP address and a port
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOSTNAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+
+
+def check_endpoint(endpoint: object, what: str = "endpoint") -> str:
+    """``endpoint`` if it is a Zenoh endpoint (``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``, ``udp/host:7447``,
+    ``unixsock-stream/PATH``, with an optional ``?config`` or ``#metadata`` tail); else ConfigError naming it."""
+    example = "e.g. tcp/127.0.0.1:7447 or tcp/[::1]:7447"
+    if not isinstance(endpoint, str):
+        raise ConfigError(f"{what} {endpoint!r}: an endpoint is a string, {example}")
+    proto, sep, rest = endpoint.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if not sep or proto not in ENDPOINT_PROTOCOLS or not address:
+        raise ConfigError(f"{what} {endpoint!r} is not a Zenoh endpoint: expected PROTOCOL/ADDRESS with PROTOCOL one "
+                          f"of {', '.join(ENDPOINT_PROTOCOLS)}, {example}")
+    if proto in IP_PROTOCOLS:
+        host, colon, port = address.rpartition(":")
+        if not colon or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ConfigError(f"{what} {endpoint!r}: the address needs HOST:PORT with a port 0-65535, {example}")
+        if host.startswith("[") and host.endswith("]"):
+            host = host[1:-1]
+        try:
+            ipaddress.ip_address(host)
+        except ValueError:
+            if not _HOSTNAME.match(host) or host.replace(".", "").isdigit():
+                raise ConfigError(f"{what} {endpoint!r}: {host!r} is neither an IP address nor a host name, "
+                                  f"{example}") from None
+    return endpoint
+
+
+def check_config_file(path: str) -> zenoh.Config:
+    """The Zenoh configuration in the JSON5 file ``path``; ConfigError saying what is wrong with it."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"--zenoh-config {path}: no such file" if not p.exists() else
+                          f"--zenoh-config {path}: not a file")
+    try:
+        return zenoh.Config.from_file(str(p))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"--zenoh-config {path}: not a valid Zenoh configuration: {zenoh_message(exc)}") from None
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A Zenoh error's message without the Rust source locations in it."""
+    text = re.sub(r"\s+at \S+?\.rs:\d+\.?", "", str(exc)).strip()
+    m = re.search(r'msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+)', text)
+    if m:   # a JSON5 error: the message and where it is
+        text = f"{m.group(1)} (line {m.group(2)}, column {m.group(3)})"
+    return text
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -1,0 +1,260 @@
+"""Launch files (TOML): their schema, and loading one with every mistake named before anything starts.
+
+A launch file names a session and lists processes::
+
+    [session]
+    name = "auto"                 # "auto": a unique name per run
+    [zenoh]
+    host = "127.0.0.1"            # endpoints tcp/<host>:<port>
+    multicast_scouting = false
+    [[process]]
+    role = "master"               # master, slave, operator, router, recorder, viewer, replay
+    command = ["master", "--device", "sim", "--seed", "{seed}"]
+    listen = "auto"               # a free port; or an endpoint "tcp/0.0.0.0:7447"; or "" (none)
+    connect = []                  # extra endpoints; peers of this file are connected automatically
+    until_exit = false            # true: the session ends when this process exits
+    optional = false              # true: this process may end (or fail) without ending the session
+
+The schema is a pydantic model in strict mode: a key that is not in it is
+refused with the nearest valid name, a string where a list is meant (``connect
+= "tcp/…"``) or where a boolean is meant (``until_exit = "no"``) is refused,
+and the role must be a known one.  Beyond the types, :func:`load_launch_file`
+checks what a schema cannot: the command is the role's own sub-command with
+known placeholders only (``{seed}``, ``{run_dir}``, ``{session}``), the
+endpoints are Zenoh endpoints, and the roles are unique; the command line
+(:func:`teleop.cli.launch.check_commands`) also parses each command with its
+sub-command's own parser, so an option that sub-command does not take is
+refused before anything starts.  Every error is a
+one-line :class:`~device.errors.ConfigError` naming the file, the entry and
+the key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import string
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from device.errors import ConfigError
+from teleop.transport.session import check_endpoint
+
+#: role -> the palpate sub-command that role runs
+ROLE_COMMANDS = {
+    "master": "master",
+    "slave": "slave",
+    "operator": "operator",
+    "router": "router",
+    "recorder": "record",
+    "viewer": "view",
+    "replay": "replay",
+}
+#: the placeholders a command may use
+PLACEHOLDERS = ("seed", "run_dir", "session")
+#: options the launcher adds to every command itself (a launch file must not give them)
+LAUNCHER_OPTIONS = ("--session", "--listen", "--connect", "--multicast-scouting")
+
+
+@dataclass
+class ProcessSpec:
+    """One process of a launch file (see the module docstring for the keys)."""
+
+    role: str
+    command: list[str]
+    listen: str = "auto"
+    connect: list[str] = field(default_factory=list)
+    until_exit: bool = False
+    optional: bool = False
+
+
+@dataclass
+class LaunchFile:
+    """A checked launch file."""
+
+    path: str
+    session: str
+    host: str
+    multicast_scouting: bool
+    processes: list[ProcessSpec]
+
+
+# ---------------------------------------------------------------- the schema
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class _Session(_Strict):
+    name: str = Field("auto", min_length=1, pattern=r"^[A-Za-z0-9_-]+$")
+
+
+class _Zenoh(_Strict):
+    host: str = "127.0.0.1"
+    multicast_scouting: bool = False
+
+
+class _Process(_Strict):
+    role: Literal[tuple(ROLE_COMMANDS)]  # type: ignore[valid-type]
+    command: list[str] = Field(min_length=1)
+    listen: str = "auto"
+    connect: list[str] = []
+    until_exit: bool = False
+    optional: bool = False
+
+
+class _LaunchDoc(_Strict):
+    session: _Session = _Session()
+    zenoh: _Zenoh = _Zenoh()
+    process: list[_Process] = Field(min_length=1)
+
+
+def _keys_of(model: type[BaseModel], loc: tuple) -> list[str]:
+    """The valid keys at ``loc`` (the location of an unknown key) in the schema."""
+    fields = _LaunchDoc.model_fields
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        ann = fields[part].annotation
+        inner = getattr(ann, "__args__", (ann,))[0] if getattr(ann, "__origin__", None) is list else ann
+        fields = inner.model_fields
+    return list(fields)
+
+
+def _where(loc: tuple) -> str:
+    """``[[process]] #2 'until_exit'`` for the location ("process", 1, "until_exit")."""
+    parts = []
+    i = 0
+    while i < len(loc):
+        if i + 1 < len(loc) and isinstance(loc[i + 1], int) and loc[i] == "process":
+            parts.append(f"[[process]] #{loc[i + 1] + 1}")
+            i += 2
+            continue
+        if isinstance(loc[i], int):
+            parts.append(f"item {loc[i] + 1}")
+        else:
+            parts.append(f"'{loc[i]}'" if parts else f"[{loc[i]}]" if i + 1 < len(loc) else f"'{loc[i]}'")
+        i += 1
+    return " ".join(parts)
+
+
+def _message(path: Path, exc: ValidationError) -> str:
+    """One line for the first error of ``exc`` (and how many more there are)."""
+    errors = exc.errors(include_url=False)
+    e = errors[0]
+    loc, kind, value = tuple(e["loc"]), e["type"], e.get("input")
+    where = _where(loc)
+    if kind == "extra_forbidden":
+        valid = _keys_of(_LaunchDoc, loc)
+        near = difflib.get_close_matches(str(loc[-1]), valid, n=1)
+        text = f"unknown key{f'; did you mean {near[0]!r}?' if near else ''} (valid keys: {', '.join(valid)})"
+    elif kind == "literal_error" and loc[-1] == "role":
+        near = difflib.get_close_matches(str(value), ROLE_COMMANDS, n=1)
+        text = (f"unknown role {value!r}{f' (did you mean {near[0]!r}?)' if near else ''}; roles: "
+                f"{', '.join(ROLE_COMMANDS)}")
+    elif kind == "list_type":
+        text = f"must be a list, e.g. [\"...\"], got {type(value).__name__} {value!r}"
+    elif kind == "bool_type":
+        text = f"must be true or false (TOML booleans, unquoted), got {value!r}"
+    elif kind == "string_type":
+        text = f"must be a string (in quotes), got {type(value).__name__} {value!r}"
+    elif kind == "missing" and loc == ("process",):
+        text, where = "no [[process]] entries (each is a [[process]] table with a role and a command)", ""
+    elif kind == "missing":
+        text = "is required"
+    elif kind == "too_short" and loc == ("process",):
+        text = "no [[process]] entries"
+        where = ""
+    elif kind == "too_short":
+        text = "must not be empty"
+    elif kind in ("model_type", "dict_type"):
+        text = f"must be a table, got {type(value).__name__} {value!r}"
+    else:
+        text = f"{e['msg']} (got {value!r})"
+    more = f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})" if len(errors) > 1 else ""
+    return f"{path}: {where + ': ' if where else ''}{text}{more}"
+
+
+# ---------------------------------------------------------------- finding and loading
+def launch_dir() -> Path:
+    """The shipped launch files: teleop/launch_files in an install, launch/ in a checkout."""
+    installed = Path(str(resources.files("teleop"))) / "launch_files"
+    if installed.is_dir():
+        return installed
+    return Path(__file__).resolve().parents[2] / "launch"
+
+
+def find_launch_file(name: str) -> Path:
+    """The launch file ``name``: a path, or the name of a shipped one (with or without ``.toml``)."""
+    p = Path(name)
+    if p.is_file():
+        return p
+    candidate = launch_dir() / (name if name.endswith(".toml") else f"{name}.toml")
+    if candidate.is_file():
+        return candidate
+    raise ConfigError(f"launch file {name!r} not found (looked at {p} and {candidate}); shipped: "
+                      f"{', '.join(sorted(f.name for f in launch_dir().glob('*.toml')))}")
+
+
+def _check_words(command: list[str], role: str, where: str) -> None:
+    """The command runs the role's sub-command, uses known placeholders and leaves the launcher's options alone.
+
+    (That the options are ones the sub-command takes is checked by the command line,
+    :func:`teleop.cli.launch.check_commands`, which has the sub-commands' parsers.)
+    """
+    expected = ROLE_COMMANDS[role]
+    if command[0] != expected:
+        raise ConfigError(f"{where} 'command': a {role} process runs {expected!r}, so the command must start with "
+                          f"{expected!r}, got {command[0]!r}")
+    for word in command:
+        for _, name, _, _ in string.Formatter().parse(word):
+            if name is not None and name not in PLACEHOLDERS:
+                raise ConfigError(f"{where} 'command': unknown placeholder {{{name}}} in {word!r}; placeholders: "
+                                  f"{', '.join('{' + p + '}' for p in PLACEHOLDERS)}")
+        if word.split("=")[0] in LAUNCHER_OPTIONS:
+            raise ConfigError(f"{where} 'command': {word.split('=')[0]} is set by the launcher; use the file's "
+                              "[session], 'listen' and 'connect' keys instead")
+
+
+def load_launch_file(path: str | Path) -> LaunchFile:
+    """Parse and check a launch file; errors name the file, the entry and the key (module docstring)."""
+    path = find_launch_file(str(path))
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (UTF-8) file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        checked = _LaunchDoc.model_validate(doc)
+    except ValidationError as exc:
+        raise ConfigError(_message(path, exc)) from None
+    procs = []
+    for i, p in enumerate(checked.process):
+        where = f"{path}: [[process]] #{i + 1} ({p.role})"
+        _check_words(p.command, p.role, where)
+        if p.listen not in ("auto", ""):
+            check_endpoint(p.listen, f"{where} 'listen'")
+        for ep in p.connect:
+            check_endpoint(ep, f"{where} 'connect'")
+        procs.append(ProcessSpec(p.role, list(p.command), p.listen, list(p.connect), p.until_exit, p.optional))
+    roles = [p.role for p in procs]
+    if len(set(roles)) != len(roles):
+        twice = sorted({r for r in roles if roles.count(r) > 1})
+        raise ConfigError(f"{path}: each role may appear once; {', '.join(twice)} appear{'s' if len(twice) == 1 else ''} "
+                          "more than once")
+    check_endpoint(f"tcp/{checked.zenoh.host}:0", f"{path}: [zenoh] 'host'")
+    return LaunchFile(str(path), checked.session.name, checked.zenoh.host, checked.zenoh.multicast_scouting, procs)
+
+
+def with_observers(lf: LaunchFile, view: bool, record: str | None) -> LaunchFile:
+    """Add the optional viewer and recorder processes."""
+    procs = list(lf.processes)
+    if record:
+        procs.append(ProcessSpec("recorder", ["record", "-o", record], listen="auto", optional=True))
+    if view:
+        procs.append(ProcessSpec("viewer", ["view"], listen="auto", optional=True))
+    return LaunchFile(lf.path, lf.session, lf.host, lf.multicast_scouting, procs)
