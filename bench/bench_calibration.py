@@ -95,17 +95,9 @@ def _experiment_rows(dirs: list[str], trials: int, jobs: int) -> tuple[np.ndarra
 
 
 def _phantoms() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from estimation.identification import identify
-    from teleop.experiments.phantoms import DEFAULT_WINDOW, curve_to_xvf, iter_phantom_curves, specimen_of
+    from teleop.experiments.phantoms import elastic_features
 
-    X, y, spec = [], [], []
-    for c in iter_phantom_curves():
-        t, x, v, f = curve_to_xvf(c, tare=True)
-        kw = {"x0": 0.0, "t": t, "window": DEFAULT_WINDOW}
-        X.append([identify(x, v, f, "linear-elastic", **kw).theta[0], identify(x, v, f, "cubic-elastic", **kw).theta[0]])
-        y.append(c.material)
-        spec.append(specimen_of(c))
-    return np.array(X), np.array(y), np.array(spec)
+    return elastic_features()
 
 
 def _nested(X, y, fold_of) -> dict:

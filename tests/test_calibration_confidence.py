@@ -245,17 +245,9 @@ def test_shipped_library_reply_is_calibrated_for_ecoflex_00_50_and_dragon_skin_1
 
 @pytest.fixture(scope="module")
 def phantom_features():
-    from estimation.identification import identify
-    from teleop.experiments.phantoms import DEFAULT_WINDOW, curve_to_xvf, iter_phantom_curves, specimen_of
+    from teleop.experiments.phantoms import elastic_features
 
-    X, y, spec = [], [], []
-    for c in iter_phantom_curves():
-        t, x, v, f = curve_to_xvf(c, tare=True)
-        kw = {"x0": 0.0, "t": t, "window": DEFAULT_WINDOW}
-        X.append([identify(x, v, f, "linear-elastic", **kw).theta[0], identify(x, v, f, "cubic-elastic", **kw).theta[0]])
-        y.append(c.material)
-        spec.append(specimen_of(c))
-    return np.array(X), np.array(y), np.array(spec)
+    return elastic_features()
 
 
 def _nested(X, y, fold_of, kind):

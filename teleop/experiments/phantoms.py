@@ -65,7 +65,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -98,6 +98,8 @@ __all__ = [
     "phantom_study",
     "specimen_of",
     "stratified_folds",
+    "elastic_features",
+    "elastic_fits",
 ]
 
 #: Default compression window of :func:`phantom_study`, m (module docstring).
@@ -288,6 +290,30 @@ def load_recording(path) -> Recording:
 # --------------------------------------------------------------------------
 
 
+def elastic_fits(curve: CompressionCurve, window: tuple[float, float] = DEFAULT_WINDOW, x0: float = 0.0):
+    """The linear- and cubic-elastic fits (k_l; k_nl) of one curve over ``window`` (s): two IdentificationResults.
+
+    Raises IdentificationError naming the curve.
+    """
+    t, x, v, f = curve_to_xvf(curve, tare=True)
+    kw = {"x0": x0, "t": t, "window": (float(window[0]), float(window[1]))}
+    try:
+        return identify(x, v, f, "linear-elastic", **kw), identify(x, v, f, "cubic-elastic", **kw)
+    except IdentificationError as exc:
+        raise IdentificationError(f"{curve.name}: {exc}") from None
+
+
+def elastic_features(curves: Iterable[CompressionCurve] | None = None, window: tuple[float, float] = DEFAULT_WINDOW):
+    """(k_l, k_nl) of each curve (all 190 shipped ones by default): X (n, 2), materials (n,), specimens (n,)."""
+    X, y, spec = [], [], []
+    for c in iter_phantom_curves() if curves is None else curves:
+        lin, cub = elastic_fits(c, window)
+        X.append([lin.theta[0], cub.theta[0]])
+        y.append(c.material)
+        spec.append(specimen_of(c))
+    return np.array(X), np.array(y), np.array(spec)
+
+
 def cross_validated_predictions(make: Callable[[], Any], X: np.ndarray, y: np.ndarray,
                                 fold_of: np.ndarray) -> np.ndarray:
     """Out-of-fold predictions: for each fold, fit ``make()`` on the others.
@@ -420,11 +446,7 @@ def phantom_study(out_dir, *, window: tuple[float, float] = DEFAULT_WINDOW, fold
     for c in curves:
         t, x, v, f = curve_to_xvf(c, tare=True)
         kw = dict(x0=x0, t=t, window=(lo, hi))
-        try:
-            lin = identify(x, v, f, "linear-elastic", **kw)
-            cub = identify(x, v, f, "cubic-elastic", **kw)
-        except IdentificationError as exc:
-            raise IdentificationError(f"{c.name}: {exc}") from None
+        lin, cub = elastic_fits(c, (lo, hi), x0)
         visc = {}
         for model in ("linear", "cubic"):
             try:
