@@ -39,7 +39,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from device.models.omni_terms import rigid_H9, rigid_nle3, sym3_inverse
+from device.models.omni_terms import fk_and_J, rigid_H9, rigid_nle3, sym3_inverse
 
 from device.tissue.laws import (
     CubicLaw,
@@ -238,18 +238,8 @@ def advance(xs, n, steps, per, h, P, jp, surf, zone, law, tab, motion, hands):
         px = py = pz = 0.0
         j00 = j01 = j02 = j10 = j11 = j12 = j20 = j21 = j22 = 0.0
         if ns > 0 or nh > 0:
-            # p_k, J_k (OmniKinematics.fk_and_J_floats)
-            c1, s1 = np.cos(q0), np.sin(q0)
-            c2, s2 = np.cos(q1), np.sin(q1)
-            c23, s23 = np.cos(q1 + q2), np.sin(q1 + q2)
-            r = l1 * c2 + l2 * c23
-            z = l1 * s2 + l2 * s23
-            dr2 = -z
-            dr3 = -l2 * s23
-            px, py, pz = c1 * r, s1 * r, hb + z
-            j00, j01, j02 = -s1 * r, c1 * dr2, c1 * dr3
-            j10, j11, j12 = c1 * r, s1 * dr2, s1 * dr3
-            j20, j21, j22 = 0.0, r, l2 * c23
+            # p_k, J_k (device.models.omni_terms.fk_and_J, as OmniKinematics.fk_and_J_floats)
+            (px, py, pz), (j00, j01, j02, j10, j11, j12, j20, j21, j22) = fk_and_J(l1, l2, hb, q0, q1, q2)
             vx = j00 * v0 + j01 * v1 + j02 * v2
             vy = j10 * v0 + j11 * v1 + j12 * v2
             vz = j20 * v0 + j21 * v1 + j22 * v2
