@@ -112,16 +112,13 @@ class _LaunchDoc(_Strict):
     process: list[_Process] = Field(min_length=1)
 
 
-def _keys_of(model: type[BaseModel], loc: tuple) -> list[str]:
-    """The valid keys at ``loc`` (the location of an unknown key) in the schema."""
-    fields = _LaunchDoc.model_fields
-    for part in loc[:-1]:
-        if isinstance(part, int):
-            continue
-        ann = fields[part].annotation
-        inner = getattr(ann, "__args__", (ann,))[0] if getattr(ann, "__origin__", None) is list else ann
-        fields = inner.model_fields
-    return list(fields)
+#: the tables of a launch file and their schemas
+_SECTIONS = {"session": _Session, "zenoh": _Zenoh, "process": _Process}
+
+
+def _keys_of(loc: tuple) -> list[str]:
+    """The valid keys beside the unknown key at ``loc``: the file's tables, or one table's keys."""
+    return list((_SECTIONS[loc[0]] if len(loc) > 1 else _LaunchDoc).model_fields)
 
 
 def _where(loc: tuple) -> str:
@@ -148,7 +145,7 @@ def _message(path: Path, exc: ValidationError) -> str:
     loc, kind, value = tuple(e["loc"]), e["type"], e.get("input")
     where = _where(loc)
     if kind == "extra_forbidden":
-        valid = _keys_of(_LaunchDoc, loc)
+        valid = _keys_of(loc)
         near = difflib.get_close_matches(str(loc[-1]), valid, n=1)
         text = f"unknown key{f'; did you mean {near[0]!r}?' if near else ''} (valid keys: {', '.join(valid)})"
     elif kind == "literal_error" and loc[-1] == "role":

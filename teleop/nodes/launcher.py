@@ -48,7 +48,6 @@ from teleop.nodes.launch_file import (  # noqa: F401  (the launcher's public nam
 from teleop.nodes.supervised import SUPERVISOR_ENV
 from teleop.transport.session import free_port
 
-ROLES_WITH_DEVICE = ("master", "slave")
 #: roles stopped after the others (the slave comes to rest while its master still streams)
 STOP_LAST = ("master",)
 #: the supervisor's signals that stop the session
