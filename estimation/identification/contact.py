@@ -17,6 +17,11 @@ Contact point x0 (keyword ``x0`` of :func:`~estimation.identification.identify`)
   contact samples (at or just after the detected contact: no sample in
   contact may have δ < 0) and ``R`` the range of the fitted positions
   (override with ``x0_bounds``; its upper end is still capped at ``x_c``).
+  When the fit ends at the lower end of that default bracket, the bracket
+  is widened ``X0_WIDEN_FACTOR``-fold, up to ``X0_WIDEN`` times: a
+  stiffening tissue pressed over a narrow force range has its contact point
+  several position ranges above the data (a cubic law between 0.6 and
+  1.4 N spans δ 1 → 1.33, so x0 lies 3 ranges above the shallowest sample).
   Standard errors then come from the full Jacobian ``[Y, ∂(Yθ)/∂x0]`` so
   they include the uncertainty of x0.  x0 is not identifiable when
   ``∂(Yθ)/∂x0`` is collinear with the regressors — e.g. the linear model at
@@ -40,12 +45,15 @@ from device.errors import ConfigError, IdentificationError
 from estimation.identification.batch import check_excitation, least_squares
 from estimation.identification.models import LinearInParametersModel
 
-__all__ = ["X0_BRACKET_SPAN", "X0_GRID", "detect_contact", "fit_x0", "parse_x0"]
+__all__ = ["X0_BRACKET_SPAN", "X0_GRID", "X0_WIDEN", "X0_WIDEN_FACTOR", "detect_contact", "fit_x0", "parse_x0"]
 
 #: Half-width multiplier of the x0 bracket (in units of the position range).
 X0_BRACKET_SPAN = 3.0
 #: Number of grid points of the x0 search before the bounded refinement.
 X0_GRID = 41
+#: How many times the default bracket is widened when the fit ends at its lower bound, and by what factor.
+X0_WIDEN = 3
+X0_WIDEN_FACTOR = 3.0
 
 
 def detect_contact(x: np.ndarray, f: np.ndarray, threshold: float = 0.05) -> tuple[float, int]:
@@ -159,15 +167,21 @@ def fit_x0(m: LinearInParametersModel, xs: np.ndarray, vs: np.ndarray, fs: np.nd
         r = fs - (Y / sc) @ th
         return float(r @ r)
 
-    grid = np.linspace(lo, hi, X0_GRID)
-    vals = np.array([rss(c) for c in grid])
-    if not np.isfinite(vals).any():
-        raise IdentificationError("no excitation: the regressor vanishes over the whole x0 bracket")
-    j = int(np.nanargmin(vals))
-    a, b = grid[max(j - 1, 0)], grid[min(j + 1, X0_GRID - 1)]
-    res = minimize_scalar(rss, bounds=(a, b), method="bounded",
-                          options={"xatol": max(1e-9 * span, 1e-15)})
-    x0_hat = float(res.x) if res.fun <= vals[j] else float(grid[j])
+    for widen in range(X0_WIDEN + 1):
+        grid = np.linspace(lo, hi, X0_GRID)
+        vals = np.array([rss(c) for c in grid])
+        if not np.isfinite(vals).any():
+            raise IdentificationError("no excitation: the regressor vanishes over the whole x0 bracket")
+        j = int(np.nanargmin(vals))
+        a, b = grid[max(j - 1, 0)], grid[min(j + 1, X0_GRID - 1)]
+        res = minimize_scalar(rss, bounds=(a, b), method="bounded",
+                              options={"xatol": max(1e-9 * span, 1e-15)})
+        x0_hat = float(res.x) if res.fun <= vals[j] else float(grid[j])
+        if bounds is not None or x0_hat - lo >= 1e-3 * (hi - lo) or widen == X0_WIDEN:
+            break
+        # the default bracket was too short: a stiffening tissue pressed over a narrow force range
+        # has its contact point several ranges above the data (δ³: F 0.6 → 1.4 N is δ 1 → 1.33)
+        lo = hi - X0_WIDEN_FACTOR * (hi - lo)
 
     # joint Jacobian J = [Y, ∂(Yθ)/∂x0] for identifiability and covariance
     d = xs - x0_hat
