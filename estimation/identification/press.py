@@ -34,15 +34,18 @@ def identify_press(t, x, v, f, *, contact_x0: float | None, discard: float,
         ``x0="contact"``; None there means :func:`identify`'s default rule).
     discard : float
         Seconds of transient at the start of the press that are recorded but not fitted.
-    x0 : "contact" | "linear-fit" | "fit" | float
+    x0 : "contact" | "linear-fit" | "cubic-fit" | "fit" | float
         The contact point, shared by both models.  ``"contact"`` (default):
         ``contact_x0`` — late by the indentation that carries the threshold
         force, but measured, whatever the tissue's law.  ``"linear-fit"``:
         fitted by variable projection on the linear model and given to the
         cubic one (unbiased for a Kelvin–Voigt tissue, biased deep for a
         stiffening one: within eq 22's 0.4–1.4 N the contact point is poorly
-        identifiable from the pressing data alone).  ``"fit"``: each model
-        fits its own x0.  A float: given (m).
+        identifiable from the pressing data alone).  ``"cubic-fit"``: fitted
+        on the cubic model and given to the linear one (unbiased for a cubic
+        tissue: within 0.02 mm in simulation on zero-phase signals,
+        docs/identification.md).  ``"fit"``: each model fits its own x0.
+        A float: given (m).
 
     Returns
     -------
@@ -58,5 +61,8 @@ def identify_press(t, x, v, f, *, contact_x0: float | None, discard: float,
     if x0 == "linear-fit":
         lin = identify(x, v, f, "linear", x0="fit", **kw)
         return {"linear": lin, "cubic": identify(x, v, f, "cubic", x0=lin.x0, **kw)}
+    if x0 == "cubic-fit":
+        cub = identify(x, v, f, "cubic", x0="fit", **kw)
+        return {"linear": identify(x, v, f, "linear", x0=cub.x0, **kw), "cubic": cub}
     x0_arg = contact_x0 if x0 == "contact" else x0
     return {name: identify(x, v, f, name, x0=x0_arg, **kw) for name in PRESS_MODELS}

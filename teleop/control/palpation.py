@@ -116,7 +116,9 @@ class PalpationRecord:
     """What the routine measured while pressing (arrays over the PRESS samples).
 
     t (s, since contact), x (m, normal position nᵀp from the encoders),
-    v (m/s, nᵀv̂), f (N, nᵀF̂_e), f_desired (N).
+    v (m/s, nᵀv̂), f (N, nᵀF̂_e), f_desired (N); and the joint log they came
+    from, for identification after the fact (estimation.zero_phase):
+    q (N, 3) rad as measured, tau (N, 3) N·m commanded at t_k for [t_k, t_k+1].
     """
 
     t: list = field(default_factory=list)
@@ -124,9 +126,14 @@ class PalpationRecord:
     v: list = field(default_factory=list)
     f: list = field(default_factory=list)
     f_desired: list = field(default_factory=list)
+    q: list = field(default_factory=list)
+    tau: list = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(getattr(self, k), dtype=float) for k in ("t", "x", "v", "f", "f_desired")}
+        out = {k: np.asarray(getattr(self, k), dtype=float) for k in ("t", "x", "v", "f", "f_desired")}
+        out["q"] = np.asarray(self.q, dtype=float).reshape(-1, 3)
+        out["tau"] = np.asarray(self.tau, dtype=float).reshape(-1, 3)
+        return out
 
 
 @dataclass
@@ -143,6 +150,7 @@ class PalpationResult:
     max_force: float             # largest estimated normal force, N
     max_indentation: float       # largest x − x0, m
     contact_point: np.ndarray | None = None   # base-frame tip position at contact, m
+    normal: tuple[float, float, float] | None = None   # the pressing direction n (unit, into the tissue)
 
     def summary(self) -> dict:
         return {
@@ -271,6 +279,8 @@ class Palpation:
                 rec.f.append(fn)
                 rec.f_desired.append(fd)
                 tau, _ = self.force.torque(q, est.f, est.v, fd)
+                rec.q.append(np.array(q, dtype=float))
+                rec.tau.append(np.array(tau, dtype=float))
                 return tau
         if phase is Phase.RETRACT:
             if self._retract_from is None:
@@ -319,10 +329,12 @@ class Palpation:
             max_force=self.max_force,
             max_indentation=self.max_indentation,
             contact_point=self.contact_point,
+            normal=self._n,
         )
 
 
-def identify_palpation(result: PalpationResult, x0: str | float = "contact", force: np.ndarray | None = None) -> dict:
+def identify_palpation(result: PalpationResult, x0: str | float = "contact", force: np.ndarray | None = None,
+                       signals: str = "estimated", model: RobotModel | None = None) -> dict:
     """Identify the linear and cubic models (eqs 15–17) from a palpation record.
 
     The record's arrays go to :func:`estimation.identification.identify_press`,
@@ -344,6 +356,13 @@ def identify_palpation(result: PalpationResult, x0: str | float = "contact", for
     force : (N,) array, optional
         Use this normal force instead of the estimate (e.g. the simulator's
         true force, for the paper's validation).
+    signals : "estimated" | "zero-phase"
+        ``"estimated"`` (default): the observer's causal v̂ and F̂_e as the
+        loop saw them.  ``"zero-phase"``: v and F_e recomputed from the
+        record's joint log by :func:`estimation.zero_phase.zero_phase_estimates`
+        with ``model``, free of the observer's lag (docs/identification.md).
+    model : RobotModel
+        The observer's robot model; needed for ``signals="zero-phase"``.
 
     Returns
     -------
@@ -355,5 +374,18 @@ def identify_palpation(result: PalpationResult, x0: str | float = "contact", for
     if not result.ok:
         raise IdentificationError(f"the palpation did not complete: {result.abort_reason}")
     r = result.record
-    f = r["f"] if force is None else np.asarray(force, dtype=float)
-    return identify_press(r["t"], r["x"], r["v"], f, contact_x0=result.x0, discard=result.transient, x0=x0)
+    if signals == "zero-phase":
+        if model is None:
+            raise ConfigError("signals='zero-phase' needs the robot model (model=...)")
+        from estimation.offline import JointLog
+        from estimation.zero_phase import zero_phase_estimates
+
+        zp = zero_phase_estimates(JointLog(r["t"], r["q"], r["tau"]), model).along(result.normal)
+        t, x, v, f = zp["t"], zp["x"], zp["v"], zp["f"]
+    elif signals == "estimated":
+        t, x, v, f = r["t"], r["x"], r["v"], r["f"]
+    else:
+        raise ConfigError(f"signals must be 'estimated' or 'zero-phase', got {signals!r}")
+    if force is not None:
+        f = np.asarray(force, dtype=float)
+    return identify_press(t, x, v, f, contact_x0=result.x0, discard=result.transient, x0=x0)

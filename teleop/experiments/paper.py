@@ -69,6 +69,8 @@ class TrialSpec:
     duration: float = 3.0
     transient: float = 1.0
     material_override: object = None   # a device.tissue.laws.Material used instead of the library's
+    keep_signals: bool = False         # return the pressing samples beside the simulator's truth (bench_identification_bias)
+    quantisation: bool = True          # encoder quantisation (False: exact joint positions, for the bias study)
 
 
 def run_trial(spec: TrialSpec) -> dict:
@@ -76,7 +78,8 @@ def run_trial(spec: TrialSpec) -> dict:
     rng = np.random.default_rng(spec.seed)
     material = spec.material_override or get_material(spec.material)
     surface = TissueSurface(point=DEFAULT_SURFACE_POINT, zones=[Zone("sample", material, (0.0, 0.0), 0.03)], seed=rng)
-    sim = SimulatedOmni(SimConfig(dt=spec.dt, substeps=spec.substeps, seed=int(rng.integers(2**31))), environments=[surface])
+    sim = SimulatedOmni(SimConfig(dt=spec.dt, substeps=spec.substeps, seed=int(rng.integers(2**31)),
+                                  encoder_resolution=None if spec.quantisation else (0.0, 0.0, 0.0)), environments=[surface])
     kin = sim.kinematics
     # the sample sits under the tip, placed by hand: start 1.5-2.5 mm above it, ±2 mm laterally
     start = surface.point_at(float(rng.uniform(-2e-3, 2e-3)), float(rng.uniform(-2e-3, 2e-3)), -float(rng.uniform(1.5e-3, 2.5e-3)))
@@ -85,7 +88,7 @@ def run_trial(spec: TrialSpec) -> dict:
     observer = make_observer("fto", model, spec.dt)
     routine = Palpation(model, spec.dt, PalpationConfig(normal=tuple(surface.n), duration=spec.duration, transient=spec.transient))
     n = surface.n
-    f_true, t_all, x_all, x_true_all, fest_all = [], [], [], [], []
+    f_true, t_all, x_all, x_true_all, fest_all, v_true = [], [], [], [], [], []
     with sim:
         st = sim.read()
         observer.update(st.q, np.zeros(3), st.t)
@@ -100,8 +103,9 @@ def run_trial(spec: TrialSpec) -> dict:
             if len(routine.record.t) > n_rec:  # a pressing sample was recorded: log the truth beside it
                 truth = sim.ground_truth()
                 f_true.append(float(n @ truth.force_on_env))
-                if spec.keep_record:
+                if spec.keep_record or spec.keep_signals:
                     x_true_all.append(float(n @ truth.p))
+                    v_true.append(float(n @ truth.v))
             if spec.keep_record:
                 t_all.append(st.t)
                 x_all.append(float(n @ kin.fk(st.q)))
@@ -133,9 +137,16 @@ def run_trial(spec: TrialSpec) -> dict:
             out["true_force"] = _params(true_id)
             out["stderr"] = _params(est_id, "stderr")
             out["x0_identified"] = est_id["linear"].x0
+            zp_id = identify_palpation(result, x0="cubic-fit", signals="zero-phase", model=model)
+            out["zero_phase"] = _params(zp_id)
+            out["zero_phase_stderr"] = _params(zp_id, "stderr")
+            out["x0_zero_phase"] = zp_id["cubic"].x0
         except IdentificationError as exc:
             out["ok"] = False
             out["abort_reason"] = f"identification failed: {exc}"
+        if spec.keep_signals:   # the simulator's truth is for scoring only
+            out["signals"] = {k: rec[k].tolist() for k in ("t", "x", "v", "f", "q", "tau")}
+            out["signals"].update(x_true=x_true_all, v_true=v_true, f_true=ft.tolist(), normal=n.tolist())
         if spec.keep_record:
             out["record"] = {
                 "t": (rec["t"]).tolist(),
@@ -248,6 +259,7 @@ def analyse(results: list[dict], materials: list[str], separate_test_sets: bool 
     return {
         "table1": table1,
         "table2": table2,
+        "zero_phase": _zero_phase_summary(ok, materials),
         "tables345": tables345,
         "confusion": confusion,
         "ttests": ttests,
@@ -256,6 +268,36 @@ def analyse(results: list[dict], materials: list[str], separate_test_sets: bool 
         "n_ok": len(ok),
         "aborted": [{"material": r["material"], "seed": r["seed"], "reason": r["abort_reason"]} for r in aborted],
     }
+
+
+def _zero_phase_summary(ok: list[dict], materials: list[str]) -> dict:
+    """The zero-phase identification (cubic-fit x0) beside the simulator's law, per material, all completed trials.
+
+    Means and sds in table units; ``law`` is the law's k3 and b (a per-trial k3 draw: its mean); ``coverage``
+    the fraction of trials whose ±2σ interval of the cubic model's k_nl / b_nl contains that trial's own law value.
+    """
+    out = {}
+    for m in materials:
+        rows = [r for r in ok if r["material"] == m and "zero_phase" in r]
+        if not rows:
+            continue
+        law = [r["law"] for r in rows]
+        if not all("k3" in w and "b" in w for w in law):
+            continue
+        k3 = np.array([w["k3"] for w in law])
+        b = np.array([w["b"] for w in law])
+        est = {p: np.array([r["zero_phase"][p] for r in rows]) for p in PARAMS}
+        se = {p: np.array([r["zero_phase_stderr"][p] for r in rows]) for p in PARAMS}
+        out[m] = {
+            "n": len(rows),
+            "mean": {p: float(_mm(p, np.mean(est[p]))) for p in PARAMS},
+            "sd": {p: float(_mm(p, np.std(est[p], ddof=1))) if len(rows) > 1 else None for p in PARAMS},
+            "law": {"k_nl": float(_mm("k_nl", np.mean(k3))), "b_nl": float(_mm("b_nl", np.mean(b)))},
+            "coverage": {"k_nl": float(np.mean(np.abs(est["k_nl"] - k3) <= 2 * se["k_nl"])),
+                         "b_nl": float(np.mean(np.abs(est["b_nl"] - b) <= 2 * se["b_nl"]))},
+            "x0_error_mm": float(np.mean([(r["x0_zero_phase"] - r["surface_x"]) * 1e3 for r in rows])),
+        }
+    return out
 
 
 def build_library(results: list[dict], materials: list[str], provenance_note: str = "", model: str = "rigid model, parameters urdf"):
@@ -340,6 +382,23 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
             tt = a["ttests"][m][p]
             L.append(f"| {PAPER_LABELS.get(m, m)} | {p} | {format_value(tt['mean_difference_table_units'], 3)} | {format_value(tt['t'], 3)} | "
                      f"{format_value(tt['p'], 3)} | {'yes' if tt['significant_at_0.05'] else 'no'} |")
+    zp = a.get("zero_phase") or {}
+    if zp:
+        L += ["", "## Zero-phase identification beside the simulator's law (not yet used for Tables 1–5 or the library)", "",
+              "v and F_e recomputed after the press from the joint log by a zero-phase smoother and eq 1 (no observer lag); "
+              "x0 fitted on the cubic model and shared. law = the simulated material's k3 and b; coverage = share of trials "
+              "whose ±2σ interval contains the trial's own law value (nominal 95.4 %). docs/identification.md explains the "
+              "damping that remains: encoder quantisation inside the force loop.", "",
+              "| material | k_l | b_l | k_nl (law) | b_nl (law) | coverage k_nl | coverage b_nl | x0 − surface (mm) |",
+              "|---|---|---|---|---|---|---|---|"]
+        for m in materials:
+            if m not in zp:
+                continue
+            z = zp[m]
+            mu, lw, cv = z["mean"], z["law"], z["coverage"]
+            L.append(f"| {PAPER_LABELS.get(m, m)} | {format_value(mu['k_l'])} | {format_value(mu['b_l'])} | "
+                     f"{format_value(mu['k_nl'])} ({format_value(lw['k_nl'])}) | {format_value(mu['b_nl'])} ({format_value(lw['b_nl'])}) | "
+                     f"{100 * cv['k_nl']:.0f} % | {100 * cv['b_nl']:.0f} % | {z['x0_error_mm']:+.3f} |")
     L += ["", "## Force estimation and tracking (identified window)", "", "| material | RMS estimation error (N) | RMS tracking error (N) |", "|---|---|---|"]
     for m in materials:
         qd = a["quality"][m]
@@ -433,11 +492,14 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
     with open(out / "trials.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["material", "role", "seed", "ok", "abort_reason", *[f"{p}_est" for p in PARAMS], *[f"{p}_true_force" for p in PARAMS],
+                    *[f"{p}_zero_phase" for p in PARAMS], *[f"{p}_zero_phase_stderr" for p in PARAMS],
                     "rms_estimation_error_N", "rms_tracking_error_N"])
         for r in results:
             est, tru = r.get("estimated", {}), r.get("true_force", {})
+            zp, zse = r.get("zero_phase", {}), r.get("zero_phase_stderr", {})
             w.writerow([r["material"], r["role"], r["seed"], r["ok"], r.get("abort_reason") or "",
                         *[est.get(p, "") for p in PARAMS], *[tru.get(p, "") for p in PARAMS],
+                        *[zp.get(p, "") for p in PARAMS], *[zse.get(p, "") for p in PARAMS],
                         r.get("rms_estimation_error_N", ""), r.get("rms_tracking_error_N", "")])
     write_figures(results, out, materials)
     (out / "report.md").write_text(report_markdown(doc, materials))

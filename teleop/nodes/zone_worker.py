@@ -40,6 +40,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("palpate.zones")
 
+#: the pressing record's columns an identification event carries (not the joint log q, tau: 2.5× the size)
+EVENT_RECORD_KEYS = ("t", "x", "v", "f", "f_desired")
+
 
 def _identify(registry: ZoneRegistry, result: PalpationResult, label: str | None, position, t: float,
               normal: list) -> tuple[dict, bytes, bytes]:
@@ -52,7 +55,7 @@ def _identify(registry: ZoneRegistry, result: PalpationResult, label: str | None
         event = reply_doc(type="identification", t=time.monotonic(), zone=entry, normal=normal,
                           x0=result.x0, transient=result.transient, t_contact=result.t_contact,
                           t_contact_clock="slave device time (s)",
-                          record={k: v.tolist() for k, v in result.record.items()})
+                          record={k: result.record[k].tolist() for k in EVENT_RECORD_KEYS})
     except (PalpateError, ValueError) as exc:
         reply = error_doc(str(exc), palpation=result.summary())
         event = reply_doc(type="fault", t=time.monotonic(), error=str(exc))
