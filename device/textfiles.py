@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -59,15 +60,16 @@ def text_lines(path: str | Path, max_line: int = MAX_LINE, what: str = "text fil
         while True:
             lineno += 1
             try:
-                line = fh.readline(max_line + 1)
+                line = fh.readline(max_line + 2)       # room for the line's end ("\r\n")
             except UnicodeDecodeError:
                 raise DataFormatError(f"{path}:{lineno}: not UTF-8 text: not a {what}") from None
-            except (OSError, EOFError) as exc:   # a truncated or corrupt .gz
+            except (OSError, EOFError, zlib.error) as exc:   # a truncated or corrupt .gz
                 raise DataFormatError(f"{path}:{lineno}: cannot be read ({exc}): not a {what}") from None
             if not line:
                 return
-            if len(line) > max_line:
+            text = line.rstrip("\r\n")
+            if len(text) > max_line:
                 raise DataFormatError(f"{path}:{lineno}: a line longer than {max_line} characters: not a {what}")
             if "\0" in line:
                 raise DataFormatError(f"{path}:{lineno}: contains NUL bytes (a binary or padded file): not a {what}")
-            yield lineno, line.rstrip("\r\n")
+            yield lineno, text

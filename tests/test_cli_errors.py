@@ -190,6 +190,34 @@ def test_other_csv_readers_refuse_padded_files(tmp_path, capsys):
                           "longer than")
 
 
+def test_a_corrupt_gzip_is_a_one_line_error(tmp_path, capsys):
+    """A .gz whose deflate stream is damaged (zlib.error, not an OSError) ends as the command's one-line error."""
+    import gzip
+
+    rows = "\n".join(f"{k * 1e-3:.3f},0,0,0,0,0,0" for k in range(2000))
+    data = bytearray(gzip.compress(("t,q1,q2,q3,tau1,tau2,tau3\n" + rows + "\n").encode()))
+    rng = np.random.default_rng(12)
+    for i in rng.integers(40, len(data) - 40, 20):
+        data[i] ^= 0xFF
+    f = tmp_path / "log.csv.gz"
+    f.write_bytes(bytes(data))
+    with pytest.raises(DataFormatError, match="log.csv.gz"):
+        read_joint_csv(f)
+    assert_one_line_error(*run(capsys, "observe", str(f), "-o", str(tmp_path / "o.csv")), "observe", "log.csv.gz")
+
+
+def test_text_lines_accepts_exactly_max_line_characters(tmp_path):
+    from device.textfiles import text_lines
+
+    f = tmp_path / "t.txt"
+    f.write_bytes(b"abcde\r\nabcd\nabcdef\n")
+    lines = []
+    with pytest.raises(DataFormatError, match="t.txt:3: a line longer than 5"):
+        for item in text_lines(f, max_line=5):
+            lines.append(item)
+    assert lines == [(1, "abcde"), (2, "abcd")]
+
+
 # ---------------------------------------------------------------- Zenoh configuration and endpoints
 def _cli(*argv: str, env=None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "teleop.cli", *argv], capture_output=True, text=True, timeout=120,

@@ -99,41 +99,38 @@ def load_compression_curve(path: str | Path) -> CompressionCurve:
     meta: dict[str, str] = {}
     rows: list[tuple[float, float, float]] = []
     header_line = None
-    try:
-        for lineno, raw in text_lines(path, what="phantom compression CSV"):
-            line = raw.strip()
-            if not line:
+    for lineno, raw in text_lines(path, what="phantom compression CSV"):
+        line = raw.strip()
+        if not line:
+            continue
+        if header_line is None:
+            if line.lower().startswith("time"):
+                cols = [c.strip().lower() for c in line.split(",")]
+                if len(cols) < 3 or not cols[1].startswith("compression") or not cols[2].startswith("load"):
+                    raise DataFormatError(
+                        f"{path}:{lineno}: expected columns 'Time (s),Compression (mm),Load (N),...', got {line!r}"
+                    )
+                header_line = lineno
+                ncols = len(cols)
                 continue
-            if header_line is None:
-                if line.lower().startswith("time"):
-                    cols = [c.strip().lower() for c in line.split(",")]
-                    if len(cols) < 3 or not cols[1].startswith("compression") or not cols[2].startswith("load"):
-                        raise DataFormatError(
-                            f"{path}:{lineno}: expected columns 'Time (s),Compression (mm),Load (N),...', got {line!r}"
-                        )
-                    header_line = lineno
-                    ncols = len(cols)
-                    continue
-                m = _META.match(line)
-                if m:
-                    meta[m.group(1).strip()] = m.group(2).strip()
-                elif lineno == 1:
-                    meta["specimen"] = line.rstrip(";")
-                continue
-            parts = line.split(",")
-            if len(parts) != ncols:
-                raise DataFormatError(f"{path}:{lineno}: expected {ncols} columns, found {len(parts)}")
-            try:
-                t, u, f = float(parts[0]), float(parts[1]), float(parts[2])
-            except ValueError:
-                raise DataFormatError(f"{path}:{lineno}: non-numeric value in {line!r}") from None
-            if not (math.isfinite(t) and math.isfinite(u) and math.isfinite(f)):
-                raise DataFormatError(f"{path}:{lineno}: non-finite value in {line!r}")
-            if rows and t <= rows[-1][0]:
-                raise DataFormatError(f"{path}:{lineno}: time {t} s does not increase (previous {rows[-1][0]} s)")
-            rows.append((t, u, f))
-    except (UnicodeDecodeError, OSError, EOFError) as exc:
-        raise DataFormatError(f"{path}: cannot be read as a text CSV ({exc})") from None
+            m = _META.match(line)
+            if m:
+                meta[m.group(1).strip()] = m.group(2).strip()
+            elif lineno == 1:
+                meta["specimen"] = line.rstrip(";")
+            continue
+        parts = line.split(",")
+        if len(parts) != ncols:
+            raise DataFormatError(f"{path}:{lineno}: expected {ncols} columns, found {len(parts)}")
+        try:
+            t, u, f = float(parts[0]), float(parts[1]), float(parts[2])
+        except ValueError:
+            raise DataFormatError(f"{path}:{lineno}: non-numeric value in {line!r}") from None
+        if not (math.isfinite(t) and math.isfinite(u) and math.isfinite(f)):
+            raise DataFormatError(f"{path}:{lineno}: non-finite value in {line!r}")
+        if rows and t <= rows[-1][0]:
+            raise DataFormatError(f"{path}:{lineno}: time {t} s does not increase (previous {rows[-1][0]} s)")
+        rows.append((t, u, f))
     if header_line is None:
         raise DataFormatError(f"{path}: no 'Time (s),Compression (mm),Load (N)' header line found")
     if len(rows) < 10:
