@@ -39,8 +39,7 @@ from device.models.by_name import make_model
 from estimation.observers.interface import make_observer
 from teleop.experiments.trials import CASES, simulate_trial
 
-TUNED = {"fto": {}, "eso": {"pole": 226.0}, "kalman": {"bandwidth": 27.0}, "ekf": {"bandwidth": 27.0}, "momentum": {"gain": 113.0}}
-#: (label, observer name, extra parameters)
+#: (label, observer name, extra parameters); each observer otherwise runs with its defaults (the tuned values)
 RUNS = (("fto (compiled)", "fto", {}), ("fto (reference Python)", "fto", {"compiled": False}),
         ("eso (compiled)", "eso", {}), ("eso (reference Python)", "eso", {"compiled": False}),
         ("kalman (filterpy)", "kalman", {}), ("ekf (filterpy)", "ekf", {}), ("momentum (Python)", "momentum", {}))
@@ -130,7 +129,7 @@ def main() -> None:
     compiled: dict[str, bool] = {}
     for _ in range(args.repeats):
         for label, name, extra in RUNS:
-            obs = make_observer(name, model, trial.dt, **TUNED[name], **extra)
+            obs = make_observer(name, model, trial.dt, **extra)
             compiled[label] = bool(getattr(obs, "compiled", False))
             tau_prev = np.zeros(3)
             ts = times[label]

@@ -27,10 +27,9 @@ from importlib import resources
 
 import numpy as np
 
-from estimation.identification import IdentificationResult, identify_press
-
 from classification.library import TissueLibrary
 from classification.zones import compare_zones
+from estimation.identification import IdentificationResult, identify_press
 
 __all__ = ["STIFFNESS_FEATURES", "UNKNOWN_THRESHOLD", "ZoneRegistry", "classification_fields", "default_library_path", "fit_summary"]
 
@@ -171,12 +170,12 @@ class ZoneRegistry:
         # the newest earlier zone of each label the operator gave: an entry's size (and the work) grows with the
         # number of labels, not with the session's length (comparing with every earlier visit made a session's
         # memory grow with the square of its zones); any two zones can still be compared on request (compare)
-        newest: dict[str, str] = {}
-        for z in reversed(self.zones):
-            if z["label"] != z["id"] and z["label"] not in newest:
+        newest: dict[str, str] = {}      # label → its newest zone, ordered by that zone's place in the session
+        for z in self.zones:
+            if z["label"] != z["id"]:
+                newest.pop(z["label"], None)
                 newest[z["label"]] = z["id"]
-        named = {label: [{"zone": zid, **self._compare_trials(trial, zid)}]
-                 for label, zid in sorted(newest.items(), key=lambda kv: int(kv[1].rsplit("-", 1)[-1]))}
+        named = {label: [{"zone": zid, **self._compare_trials(trial, zid)}] for label, zid in newest.items()}
         return differs_prev, named
 
     # ------------------------------------------------------------ registering

@@ -33,16 +33,16 @@ Without a library — a test at level ``alpha`` (default 0.05)
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from scipy import stats
-from scipy.special import logsumexp
 
-from device.errors import ConfigError, DataFormatError
-
+from classification.bayes import tempered_log_posterior
 from classification.library import TissueLibrary, unit_factor
+from device.errors import ConfigError, DataFormatError
 
 __all__ = ["Driver", "ZoneComparison", "ZoneEstimates", "compare_zones"]
 
@@ -70,7 +70,7 @@ class ZoneEstimates:
         return self.theta.shape[0]
 
     @classmethod
-    def from_results(cls, results) -> "ZoneEstimates":
+    def from_results(cls, results) -> ZoneEstimates:
         """From IdentificationResult objects.
 
         Parameters
@@ -112,7 +112,7 @@ class ZoneEstimates:
 
     @classmethod
     def from_arrays(cls, theta, stderr=None, covariance=None, parameter_names=None,
-                    units=None) -> "ZoneEstimates":
+                    units=None) -> ZoneEstimates:
         """From plain arrays.
 
         Parameters
@@ -149,7 +149,7 @@ class ZoneEstimates:
         u = tuple(units) if units is not None else ("",) * p
         return cls(th, names, u, cov)
 
-    def select(self, names: Sequence[str]) -> "ZoneEstimates":
+    def select(self, names: Sequence[str]) -> ZoneEstimates:
         """Estimates restricted to ``names`` (in that order)."""
         missing = [n for n in names if n not in self.parameter_names]
         if missing:
@@ -431,12 +431,10 @@ def _compare_library(A, B, library, classifier, parameters, alpha, threshold):
         pooled = np.sqrt(np.mean(classifier.var_, axis=0))
     logprior = np.log(classifier.class_prior_)
 
-    temperature = float(getattr(classifier, "temperature", 1.0))
-
     def zone_posterior(X):
         # log π_c + Σ_t log p(a_t|c) / T: each trial's evidence tempered as the classifier tempers one sample's
-        ll = classifier.log_likelihood(X).sum(axis=0) / temperature + logprior
-        return np.exp(ll - logsumexp(ll))
+        ll = classifier.log_likelihood(X).sum(axis=0)
+        return np.exp(tempered_log_posterior(ll[None, :], logprior, classifier.temperature)[0])
 
     PA, PB = zone_posterior(XA), zone_posterior(XB)
     p_differ = float(np.clip(1.0 - PA @ PB, 0.0, 1.0))  # P(differ) = 1 − Σ_c P(c|A) P(c|B)

@@ -28,3 +28,9 @@ def random_states(rng: np.random.Generator, kin: OmniKinematics, n: int):
     hi = np.asarray(kin.limits.upper) - 0.1
     for _ in range(n):
         yield rng.uniform(lo, hi), rng.normal(0.0, 2.0, 3), rng.normal(0.0, 20.0, 3)
+
+
+def rel_error(got, want, floor: float = 1e-300) -> float:
+    """max |got − want| / max(max |want|, floor): the relative error the compiled paths' bounds are stated in."""
+    got, want = np.asarray(got, float), np.asarray(want, float)
+    return float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), floor))

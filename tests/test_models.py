@@ -8,11 +8,11 @@ import warnings
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import random_states, rel_error
 
-from conftest import random_states
 from device.errors import JointLimitError, ModelError
-from device.models.interface import RobotModel, christoffel_C
 from device.models.by_name import make_model
+from device.models.interface import RobotModel, christoffel_C
 from device.models.paper import TABLE_A1, NotPositiveDefiniteWarning, PaperOmniModel
 from device.models.rigid import RigidOmniModel, default_urdf_path
 
@@ -179,12 +179,6 @@ def test_float_kinematics_equal_the_array_forms(kin):
 
 
 # ---------------------------------------------------------------- compiled terms (device/models/omni_terms.py)
-def _rel(got, want) -> float:
-    """max |got − want| / max(|want|, tiny): the relative error the compiled-term bounds are stated in."""
-    got, want = np.asarray(got, float), np.asarray(want, float)
-    return float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-300))
-
-
 def _tilted_urdf() -> str:
     """The shipped URDF with rotated joint placements, off-diagonal inertias, a y/z centre-of-mass offset
     and an x-axis elbow: exercises every term of the compiled chain that the shipped URDF leaves zero."""
@@ -222,7 +216,7 @@ def test_compiled_rigid_terms_match_pinocchio(rigid, tmp_path):
             assert got["pd"] and np.array_equal(got["H"], got["H"].T), label
             for key, want in (("H", m.H(q)), ("H_inv", m.H_inv(q)), ("nle", m.nle(q, qd)), ("g", m.g(q)),
                               ("tau_f", m.tau_f(qd))):
-                assert _rel(got[key], want) < 1e-12, (label, key, q, qd)   # measured ≤ 2e-14 (H⁻¹)
+                assert rel_error(got[key], want) < 1e-12, (label, key, q, qd)   # measured ≤ 2e-14 (H⁻¹)
 
 
 def test_compiled_rigid_terms_fall_back_where_the_chain_cannot_represent_the_model(rigid):
@@ -258,7 +252,7 @@ def test_compiled_paper_terms_match_the_numpy_model(pi):
             assert got["pd"] == pd
             seen.add(pd)
             for key, want in (("H", H), ("H_inv", Hinv), ("nle", m.nle(q, qd)), ("g", m.g(q)), ("tau_f", m.tau_f(qd))):
-                assert _rel(got[key], want) < 1e-12, (key, q, qd, pd)   # measured ≤ 1e-15
+                assert rel_error(got[key], want) < 1e-12, (key, q, qd, pd)   # measured ≤ 1e-15
     assert seen == {True, False} or pi == "sim"   # both branches met (the sim set may be definite everywhere)
 
 
@@ -270,4 +264,4 @@ def test_compiled_fk_and_J_match_the_kinematics(kin):
         q = rng.uniform(-np.pi, np.pi, 3)
         p, J = T.fk_and_J_array(kin.geometry, q)
         p_ref, J_ref = kin.fk_and_J(q)
-        assert _rel(p, p_ref) < 1e-14 and _rel(J, J_ref) < 1e-14   # same expressions: measured 0
+        assert rel_error(p, p_ref) < 1e-14 and rel_error(J, J_ref) < 1e-14   # same expressions: measured 0

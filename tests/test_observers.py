@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import rel_error
 
 from device.models.paper import PaperOmniModel
 from device.models.rigid import RigidOmniModel
@@ -229,12 +230,6 @@ def test_fto_step_matches_the_equations_written_with_numpy(model, alpha):
 
 
 # ---------------------------------------------------------------- compiled FTO/ESO (estimation/observers/fto_kernel.py)
-def _rel(got, want) -> float:
-    """max |got − want| / max(|want|, 1e-9): the relative error the compiled-path bounds are stated in."""
-    got, want = np.asarray(got, float), np.asarray(want, float)
-    return float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-9))
-
-
 def test_kernel_flag_bits_are_the_interface_flags():
     from estimation.observers import fto_kernel as K
 
@@ -282,7 +277,7 @@ def test_compiled_step_matches_fto_step_and_cartesian_maps(model_name, alpha, su
             assert bits == want_flags
             seen.add(want_flags)
             for got, want in zip(out, (ref.q1, ref.q2, tau_e, v, f, ref.zeta)):
-                assert _rel(got, want) < 1e-12, (k, bits)   # measured ≤ 3e-13 (F̂_e next to the singularity)
+                assert rel_error(got, want, floor=1e-9) < 1e-12, (k, bits)   # measured ≤ 3e-13 (F̂_e next to the singularity)
     assert Flags.SINGULAR_J in {f & Flags.SINGULAR_J for f in seen}
     assert model_name == "rigid" or Flags.H_NOT_PD in {f & Flags.H_NOT_PD for f in seen}
 
@@ -322,7 +317,7 @@ def test_compiled_observer_matches_the_reference_observer(model_name, kw):
             assert a.flags == b.flags and a.t == b.t, k
             seen |= a.flags
             for name in ("q", "qd", "tau_e", "v", "f", "zeta"):
-                assert _rel(getattr(b, name), getattr(a, name)) < 1e-10, (k, name)
+                assert rel_error(getattr(b, name), getattr(a, name), floor=1e-9) < 1e-10, (k, name)
                 assert getattr(b, name).shape == (3,)
     want = Flags.SINGULAR_J | Flags.NONFINITE_INPUT | Flags.DIVERGED | Flags.INITIALISING
     assert seen & want == want and (model_name == "rigid" or seen & Flags.H_NOT_PD)

@@ -156,28 +156,38 @@ LAWS = {
 }
 
 
-def test_closed_form_rigid_terms_match_pinocchio():
-    """H, H⁻¹ and C q̇ + g of the simulator's compiled terms (the model's, device.models.omni_terms, on the
-    plant's parameters) against Pinocchio, relative error < 1e-12."""
-    import pinocchio as pin
-
+def test_simulator_integrates_the_plants_compiled_rigid_terms():
+    """The compiled integrator's parameter vector is its plant's compiled rigid terms, for the shipped plant and
+    a plant passed in (their agreement with Pinocchio: tests/test_models.py, test_compiled_rigid_terms_match_pinocchio)."""
     from device.models import omni_terms
+    from device.models.rigid import RigidOmniModel
 
-    sim = SimulatedOmni(SimConfig())
-    plant = sim.plant
-    pm, pd = plant.pin_model, plant.pin_model.createData()
-    assert sim._P is not None                    # the shipped plant runs on the compiled terms
-    rng = np.random.default_rng(7)
-    for _ in range(200):
-        q, qd = rng.uniform(-2.5, 2.5, 3), rng.uniform(-6.0, 6.0, 3)
-        terms = omni_terms.terms(omni_terms.RIGID, sim._P, q, qd)   # what the simulator's kernel integrates
-        H, W, bias = terms["H"], terms["H_inv"], terms["nle"]
-        H_ref = plant.H(q)
-        W_ref = plant.H_and_inv(q)[1]
-        b_ref = pin.nonLinearEffects(pm, pd, q, qd)
-        assert np.max(np.abs(H - H_ref)) <= 1e-12 * np.max(np.abs(H_ref))
-        assert np.max(np.abs(W - W_ref)) <= 1e-12 * np.max(np.abs(W_ref))
-        assert np.max(np.abs(bias - b_ref)) <= 1e-12 * np.max(np.abs(b_ref))
+    shipped = SimulatedOmni(SimConfig())
+    scaled = SimulatedOmni(SimConfig(), plant=RigidOmniModel().scaled(1.2, 0.7))
+    for sim in (shipped, scaled):
+        kind, P = sim.plant.compiled_terms()
+        assert kind == omni_terms.RIGID
+        assert sim._P is not None and np.array_equal(sim._P, P)
+    assert not np.array_equal(shipped._P, scaled._P)   # the plant's own parameters, not the URDF's
+
+
+def test_compiled_integrator_keeps_the_python_path_for_a_plant_the_chain_cannot_represent():
+    """A plant with rotor armature has no compiled terms: the compiled integrator runs the frozen one's states
+    exactly (same code), in free motion and in contact."""
+    from device.models.rigid import RigidOmniModel
+
+    pm = RigidOmniModel().pin_model.copy()
+    pm.armature = np.array([1e-5, 0.0, 0.0])
+    runs = {}
+    for integ in ("compiled", "frozen"):
+        sim = SimulatedOmni(SimConfig(integrator=integ, encoder_resolution=(0, 0, 0)),
+                            environments=[_surface()], plant=RigidOmniModel(pin_model=pm))
+        if integ == "compiled":
+            assert sim._P is None
+        with sim:
+            runs[integ] = np.array([np.r_[t.q, t.qd, t.force_on_env] for t in _press(sim, 0.3, force=1.2)])
+    assert np.array_equal(runs["compiled"], runs["frozen"])
+    assert np.max(np.abs(runs["frozen"][:, 8])) > 0.5   # the run reaches the surface (N)
 
 
 @pytest.mark.parametrize("name", list(LAWS))

@@ -41,8 +41,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
@@ -274,7 +275,8 @@ class SimulatedOmni(Device):
                 self._damp, self._coul, self._lo, self._hi, config.stop_stiffness, config.stop_damping, self._geo)
             self._xs = np.zeros(9)
             self._plan: _KernelPlan | None = None
-            sim_kernel.warm_up()  # compile or load before any deadline (docs/simulator.md)
+            if self._P is not None:
+                sim_kernel.warm_up(self._P)  # compile or load before any deadline (docs/simulator.md)
         self.reset(config.q0)
 
     # ------------------------------------------------------------ state
@@ -357,7 +359,7 @@ class SimulatedOmni(Device):
         per = self.config.substeps
         while n > 0:
             k = per - self._steps % per  # sub-steps left in the current period
-            k = n if n < k else k
+            k = min(k, n)
             self._advance_frozen(k)
             n -= k
 
@@ -580,9 +582,9 @@ class SimulatedOmni(Device):
                 u0 += s0
                 u1 += s1
                 u2 += s2
-            qv[0] = q0; qv[1] = q1; qv[2] = q2  # noqa: E702
-            vv[0] = v0; vv[1] = v1; vv[2] = v2  # noqa: E702
-            tau[0] = u0; tau[1] = u1; tau[2] = u2  # noqa: E702
+            qv[0] = q0; qv[1] = q1; qv[2] = q2
+            vv[0] = v0; vv[1] = v1; vv[2] = v2
+            tau[0] = u0; tau[1] = u1; tau[2] = u2
             a0, a1, a2 = aba(pm, pd, qv, vv, tau).tolist()
             v0 += h * a0
             v1 += h * a1

@@ -40,7 +40,6 @@ import numpy as np
 from numba import njit
 
 from device.models.omni_terms import fk_and_J, rigid_H9, rigid_nle3, sym3_inverse
-
 from device.tissue.laws import (
     CubicLaw,
     HuntCrossleyLaw,
@@ -365,29 +364,26 @@ def advance(xs, n, steps, per, h, P, jp, surf, zone, law, tab, motion, hands):
 _WARM = False
 
 
-def warm_up() -> None:
+def warm_up(P: np.ndarray) -> None:
     """Compile (first run, cold cache) or load (cached) the kernel with the types the simulator uses.
 
     Call it in a control process's set-up, before the first deadline;
     :class:`device.backends.sim.SimulatedOmni` calls it when built with the
     compiled integrator.  Later calls return at once.  The cost is in
     docs/simulator.md.
+
+    Parameters
+    ----------
+    P : ndarray
+        The rigid-body parameter vector the simulator integrates
+        (:func:`device.models.omni_terms.rigid_params` of its plant); the run
+        is on scratch state, so only its type matters to what is compiled.
     """
     global _WARM
     if _WARM:
         return
     from device.tissue.laws import Material, Zone
 
-    from device.models.omni_terms import RIGID_PARAM_SIZE
-
-    P = np.zeros(RIGID_PARAM_SIZE)
-    for j in range(3):                   # three unit-axis, 0.1 kg bodies: any representable chain will do
-        o = 30 * j
-        P[o] = P[o + 4] = P[o + 8] = 1.0
-        P[o + 14] = 1.0
-        P[o + 15] = 0.1
-        P[o + 19] = P[o + 23] = P[o + 27] = 1e-4
-    P[92] = -9.81
     laws = [LinearLaw(100.0), CubicLaw(1e6), LinearCubicLaw(100.0, 1e6), HuntCrossleyLaw(100.0),
             TabulatedLaw(1e-3, (0.0, 0.1, 0.3))]
     zones = [Zone(f"z{i}", Material(f"m{i}", law), (0.0, 0.0), 0.01) for i, law in enumerate(laws)]

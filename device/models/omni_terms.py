@@ -52,13 +52,15 @@ import math
 import numpy as np
 from numba import njit
 
+# numba freezes a global's value into the compiled (and cached) kernel and its cache follows only this file:
+# after changing PD_FLOOR in device/models/paper.py, touch this file (and estimation/observers/fto_kernel.py)
+from device.models.paper import PD_FLOOR
+
 RIGID = 0
 PAPER = 1
 RIGID_PARAM_SIZE = 93
 PAPER_PARAM_SIZE = 9
 _JOINT_STRIDE = 30
-#: paper model: H counts as positive definite if its smallest pivot exceeds this fraction of its largest entry
-PD_FLOOR = 1e-3
 
 
 # ---------------------------------------------------------------- parameter vectors (Python)
@@ -420,11 +422,3 @@ def fk_and_J_array(geometry, q) -> tuple[np.ndarray, np.ndarray]:
     out = np.empty(12)
     _fk_J_into(geometry.l1, geometry.l2, geometry.h, np.ascontiguousarray(q, dtype=np.float64), out)
     return out[:3], out[3:].reshape(3, 3)
-
-
-def warm_up() -> None:
-    """Compile (or load from the cache) the array-level kernels of this module."""
-    q = np.array([0.1, 0.4, -1.2])
-    terms(RIGID, np.zeros(RIGID_PARAM_SIZE), q, q)
-    terms(PAPER, np.ones(PAPER_PARAM_SIZE), q, q)
-    _fk_J_into(0.134, 0.1325, 0.09, q, np.empty(12))

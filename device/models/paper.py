@@ -34,6 +34,10 @@ TABLE_A1 = np.array(
     [0.00027632, 0.00056422, 0.00084797, 0.01706838, 0.01920879, 0.01622868, 0.00357954, 0.00551499]
 )
 PAPER_PARAM_NAMES = ("pi1", "pi2", "pi3", "pi4", "pi5", "pi6", "pi7", "pi8")
+#: H(q) counts as positive definite if H11 and the 2×2 block's determinant (over its larger diagonal entry)
+#: exceed this fraction of H's largest diagonal entry; below it the inverse's eigenvalues are floored there.
+#: Shared with the compiled terms (device.models.omni_terms), whose numba cache does not see an edit here.
+PD_FLOOR = 1e-3
 
 
 class NotPositiveDefiniteWarning(RuntimeWarning):
@@ -73,10 +77,10 @@ class PaperOmniModel(RobotModel):
     def param_names(self) -> tuple[str, ...]:
         return PAPER_PARAM_NAMES
 
-    def with_params(self, pi) -> "PaperOmniModel":
+    def with_params(self, pi) -> PaperOmniModel:
         return PaperOmniModel(pi, self.kinematics, self.gravity)
 
-    def scaled(self, inertial: float = 1.0, friction: float = 1.0) -> "PaperOmniModel":
+    def scaled(self, inertial: float = 1.0, friction: float = 1.0) -> PaperOmniModel:
         """A copy with the inertial and gravity terms (π1–π3, π7, π8) scaled by ``inertial``
         and the friction terms (π4–π6) by ``friction`` (model-error studies)."""
         if not (inertial > 0 and friction >= 0 and math.isfinite(inertial) and math.isfinite(friction)):
@@ -127,14 +131,14 @@ class PaperOmniModel(RobotModel):
 
         H is block diagonal (H11 | 2×2 block), so definiteness is H11 > 0 and
         the block's leading minor and determinant positive.  Where that fails
-        the inverse uses H11 and the block's eigenvalues floored at 1e-3 of
-        the largest, the flag is False and a warning is issued once.
+        the inverse uses H11 and the block's eigenvalues floored at
+        :data:`PD_FLOOR` of the largest, the flag is False and a warning is issued once.
         """
         Hq = self.H(q)
         h11, h22, h23, h33 = Hq[0, 0], Hq[1, 1], Hq[1, 2], Hq[2, 2]
         det = h22 * h33 - h23 * h23
         scale = max(abs(h11), abs(h22), abs(h33), 1e-12)
-        floor = 1e-3 * scale
+        floor = PD_FLOOR * scale
         if h11 > floor and h22 > 0.0 and det > floor * max(h22, h33):
             inv = np.array([[1.0 / h11, 0.0, 0.0], [0.0, h33 / det, -h23 / det], [0.0, -h23 / det, h22 / det]])
             return Hq, inv, True

@@ -40,7 +40,6 @@ from estimation.observers.interface import (
     Observer,
 )
 
-
 #: The ESO's default pole λ of (s + λ)³, rad/s: the value ``palpate compare-observers`` tunes with its
 #: defaults (2 tuning trials of the quantised case, rigid model, 1 kHz; the grid point 226.3 rounded),
 #: 10–15 times lower error than the paper's λ = 20 with α = 1 (docs/observers.md, tests/test_compare.py).
@@ -70,7 +69,7 @@ class FTOGains:
             raise ValueError(f"alpha = {self.alpha} gives a non-positive third exponent 3α − 2; use α > 2/3")
 
     @classmethod
-    def from_pole(cls, lam: float, alpha: float = 0.75) -> "FTOGains":
+    def from_pole(cls, lam: float, alpha: float = 0.75) -> FTOGains:
         """Gains of (s + λ)³: K1 = 3λ, K2 = 3λ², K3 = λ³ (λ in rad/s)."""
         return cls((3 * lam,) * 3, (3 * lam * lam,) * 3, (lam**3,) * 3, alpha)
 
@@ -161,15 +160,17 @@ class FiniteTimeObserver(Observer):
         self._state: FTOState | None = None   # reference path
         self._buf: np.ndarray | None = None    # compiled path: the last (6, 3) output, rows 0, 1, 5 = q̂1, q̂2, ζ̂
         self._cfg = None
-        if compiled is not False and model.compiled_terms() is not None:
+        if compiled is not False:
             from estimation.observers import fto_kernel  # imports numba and compiles or loads the kernel
 
+            # None when the model has no compiled terms (its compiled_terms() is asked once, here)
             self._cfg = fto_kernel.make_config(model, self.gains, self.dt, substeps, SINGULARITY_THRESHOLD,
                                                DLS_DAMPING, DIVERGENCE_VELOCITY)
-            self._kernel = fto_kernel.fto_update
-            self.warm_up()
-        elif compiled:
-            raise ValueError(f"the {model.name!r} model has no compiled terms; use compiled=None or False")
+            if self._cfg is not None:
+                self._kernel = fto_kernel.fto_update
+                self.warm_up()
+            elif compiled:
+                raise ValueError(f"the {model.name!r} model has no compiled terms; use compiled=None or False")
 
     @property
     def compiled(self) -> bool:
