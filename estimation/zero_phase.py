@@ -38,6 +38,7 @@ from scipy.signal import savgol_filter
 
 from device.errors import ConfigError, IdentificationError
 from device.models.interface import RobotModel
+from estimation.observers.interface import Flags, cartesian_maps
 from estimation.offline import JointLog
 
 __all__ = ["DEFAULT_ORDER", "DEFAULT_WINDOW", "ZeroPhaseEstimates", "zero_phase_estimates"]
@@ -89,7 +90,7 @@ def zero_phase_estimates(log: JointLog, model: RobotModel, window: float = DEFAU
     model : RobotModel
         The robot model of the observers (H, C, τ_f, g, kinematics).
     window : float
-        Smoother span, s (rounded to an odd number of samples, at least order + 2).
+        Smoother span, s (rounded to an odd number of samples, longer than the polynomial's order).
     order : int
         Polynomial order, 2 or more.
 
@@ -103,7 +104,7 @@ def zero_phase_estimates(log: JointLog, model: RobotModel, window: float = DEFAU
         window or order out of range.
     IdentificationError
         A log too short for the window, non-uniform or non-finite samples, or
-        a singular Jacobian.
+        a sample near a singular configuration (where the observers flag SINGULAR_J).
     """
     if not (isinstance(order, int) and order >= 2):
         raise ConfigError(f"order must be an integer ≥ 2 (q̈ comes from the polynomial), got {order!r}")
@@ -141,12 +142,10 @@ def zero_phase_estimates(log: JointLog, model: RobotModel, window: float = DEFAU
     f = np.empty((N, 3))
     kin = model.kinematics
     for k in range(N):
-        pk, J = kin.fk_and_J(q_s[k])
         tau_e = tau_s[k] - model.inverse_dynamics(q_s[k], qd_s[k], qdd_s[k])   # τ_e = τ − (H q̈ + C q̇ + τ_f + g)
-        try:
-            f[k] = np.linalg.solve(J.T, tau_e)                                 # F_e = J⁻ᵀ τ_e
-        except np.linalg.LinAlgError:
-            raise IdentificationError(f"singular Jacobian at sample {k} (q = {q_s[k].round(4).tolist()} rad)") from None
-        p[k] = pk
-        v[k] = J @ qd_s[k]                                                     # v = J q̇
+        v[k], f[k], flags = cartesian_maps(model, q_s[k], qd_s[k], tau_e)     # v = J q̇, F_e = J⁻ᵀ τ_e (the observers' map)
+        if flags & Flags.SINGULAR_J:
+            raise IdentificationError(f"the arm is near a singular configuration at sample {k}"
+                                      f" (q = {q_s[k].round(4).tolist()} rad): the force is not observable there")
+        p[k] = kin.fk_floats(q_s[k])
     return ZeroPhaseEstimates(t=t, q=q_s, qd=qd_s, qdd=qdd_s, p=p, v=v, f=f, window=w * dt)

@@ -99,6 +99,14 @@ def test_bad_logs_are_named(bad, match):
         zero_phase_estimates(JointLog(t, q, tau), MODEL)
 
 
+def test_a_singular_configuration_is_refused():
+    """At q = (0, 1.5, −0.25) rad the observers flag SINGULAR_J; the zero-phase force there is refused, naming the sample."""
+    t = np.arange(200) * DT
+    q = np.tile([0.0, 1.5, -0.25], (t.size, 1))
+    with pytest.raises(IdentificationError, match="singular configuration at sample 0"):
+        zero_phase_estimates(JointLog(t, q, np.zeros((t.size, 3))), MODEL)
+
+
 def test_bad_options_are_config_errors():
     rng = np.random.default_rng(6)
     log, _, _ = _log(rng, n=200)
@@ -109,21 +117,26 @@ def test_bad_options_are_config_errors():
 
 
 def test_x0_bracket_widens_for_a_stiffening_tissue():
-    """A cubic tissue pressed between 0.6 and 1.4 N: its contact point lies ~3 position ranges above the data.
+    """A cubic tissue pressed by eq 22 after its first second (0.79–1.36 N): its contact point lies 5 position ranges
+    above the data.
 
     The default bracket (3 ranges) used to stop at its lower end with a warning and k3 three times too high;
-    widened, the fit finds x0 within 1 µm and k3 within 0.1 %.  Explicit bounds are never widened.
+    widened, the fit finds x0 within 4 of its standard errors (about 1 µm) and k3 within 0.5 %.  Explicit bounds are never widened.
     """
+    from estimation.profiles import paper_profile
+
     rng = np.random.default_rng(7)
     k3, b, x0 = 4e6, 4.7, 0.010
-    t = np.arange(1000) * DT
-    f_d = 1.0 - 0.3 * np.cos(np.pi * t) + 0.1 * np.sin(0.3 * np.pi * t)
+    t = 1.0 + np.arange(1000) * DT
+    f_d = np.array([paper_profile(tk) for tk in t])
     delta = (f_d / k3) ** (1 / 3)
+    assert delta.min() / np.ptp(delta) > 4.5          # the premise: x0 is more than 3 ranges away
     v = np.gradient(delta, t)
     f = k3 * delta**3 + b * v + rng.normal(0.0, 1e-3, t.size)
     r = identify(x0 + delta, v, f, "cubic", x0="fit")
-    assert abs(r.x0 - x0) < 1e-6 and not r.warnings
-    assert abs(r.theta[0] / k3 - 1) < 1e-3
+    assert not r.warnings and r.x0_stderr < 2e-6                       # 1 mN noise: x0 to about a micrometre
+    assert abs(r.x0 - x0) < 4 * r.x0_stderr
+    assert abs(r.theta[0] / k3 - 1) < 5e-3
     lo = x0 + delta.min() - 3 * np.ptp(delta)
     r2 = identify(x0 + delta, v, f, "cubic", x0="fit", x0_bounds=(lo, x0 + delta.min()))
     assert any("lower bracket bound" in w for w in r2.warnings)

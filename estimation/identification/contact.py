@@ -20,8 +20,9 @@ Contact point x0 (keyword ``x0`` of :func:`~estimation.identification.identify`)
   When the fit ends at the lower end of that default bracket, the bracket
   is widened ``X0_WIDEN_FACTOR``-fold, up to ``X0_WIDEN`` times: a
   stiffening tissue pressed over a narrow force range has its contact point
-  several position ranges above the data (a cubic law between 0.6 and
-  1.4 N spans δ 1 → 1.33, so x0 lies 3 ranges above the shallowest sample).
+  several position ranges above the data (a cubic law pressed by eq 22
+  after its first second, 0.79–1.36 N, spans δ 1 → 1.20, so x0 lies 5
+  ranges above the shallowest sample).
   Standard errors then come from the full Jacobian ``[Y, ∂(Yθ)/∂x0]`` so
   they include the uncertainty of x0.  x0 is not identifiable when
   ``∂(Yθ)/∂x0`` is collinear with the regressors — e.g. the linear model at
@@ -124,8 +125,9 @@ def fit_x0(m: LinearInParametersModel, xs: np.ndarray, vs: np.ndarray, fs: np.nd
     xs, vs, fs : ndarray, shape (N,)
         Fitted samples: position m, velocity m/s, force N.
     bounds : (float, float) or None
-        Bracket for x0 in m (None: ``[x_c − X0_BRACKET_SPAN · ptp(xs), x_c]``);
-        its upper end is capped at ``x_c``.
+        Bracket for x0 in m (None: ``[x_c − X0_BRACKET_SPAN · ptp(xs), x_c]``,
+        widened ``X0_WIDEN_FACTOR``-fold up to ``X0_WIDEN`` times while the fit
+        ends at its lower end); its upper end is capped at ``x_c``.
     x_c : float
         Shallowest contact position, m (before any indentation window).
 
@@ -180,7 +182,7 @@ def fit_x0(m: LinearInParametersModel, xs: np.ndarray, vs: np.ndarray, fs: np.nd
         if bounds is not None or x0_hat - lo >= 1e-3 * (hi - lo) or widen == X0_WIDEN:
             break
         # the default bracket was too short: a stiffening tissue pressed over a narrow force range
-        # has its contact point several ranges above the data (δ³: F 0.6 → 1.4 N is δ 1 → 1.33)
+        # has its contact point several ranges above the data (δ³: F 0.79 → 1.36 N is δ 1 → 1.20)
         lo = hi - X0_WIDEN_FACTOR * (hi - lo)
 
     # joint Jacobian J = [Y, ∂(Yθ)/∂x0] for identifiability and covariance

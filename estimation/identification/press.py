@@ -40,8 +40,7 @@ def identify_press(t, x, v, f, *, contact_x0: float | None, discard: float,
         force, but measured, whatever the tissue's law.  ``"linear-fit"``:
         fitted by variable projection on the linear model and given to the
         cubic one (unbiased for a Kelvin–Voigt tissue, biased deep for a
-        stiffening one: within eq 22's 0.4–1.4 N the contact point is poorly
-        identifiable from the pressing data alone).  ``"cubic-fit"``: fitted
+        stiffening one, which the linear model does not describe).  ``"cubic-fit"``: fitted
         on the cubic model and given to the linear one (unbiased for a cubic
         tissue: within 0.02 mm in simulation on zero-phase signals,
         docs/identification.md).  ``"fit"``: each model fits its own x0.

@@ -70,6 +70,7 @@ class TrialSpec:
     transient: float = 1.0
     material_override: object = None   # a device.tissue.laws.Material used instead of the library's
     keep_signals: bool = False         # return the pressing samples beside the simulator's truth (bench_identification_bias)
+    zero_phase: bool = True            # also identify from the zero-phase signals (the report's extra table; 15 % of a trial)
     quantisation: bool = True          # encoder quantisation (False: exact joint positions, for the bias study)
 
 
@@ -137,13 +138,18 @@ def run_trial(spec: TrialSpec) -> dict:
             out["true_force"] = _params(true_id)
             out["stderr"] = _params(est_id, "stderr")
             out["x0_identified"] = est_id["linear"].x0
-            zp_id = identify_palpation(result, x0="cubic-fit", signals="zero-phase", model=model)
-            out["zero_phase"] = _params(zp_id)
-            out["zero_phase_stderr"] = _params(zp_id, "stderr")
-            out["x0_zero_phase"] = zp_id["cubic"].x0
         except IdentificationError as exc:
             out["ok"] = False
             out["abort_reason"] = f"identification failed: {exc}"
+        if spec.zero_phase and out["ok"]:   # reported beside Tables 1–5, never a reason to drop the trial from them
+            try:
+                zp_id = identify_palpation(result, x0="cubic-fit", signals="zero-phase", model=model)
+            except IdentificationError as exc:
+                out["zero_phase_error"] = str(exc)
+            else:
+                out["zero_phase"] = _params(zp_id)
+                out["zero_phase_stderr"] = _params(zp_id, "stderr")
+                out["x0_zero_phase"] = zp_id["cubic"].x0
         if spec.keep_signals:   # the simulator's truth is for scoring only
             out["signals"] = {k: rec[k].tolist() for k in ("t", "x", "v", "f", "q", "tau")}
             out["signals"].update(x_true=x_true_all, v_true=v_true, f_true=ft.tolist(), normal=n.tolist())
@@ -290,6 +296,7 @@ def _zero_phase_summary(ok: list[dict], materials: list[str]) -> dict:
         se = {p: np.array([r["zero_phase_stderr"][p] for r in rows]) for p in PARAMS}
         out[m] = {
             "n": len(rows),
+            "failed": sum(1 for r in ok if r["material"] == m and "zero_phase_error" in r),
             "mean": {p: float(_mm(p, np.mean(est[p]))) for p in PARAMS},
             "sd": {p: float(_mm(p, np.std(est[p], ddof=1))) if len(rows) > 1 else None for p in PARAMS},
             "law": {"k_nl": float(_mm("k_nl", np.mean(k3))), "b_nl": float(_mm("b_nl", np.mean(b)))},
@@ -389,14 +396,14 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
               "x0 fitted on the cubic model and shared. law = the simulated material's k3 and b; coverage = share of trials "
               "whose ±2σ interval contains the trial's own law value (nominal 95.4 %). docs/identification.md explains the "
               "damping that remains: encoder quantisation inside the force loop.", "",
-              "| material | k_l | b_l | k_nl (law) | b_nl (law) | coverage k_nl | coverage b_nl | x0 − surface (mm) |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| material | trials (failed) | k_l | b_l | k_nl (law) | b_nl (law) | coverage k_nl | coverage b_nl | x0 − surface (mm) |",
+              "|---|---|---|---|---|---|---|---|---|"]
         for m in materials:
             if m not in zp:
                 continue
             z = zp[m]
             mu, lw, cv = z["mean"], z["law"], z["coverage"]
-            L.append(f"| {PAPER_LABELS.get(m, m)} | {format_value(mu['k_l'])} | {format_value(mu['b_l'])} | "
+            L.append(f"| {PAPER_LABELS.get(m, m)} | {z['n']} ({z['failed']}) | {format_value(mu['k_l'])} | {format_value(mu['b_l'])} | "
                      f"{format_value(mu['k_nl'])} ({format_value(lw['k_nl'])}) | {format_value(mu['b_nl'])} ({format_value(lw['b_nl'])}) | "
                      f"{100 * cv['k_nl']:.0f} % | {100 * cv['b_nl']:.0f} % | {z['x0_error_mm']:+.3f} |")
     L += ["", "## Force estimation and tracking (identified window)", "", "| material | RMS estimation error (N) | RMS tracking error (N) |", "|---|---|---|"]
@@ -508,7 +515,7 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
 
 # ---------------------------------------------------------------- calibration of the silicones
 CALIBRATION_NOTE = (
-    "Cubic law F = k3 d^3 + b v (eq 4): within eq 22's 0.4-1.4 N the paper's (k_l, k_nl) pairs satisfy "
+    "Cubic law F = k3 d^3 + b v (eq 4): within eq 22's 0.6-1.36 N the paper's (k_l, k_nl) pairs satisfy "
     "k_nl ~ k_l^3 (sum F^(2/3) / sum F^(4/3))^3, the signature of a cubic material; a linear component "
     "lowers k_nl below Table 1 for any k_l. Under this protocol (x0 detected at 0.05 N, [1, 3] s window) "
     "k_nl/k_l^3 comes out about 0.83 N^-2 for any law, below the paper's 0.92-1.11, so k_l and k_nl cannot both "
@@ -542,7 +549,7 @@ def _calibrate_silicones(out_path, trials: int, iterations: int, seed: int, ex: 
 
     for it in range(iterations):
         specs = [
-            TrialSpec(m, seed + 100 * it + i, "train", material_override=Material(m, CubicLaw(k3[m], b[m])))
+            TrialSpec(m, seed + 100 * it + i, "train", material_override=Material(m, CubicLaw(k3[m], b[m])), zero_phase=False)
             for m in PAPER_SILICONES
             for i in range(trials)
         ]
