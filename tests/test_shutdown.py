@@ -30,6 +30,8 @@ from teleop.nodes.zone_worker import ZoneWorker
 from teleop.transport import protocol as P
 from teleop.transport.session import ZenohOptions, free_port
 
+ROOT = Path(__file__).resolve().parents[1]
+
 #: s: every process of the session has exited this long after the signal (the supervisor's own bound is 4 + 4 s)
 EXIT_BOUND = 10.0
 #: s: a session's processes start and the slave reaches TELEOP within this (a loaded 2-core machine)
@@ -84,7 +86,8 @@ class Session:
         self.out = open(self.out_path, "w")
         self.proc = subprocess.Popen([sys.executable, "-m", "teleop.cli", *args], stdout=self.out,
                                      stderr=subprocess.STDOUT, start_new_session=True, cwd=tmp_path,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1",   # the tree under test, not an installed copy
+                                              PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")))
         self.seen: set[int] = set()
 
     def text(self) -> str:

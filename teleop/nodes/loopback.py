@@ -55,6 +55,7 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
             "material_truth": v["material_truth"],
             "ok": bool(z),
             "error": None if z else reply.get("error"),
+            "stopped_by": None if z else reply.get("stopped_by"),   # "safe-hold": the session's fault, not the tissue's
             "class": z["class"] if z else None,
             "correct": bool(z) and z["class"] == v["material_truth"],
             "probability": z["probabilities"].get(z["class"]) if z else None,   # None for "unknown"
