@@ -1,13 +1,23 @@
-"""Loop pacing, stage timers and CPU accounting (teleop.transport.timing), on a fake clock where time matters."""
+"""Loop pacing, stage timers, CPU accounting and process age (teleop.transport.timing), on a fake clock where time
+matters; and the wait of a query (teleop.transport.query.ask), which polls a stop check, on a loopback Zenoh session."""
 
 from __future__ import annotations
 
 import resource
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
+import zenoh
 
-from teleop.transport.timing import CpuMeter, RateLoop, StageTimes
+from teleop.transport.query import answer, ask, error_doc
+from teleop.transport.session import ZenohOptions, free_port
+from teleop.transport.timing import CpuMeter, RateLoop, Samples, StageTimes, process_age
+
+#: this module's import, on the monotonic clock: the process started before it
+T_IMPORT = time.monotonic()
 
 
 class FakeClock:
@@ -81,3 +91,97 @@ def test_cpu_meter_counts_this_threads_work():
     assert s["cpu_s"] >= 0.2 - 1e-3                      # s of CPU, whole process
     assert s["loop_thread_cores"] * s["wall_s"] >= 0.15  # most of it on this thread (/proc ticks of 10 ms)
     assert 0 <= s["cores"] <= 64
+
+
+def test_a_late_wake_is_counted_and_an_on_time_one_is_not_among_the_worst():
+    clock = FakeClock()
+    oversleep = [3e-4]                                   # s: the kernel wakes the first sleep 300 µs late, then on time
+
+    def sleep(dt: float) -> None:
+        clock.sleep(dt + (oversleep.pop() if oversleep else 0.0))
+
+    loop = RateLoop(1e-3, clock=clock, sleep=sleep)
+    loop.wait()
+    loop.wait()
+    s = loop.summary()
+    assert loop.overruns == 0 and s["cycle_start_lateness_us"]["n"] == 2   # both starts counted, neither overran
+    assert s["cycle_start_lateness_us"]["max"] == pytest.approx(300.0, abs=1e-3)   # µs
+    worst = s["worst_late_starts"]
+    assert len(worst) == 1 and worst[0]["late_ms"] == pytest.approx(0.3, abs=1e-6)   # the on-time start is not listed
+    assert worst[0]["t"] == pytest.approx(100.0 + 1.3e-3, abs=1e-9)                # when it woke
+
+
+def test_stage_sums_add_stages_cycle_by_cycle_and_read_like_samples():
+    st = StageTimes(("a", "b", "c"), window=500)
+    rng = np.random.default_rng(7)
+    ref = Samples()
+    for _ in range(300):
+        t0 = float(rng.uniform(0, 1))
+        a, b, c = (float(x) for x in rng.uniform(1e-6, 50e-6, 3))
+        st.add(t0, t0 + a, t0 + a + b, t0 + a + b + c)
+        ref.add(a + c)                                   # what a loop timed again by hand before
+    s = st.summary(sums={"ac": ("a", "c"), "just_b": ("b",)})
+    want = ref.summary()
+    assert s["ac"].keys() == want.keys()                 # n, p50, p90, p99, max, mean, as the reports read them
+    for k in want:
+        assert s["ac"][k] == pytest.approx(want[k], abs=1e-6)   # µs (the marks round at ~1e-10 s)
+    assert s["just_b"]["p99"] == pytest.approx(s["b"]["p99"], abs=1e-9) and s["just_b"]["n"] == 300
+    assert set(s) == {"n", "a", "b", "c", "total", "ac", "just_b"}
+
+
+def test_stage_sums_before_the_first_cycle_and_misnamed():
+    st = StageTimes(("a", "b"))
+    assert st.summary(sums={"ab": ("a", "b")}) == {"n": 0, "ab": {"n": 0}}
+    for bad in ({"a": ("a",)}, {"total": ("a",)}, {"x": ("a", "z")}, {"x": ()}):
+        with pytest.raises(ValueError, match="StageTimes.summary"):
+            st.summary(sums=bad)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_process_age_counts_from_the_process_start():
+    age = process_age()
+    assert age is not None and age >= time.monotonic() - T_IMPORT - 0.02   # s: started before this module's import
+    t0 = time.monotonic()                                # a child's age is at most the time it has been running
+    out = subprocess.run([sys.executable, "-c", "from teleop.transport.timing import process_age; print(process_age())"],
+                         capture_output=True, text=True, timeout=120, check=True).stdout
+    wall = time.monotonic() - t0
+    assert 0.0 <= float(out) <= wall + 0.02              # s; start times are in 10 ms clock ticks
+
+
+@pytest.fixture()
+def session():
+    conf = ZenohOptions(listen=(f"tcp/127.0.0.1:{free_port()}",)).config()   # loopback, no multicast scouting
+    with zenoh.open(conf) as z:
+        yield z
+
+
+def test_ask_returns_the_first_reply_ok_or_error(session):
+    queryables = []   # kept declared for the test
+    queryables.append(session.declare_queryable("asktest/ok", lambda q: answer(q, {"ok": True, "x": 1})))
+    queryables.append(session.declare_queryable("asktest/refused", lambda q: answer(q, error_doc("busy"), error=True)))
+    queryables.append(session.declare_queryable("asktest/garbage", lambda q: answer(q, b"\xff not json")))
+    assert ask(session, "asktest/ok", 30.0) == {"ok": True, "x": 1}
+    assert ask(session, "asktest/refused", 30.0) == {"schema_version": 1, "ok": False, "error": "busy"}
+    with pytest.raises(ValueError, match="the reply to asktest/garbage is not JSON"):
+        ask(session, "asktest/garbage", 30.0)
+    with pytest.raises(TimeoutError, match="no reply to asktest/nobody within 30 s"):   # no queryable: ends at once
+        ask(session, "asktest/nobody", 30.0)
+
+
+def test_ask_ends_when_its_check_raises_and_cancels_the_query(session):
+    silent = session.declare_queryable("asktest/silent", zenoh.handlers.FifoChannel(4))   # never answers
+
+    class Stop(Exception):
+        pass
+
+    calls = []
+
+    def check() -> None:
+        calls.append(1)
+        if len(calls) == 3:
+            raise Stop
+
+    with pytest.raises(Stop):                            # not the TimeoutError of the 60 s (hang guard) timeout
+        ask(session, "asktest/silent", 60.0, check=check, period=0.01)
+    assert len(calls) == 3                               # the wait ended at the check that raised
+    assert silent.try_recv() is not None                 # the query was out: it was cancelled, not never sent

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 
-from device.errors import ConfigError
 from teleop.cli.launch import check_commands
 from teleop.nodes.launcher import load_launch_file
 from teleop.nodes.loopback import loopback, print_summary
@@ -25,8 +24,7 @@ def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_loopback(args: argparse.Namespace) -> int:
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration:g}")
+    # --duration is checked by loopback(), before any process starts
     check_commands(load_launch_file(args.launch_file))
     report = loopback(args.duration, args.report, args.seed, args.view, args.record, args.launch_file)
     print_summary(report)

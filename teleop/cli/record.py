@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import signal
 import sys
 import threading
@@ -42,26 +41,14 @@ class _StopOnSignals:
             signal.signal(sig, handler)
 
 
-def _process_age() -> float | None:
-    """Seconds since this process started (Linux ``/proc``), None where that cannot be read."""
-    try:
-        with open("/proc/self/stat") as fh:
-            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime (clock ticks)
-        with open("/proc/uptime") as fh:
-            uptime = float(fh.read().split()[0])
-        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
-    except (OSError, ValueError, IndexError):
-        return None
-
-
 def add_record_arguments(p: argparse.ArgumentParser) -> None:
-    from teleop.record.writer import DEFAULT_CHUNK_SECONDS, MAX_CHUNK_SECONDS
+    from teleop.record.writer import COMPRESSION, DEFAULT_CHUNK_SECONDS, MAX_CHUNK_SECONDS
 
     p.add_argument("-o", "--output", required=True, metavar="FILE.mcap", help="MCAP file to write")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)")
     p.add_argument("--poll-zones", type=float, default=1.0, metavar="HZ",
                    help="rate of slave/zones queries recorded (default 1 Hz; 0: once at the end)")
-    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"], help="chunk compression (default zstd)")
+    p.add_argument("--compression", default="zstd", choices=list(COMPRESSION), help="chunk compression (default zstd)")
     p.add_argument("--chunk-seconds", type=float, default=DEFAULT_CHUNK_SECONDS, metavar="S",
                    help=f"flush the open chunk to the file at least every S seconds: the most a crash of the "
                         f"recorder loses (default {DEFAULT_CHUNK_SECONDS:g}; up to {MAX_CHUNK_SECONDS:g})")
@@ -70,14 +57,13 @@ def add_record_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_record(args: argparse.Namespace) -> int:
     from teleop.record.recorder import record
-    from teleop.record.writer import MAX_CHUNK_SECONDS
+    from teleop.transport.timing import process_age
 
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
     if not (args.poll_zones >= 0 and math.isfinite(args.poll_zones)):
         raise ConfigError(f"--poll-zones must be ≥ 0 Hz, got {args.poll_zones}")
-    if not (0 < args.chunk_seconds <= MAX_CHUNK_SECONDS):
-        raise ConfigError(f"--chunk-seconds must be in (0, {MAX_CHUNK_SECONDS:g}] s, got {args.chunk_seconds}")
+    # --chunk-seconds and --compression are checked by the writer, before anything is opened
     conf = options_from_args(args).config()
     if not args.zenoh_config:
         # peer mode waits 500 ms in zenoh.open for peers that do not answer yet (a session still starting);
@@ -87,7 +73,7 @@ def run_record(args: argparse.Namespace) -> int:
     t_main = time.monotonic()
 
     def ready(writer) -> None:
-        age = _process_age()
+        age = process_age()
         since = age if age is not None else time.monotonic() - t_main
         print(f"recording palpate/{args.session}/** to {writer.path} (subscribed {since:.2f} s after start; "
               f"flushed every {writer.chunk_seconds:g} s; Ctrl-C to stop)", flush=True)
@@ -142,12 +128,14 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def add_recover_arguments(p: argparse.ArgumentParser) -> None:
+    from teleop.record.writer import COMPRESSION
+
     p.add_argument("recording", metavar="FILE.part",
                    help="unfinished or damaged MCAP file, e.g. the .part left by a recorder that was killed")
     p.add_argument("-o", "--output", metavar="FILE.mcap",
                    help="complete MCAP file to write (default: FILE.part without '.part')")
     p.add_argument("--force", action="store_true", help="overwrite the output if it exists")
-    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"],
+    p.add_argument("--compression", default="zstd", choices=list(COMPRESSION),
                    help="chunk compression of the output (default zstd)")
 
 

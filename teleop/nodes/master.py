@@ -49,6 +49,8 @@ log = logging.getLogger("palpate.master")
 
 #: estimates Zenoh keeps for the loop between two polls (the loop takes them every period)
 ESTIMATE_RING = 16
+#: the report's cycle compute: a sum of the loop's stages (over the stage timer's newest cycles)
+STAGE_SUMS = {"cycle_compute_us": ("poll", "control", "encode")}
 
 
 @dataclass(frozen=True)
@@ -102,9 +104,9 @@ class Master:
         self.diff = FilteredDifferentiator(config.dt, 150.0)
         self.rtt = Samples()
         self.e2e = Samples()
-        self.compute = Samples()
         #: where each period goes (newest cycles): device read (with the simulator's physics), poll and decode of
         #: the streams, control (velocity, fade, clamp, g + Jᵀ F), device write, encode, publish, bookkeeping
+        #: (latencies, statistics, scoring); the report's cycle compute is a sum of these (STAGE_SUMS)
         self.stages = StageTimes(("read", "poll", "control", "write", "encode", "publish", "bookkeeping"))
         self.refl_err = [0, 0.0]  # count and Σ |F_m − (−k_f F_true)|² (scoring, simulation): constant memory
         self.stats = {"cycles": 0, "fade_cycles": 0, "zero_force_cycles": 0, "clamped_cycles": 0, "max_reflected_N": 0.0}
@@ -201,7 +203,7 @@ class Master:
             except DeviceError as exc:
                 log.error("device fault: %s", exc)
                 break
-            c0 = m1 = perf()
+            m1 = perf()
             self.poll()
             m2 = perf()
             qd = self.diff.update(st.q)
@@ -209,7 +211,6 @@ class Master:
             f, est = self.reflected_force(now)
             tau = self.torque(st.q, f)
             m3 = perf()
-            compute = m3 - c0
             try:
                 self.device.write(tau)
             except DeviceError as exc:
@@ -217,6 +218,10 @@ class Master:
                 break
             t_apply = time.monotonic()
             m4 = perf()
+            data, _, _ = self.pub.prepare([*st.q.tolist(), *qd.tolist(), *f])
+            m5 = perf()
+            self.pub.put(data)
+            m6 = perf()
             if est is not None and est.seq != self._last_est_seq:
                 self._last_est_seq = est.seq
                 echo_t = float(est.field("echo_t")[0])
@@ -224,12 +229,6 @@ class Master:
                     self.e2e.add(t_apply - echo_t)     # master publish -> reflected force applied
                     _, rx = self.est_in.latest()
                     self.rtt.add(rx - echo_t)          # master publish -> estimate arrival
-            c1 = perf()
-            data, _, _ = self.pub.prepare([*st.q.tolist(), *qd.tolist(), *f])
-            m5 = perf()
-            self.pub.put(data)
-            m6 = perf()
-            self.compute.add(compute + m5 - c1)
             f0, f1, f2 = f
             norm2 = f0 * f0 + f1 * f1 + f2 * f2
             if norm2 > self._max_f2:
@@ -252,6 +251,7 @@ class Master:
 
     def report(self) -> dict:
         n_err, sq_err = self.refl_err
+        stages = self.stages.summary(sums=STAGE_SUMS)
         return {
             "role": "master",
             **self.stats,
@@ -260,8 +260,8 @@ class Master:
             "hand_inbox": asdict(self.hand_in.stats),
             "round_trip_us": self.rtt.summary(),
             "publish_to_applied_us": self.e2e.summary(),
-            "cycle_compute_us": self.compute.summary(),
-            "stages_us": self.stages.summary(),
+            "cycle_compute_us": stages.pop("cycle_compute_us"),
+            "stages_us": stages,
             "reflected_vs_true_force_rms_N": None if n_err == 0 else float(np.sqrt(sq_err / n_err)),
             "reflected_vs_true_samples": n_err,
         }

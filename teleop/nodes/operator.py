@@ -31,12 +31,10 @@ import contextlib
 import itertools
 import json
 import logging
-import os
 import signal
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -44,7 +42,9 @@ import zenoh
 from device.errors import PalpateError
 from device.settings import Settings, setting
 from teleop.transport import protocol as P
+from teleop.transport.query import ask
 from teleop.transport.session import ZenohOptions, undeclare_all
+from teleop.transport.timing import process_age
 
 log = logging.getLogger("palpate.operator")
 
@@ -73,18 +73,14 @@ FIRST_VISIT_ESTIMATE = 12.0
 
 
 def process_start() -> float:
-    """``time.monotonic()`` at this process's start (Linux: from /proc/self/stat), else now.
+    """``time.monotonic()`` at this process's start (Linux: :func:`teleop.transport.timing.process_age`), else now.
 
     A launcher starts its processes together, so ``--duration`` counted from
     here ends the session that long after it started, whatever time the
-    operator's imports and connections took.
+    operator's imports and connections took.  An age above 60 s is taken as 60 s.
     """
-    try:
-        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
-        age = time.clock_gettime(time.CLOCK_BOOTTIME) - int(fields[19]) / os.sysconf("SC_CLK_TCK")   # field 22: start
-    except (OSError, ValueError, IndexError, AttributeError):
-        return time.monotonic()
-    return time.monotonic() - min(max(age, 0.0), 60.0)
+    age = process_age()
+    return time.monotonic() - (0.0 if age is None else min(age, 60.0))
 
 
 def min_jerk(s: float) -> float:
@@ -235,36 +231,14 @@ class Operator:
     def query(self, key_expr: str, params: str = "", timeout: float = 30.0) -> dict:
         """The first reply (ok or error) to ``key_expr?params``, parsed as a JSON object.
 
-        Like :func:`teleop.transport.query.ask`, but the wait checks every
-        ``CHECK_PERIOD`` for a stop request and for a peer that has gone
-        (:meth:`check`); the query is then cancelled.  TimeoutError when no
+        :func:`teleop.transport.query.ask` with :meth:`check` run every
+        ``CHECK_PERIOD`` while waiting: a stop request or a peer that has
+        gone ends the wait and cancels the query.  TimeoutError when no
         reply came within ``timeout`` s (or the query ended without one: no
         queryable); ValueError when the reply is not JSON.
         """
         sel = f"{key_expr}?{params}" if params else key_expr
-        replies: list[bytes] = []
-        done = threading.Event()
-
-        def on_reply(reply) -> None:
-            if not replies:
-                replies.append((reply.ok if reply.ok is not None else reply.err).payload.to_bytes())
-                done.set()
-
-        cancel = zenoh.CancellationToken()
-        # the drop callback runs when the query ends: all replies in, its timeout, cancelled, or no queryable
-        self.session.get(sel, zenoh.handlers.Callback(on_reply, done.set), timeout=timeout, cancellation_token=cancel)
-        try:
-            while not done.wait(CHECK_PERIOD):
-                self.check(sel)
-        finally:
-            cancel.cancel()   # the first reply is enough; a stopped or abandoned query must not linger
-        if not replies:
-            raise TimeoutError(f"no reply to {sel} within {timeout:g} s: is the slave of this session running "
-                               "and reachable (check --session and --connect)?")
-        try:
-            return json.loads(replies[0])
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"the reply to {sel} is not JSON: {exc}") from None
+        return ask(self.session, sel, timeout, check=lambda: self.check(sel), period=CHECK_PERIOD)
 
 
 def run_script(op: Operator, visits: list[str] | None, duration: float | None = None, hover: float = 3e-3,

@@ -54,6 +54,8 @@ MASTER_RING = 64
 MODE_HISTORY = 200
 #: the simulator's truth is published (and scored) every this many cycles (100 Hz at 1 kHz)
 TRUTH_DECIMATION = 10
+#: the report's timings that are sums of the loop's stages (over the stage timer's newest cycles)
+STAGE_SUMS = {"cycle_compute_us": ("observer", "control", "encode"), "publish_us": ("publish",)}
 
 
 @dataclass(frozen=True)
@@ -100,13 +102,13 @@ class Slave:
         self.results: queue.Queue = queue.Queue()
         self.stats = {"cycles": 0, "identifications": 0, "failed_identifications": 0, "mode_changes": 0}
         self.mode_changes: collections.deque = collections.deque(maxlen=MODE_HISTORY)   # the newest ones, for the report
-        self.compute = Samples()     # decode, observer, control law, encode, per cycle
-        self.compute_by_mode = {m: Samples(20_000) for m in Mode}
-        self.publish = Samples()     # zenoh put of the two stream messages
         #: where each period goes (newest cycles): device read (with the simulator's physics), observer, control
-        #: (queries, master poll and decode, mode machine, law), device write, encode, publish, bookkeeping
-        #: (truth for scoring, replies, status)
+        #: (queries, master poll and decode, mode machine, law), device write, encode, publish (the zenoh put of
+        #: the two stream messages), bookkeeping (statistics, truth for scoring, replies, status); the report's
+        #: cycle compute and publish times are sums of these (STAGE_SUMS), not timed a second time
         self.stages = StageTimes(("read", "observer", "control", "write", "encode", "publish", "bookkeeping"))
+        #: cycle compute (observer, control, encode) by mode, over the whole run
+        self.compute_by_mode = {m: Samples(20_000) for m in Mode}
         self.master_in.decode_timer = Samples()
         self.truth_err = [0, 0.0]  # count and Σ ((F̂_e − F_true)·n)², scoring only
         self.master_used: P.Message | None = None   # the master sample the last cycle's law used
@@ -314,7 +316,7 @@ class Slave:
                 self.event("fault", error=str(exc))
                 log.error("device fault: %s", exc)
                 break
-            c0 = m1 = perf()
+            m1 = perf()
             est = self.observer.update(st.q, tau_prev, st.t)
             m2 = perf()
             if not self.requests.empty():
@@ -324,27 +326,24 @@ class Slave:
             if msg is not None:
                 last_echo = (msg.seq, msg.t)
             m3 = perf()
-            compute = m3 - c0
             try:
                 tau_prev = self.device.write(tau)
             except DeviceError as exc:
                 machine.faults |= Fault.DEVICE
                 log.error("device fault: %s", exc)
                 break
-            c1 = m4 = perf()
+            m4 = perf()
             zeta = est.zeta.tolist() if est.zeta is not None else [0.0, 0.0, 0.0]
             data_state, _, _ = self.pub_state.prepare([*st.q.tolist(), *tau_prev.tolist(), machine.f_desired])
             data_est, _, _ = self.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(),
                                                    last_echo[0], last_echo[1], *est.q.tolist(), *zeta],
                                                   flags=int(est.flags) & 0xFFFF)
-            c2 = m5 = perf()
-            compute += c2 - c1                       # decode, FTO, control, encode (decode also timed alone in the inbox)
-            self.compute.add(compute)
-            self.compute_by_mode[machine.mode].add(compute)
+            m5 = perf()
             self.pub_state.put(data_state)
             self.pub_est.put(data_est)
             m6 = perf()
-            self.publish.add(m6 - c2)
+            # FTO, control (with the decode, also timed alone in the inbox), encode: STAGE_SUMS["cycle_compute_us"]
+            self.compute_by_mode[machine.mode].add((m3 - m1) + (m5 - m4))
             if self.sim is not None and self.stats["cycles"] % TRUTH_DECIMATION == 0:
                 truth = self.sim.ground_truth()   # scoring and viewers only; never reaches the control law
                 self.pub_truth.send([*truth.force_on_env.tolist(), *truth.p.tolist()])
@@ -374,6 +373,7 @@ class Slave:
         stats = {**self.stats, **self.machine.stats}
         # a palpation stopped by safe-hold, or one whose identification failed
         stats["aborted_palpations"] = self.machine.stats["aborted_palpations"] + stats.pop("failed_identifications")
+        stages = self.stages.summary(sums=STAGE_SUMS)
         return {
             "role": "slave",
             **stats,
@@ -382,11 +382,11 @@ class Slave:
             "faults": Fault(self.faults).name if self.faults else "NONE",
             "master_inbox": asdict(self.master_in.stats),
             "sent": {"state": self.pub_state.sent, "estimate": self.pub_est.sent, "status": self.pub_status.sent},
-            "cycle_compute_us": self.compute.summary(),
+            "cycle_compute_us": stages.pop("cycle_compute_us"),
             "cycle_compute_by_mode_us": {m.name: smp.summary() for m, smp in self.compute_by_mode.items() if smp.n},
             "master_decode_us": self.master_in.decode_timer.summary(),
-            "publish_us": self.publish.summary(),
-            "stages_us": self.stages.summary(),
+            "publish_us": stages.pop("publish_us"),
+            "stages_us": stages,
             "estimate_vs_truth_in_contact_N": None if n_err == 0 else {"rms": math.sqrt(sq_err / n_err), "n": n_err},
             "zones": list(self.zone_entries),
         }

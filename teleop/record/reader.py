@@ -569,12 +569,12 @@ def recover_recording(source, output, *, overwrite: bool = False, compression: s
         ``output`` is ``source``, exists (without ``overwrite``), or its folder does not exist.
     """
     from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
-    from mcap.writer import CompressionType, Writer
+    from mcap.writer import Writer
+
+    from teleop.record.writer import compression_type
 
     source, output = Path(source), Path(output)
-    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-    if compression not in comp:
-        raise ConfigError(f"compression must be one of {', '.join(comp)}, got {compression!r}")
+    comp = compression_type(compression)
     if output.exists() and source.exists() and output.resolve() == source.resolve():
         raise ConfigError(f"the output {output} is the file to recover: give another name, e.g. "
                           f"{source.name.removesuffix('.part')}")
@@ -604,7 +604,7 @@ def recover_recording(source, output, *, overwrite: bool = False, compression: s
                             break
                         if isinstance(rec, Header):
                             if w is None:
-                                w = Writer(out, compression=comp[compression])
+                                w = Writer(out, compression=comp)
                                 w.start(profile=rec.profile, library=rec.library)
                         elif w is None:
                             raise _BadRecord("corrupt", f"the first record is a {type(rec).__name__}, not a header", 8)

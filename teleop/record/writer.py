@@ -66,6 +66,24 @@ DEFAULT_CHUNK_SECONDS = 0.5
 MAX_CHUNK_SECONDS = 60.0
 #: bytes (uncompressed): a chunk is finished when it grows past this, whatever its age
 DEFAULT_CHUNK_BYTES = 1024 * 1024
+#: chunk compressions by name (the command lines' choices): the name of the ``mcap.writer.CompressionType``
+#: member (named rather than imported, so importing this module does not import mcap's writer)
+COMPRESSION = {"zstd": "ZSTD", "lz4": "LZ4", "none": "NONE"}
+
+
+def compression_type(name: str):
+    """The ``mcap.writer.CompressionType`` of the compression ``name`` (a key of :data:`COMPRESSION`).
+
+    Raises
+    ------
+    ConfigError
+        ``name`` is not one of them.
+    """
+    from mcap.writer import CompressionType
+
+    if name not in COMPRESSION:
+        raise ConfigError(f"compression must be one of {', '.join(COMPRESSION)}, got {name!r}")
+    return CompressionType[COMPRESSION[name]]
 
 
 @dataclass
@@ -116,16 +134,15 @@ class RecordingWriter:
     def __init__(self, path, session: str, compression: str = "zstd", metadata: dict | None = None, *,
                  chunk_seconds: float = DEFAULT_CHUNK_SECONDS, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  fsync: bool = True) -> None:
-        from mcap.writer import CompressionType, Writer
+        from mcap.writer import Writer
 
         self.keys = P.Keys(session)  # validates the name
         self.session = session
         self.path = Path(path)
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        if compression not in comp:
-            raise ConfigError(f"compression must be one of {', '.join(comp)}, got {compression!r}")
+        comp = compression_type(compression)
         if not (isinstance(chunk_seconds, (int, float)) and 0 < chunk_seconds <= MAX_CHUNK_SECONDS):
-            raise ConfigError(f"chunk_seconds must be in (0, {MAX_CHUNK_SECONDS:g}] s, got {chunk_seconds!r}")
+            raise ConfigError(f"chunk_seconds (--chunk-seconds) must be in (0, {MAX_CHUNK_SECONDS:g}] s, "
+                              f"got {chunk_seconds!r}")
         if not (isinstance(chunk_bytes, int) and 1024 <= chunk_bytes <= 64 * 2**20):
             raise ConfigError(f"chunk_bytes must be an integer in [1024, {64 * 2**20}], got {chunk_bytes!r}")
         if not hasattr(Writer, "flush"):
@@ -150,7 +167,7 @@ class RecordingWriter:
         except FileExistsError:
             raise ConfigError(f"{self.part} exists (an unfinished recording): salvage it with 'palpate recover "
                               f"{self.part} -o OTHER.mcap' or delete it, then record again") from None
-        self._writer = Writer(self._fh, chunk_size=chunk_bytes, compression=comp[compression])
+        self._writer = Writer(self._fh, chunk_size=chunk_bytes, compression=comp)
         self._writer.start(profile=PROFILE, library=f"palpate {_palpate_version()}")
         self._schemas: dict[object, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}

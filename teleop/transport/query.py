@@ -3,14 +3,16 @@
 Every query reply palpate sends is a JSON object with ``schema_version``
 (currently 1); a refusal or failure carries ``ok: false`` and ``error``.
 :func:`reply_doc` builds such an object, :func:`answer` sends it and drops
-the query; :func:`ask` is the asking side (first reply, ok or error, parsed)
-and :func:`try_ask` the variant for background pollers that must never
-raise (recorder, viewer).
+the query; :func:`ask` is the asking side (first reply, ok or error, parsed;
+a callback may end the wait and cancel the query) and :func:`try_ask` the
+variant for background pollers that must never raise (recorder, viewer).
 """
 
 from __future__ import annotations
 
 import json
+import threading
+import time
 from typing import Any
 
 import zenoh
@@ -51,24 +53,56 @@ def selector(key_expr: str, **params: str | None) -> str:
     return f"{key_expr}?{';'.join(items)}" if items else key_expr
 
 
-def ask(session: zenoh.Session, sel: str, timeout: float) -> dict:
+def ask(session: zenoh.Session, sel: str, timeout: float, check=None, period: float = 0.02) -> dict:
     """The first reply to the selector ``sel``, ok or error, parsed as a JSON object.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    sel : str
+        The selector, e.g. from :func:`selector`.
+    timeout : s
+        The query's timeout.
+    check : callable, optional
+        Called with no argument every ``period`` s while no reply has come:
+        whatever it raises (a stop request, a peer that has gone) ends the
+        wait, and the query is cancelled.
+    period : s
+        How often ``check`` runs.
 
     Raises
     ------
     TimeoutError
-        No reply within ``timeout`` s (no slave of that session reachable).
+        No reply within ``timeout`` s, or the query ended without one (no
+        queryable: no slave of that session reachable).
     ValueError
         The reply is not JSON.
     """
-    for reply in session.get(sel, timeout=timeout):
-        payload = reply.ok.payload if reply.ok is not None else reply.err.payload
-        try:
-            return json.loads(payload.to_bytes())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"the reply to {sel} is not JSON: {exc}") from None
-    raise TimeoutError(f"no reply to {sel} within {timeout:g} s: is the slave of this session running "
-                       "and reachable (check --session and --connect)?")
+    replies: list[bytes] = []
+    done = threading.Event()
+
+    def on_reply(reply) -> None:
+        if not replies:
+            replies.append((reply.ok if reply.ok is not None else reply.err).payload.to_bytes())
+            done.set()
+
+    cancel = zenoh.CancellationToken()
+    # the drop callback runs when the query ends: all replies in, its timeout, cancelled, or no queryable
+    session.get(sel, zenoh.handlers.Callback(on_reply, done.set), timeout=timeout, cancellation_token=cancel)
+    hang_guard = time.monotonic() + timeout + 5.0   # Zenoh ends the query at its timeout; never wait forever
+    try:
+        while not done.wait(period) and time.monotonic() < hang_guard:
+            if check is not None:
+                check()
+    finally:
+        cancel.cancel()   # the first reply is enough; a stopped or abandoned query must not linger
+    if not replies:
+        raise TimeoutError(f"no reply to {sel} within {timeout:g} s: is the slave of this session running "
+                           "and reachable (check --session and --connect)?")
+    try:
+        return json.loads(replies[0])
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"the reply to {sel} is not JSON: {exc}") from None
 
 
 def try_ask(session: zenoh.Session, sel: str, timeout: float) -> dict | None:

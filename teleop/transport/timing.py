@@ -112,6 +112,18 @@ def prepare_realtime_process() -> None:
     sys.setswitchinterval(1e-4)
 
 
+def _read_stat(path: str) -> tuple[str, list[str]]:
+    """The command name and the fields after it (field 3, the state, first) of a /proc ``stat`` file.
+
+    The name is in parentheses and may itself hold spaces and parentheses,
+    so the fields are split after its last ``)``.  OSError when unreadable.
+    """
+    with open(path) as fh:
+        st = fh.read()
+    end = st.rindex(")")
+    return st[st.index("(") + 1: end], st[end + 2:].split()
+
+
 def thread_cpu_seconds() -> dict[str, float]:
     """CPU time (user + system, s) of each of this process's threads, by ``name:tid`` (Linux; {} elsewhere)."""
     import os
@@ -124,14 +136,26 @@ def thread_cpu_seconds() -> dict[str, float]:
         return out
     for tid in tids:
         try:
-            with open(f"/proc/self/task/{tid}/stat") as fh:
-                st = fh.read()
+            name, fields = _read_stat(f"/proc/self/task/{tid}/stat")
         except OSError:
             continue
-        name = st[st.index("(") + 1: st.rindex(")")]
-        fields = st[st.rindex(")") + 2:].split()
-        out[f"{name}:{tid}"] = (int(fields[11]) + int(fields[12])) / tick
+        out[f"{name}:{tid}"] = (int(fields[11]) + int(fields[12])) / tick   # fields 14, 15: utime, stime
     return out
+
+
+def process_age() -> float | None:
+    """Seconds since this process started, ≥ 0 (Linux: its start time in /proc/self/stat); None where unreadable.
+
+    The start time (field 22) is in clock ticks since boot, the clock of
+    ``CLOCK_BOOTTIME`` (and of /proc/uptime).
+    """
+    import os
+
+    try:
+        start_ticks = int(_read_stat("/proc/self/stat")[1][19])
+        return max(0.0, time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
 
 
 def machine_times() -> dict[str, float]:
@@ -237,6 +261,13 @@ class RateLoop:
                 "cycle_start_lateness_us": self.lateness.summary(),
                 "worst_late_starts": [{"late_ms": 1e3 * late, "t": t} for late, t in self.worst if late > 0]}
 
+    def _note_late(self, late: float, t: float) -> None:
+        """Count a cycle start ``late`` s after its deadline, at monotonic time ``t``, among the worst few if it is."""
+        self.lateness.add(late)
+        if late > self.worst[-1][0]:               # the worst few, with when they happened (for diagnosis)
+            self.worst[-1] = (late, t)
+            self.worst.sort(reverse=True)
+
     def wait(self) -> float:
         self.k += 1
         deadline = self.t0 + self.k * self.dt
@@ -247,11 +278,7 @@ class RateLoop:
             if missed:
                 self.k += missed                         # skip them: the next deadline is ahead of now
                 self.skipped += missed
-            late = now - deadline
-            self.lateness.add(late)
-            if late > self.worst[-1][0]:               # the worst few, with when they happened (for diagnosis)
-                self.worst[-1] = (late, now)
-                self.worst.sort(reverse=True)
+            self._note_late(now - deadline, now)
             self._yield()
             return now
         target = deadline - self._wake
@@ -259,15 +286,14 @@ class RateLoop:
             self.sleep(target - now)
         woke = self.clock()
         self._wake += 0.05 * ((woke - target) - self._wake)
-        late = woke - deadline
-        if late > 0.0:
-            self.lateness.add(late)
-            if late > self.worst[-1][0]:
-                self.worst[-1] = (late, woke)
-                self.worst.sort(reverse=True)
-        else:
-            self.lateness.add(0.0)
+        self._note_late(max(0.0, woke - deadline), woke)
         return max(woke, deadline)
+
+
+def _percentiles(a: np.ndarray, qs: tuple[int, ...] = (50, 99)) -> dict:
+    """``{"p50": …, "p99": …, "max": …, "mean": …}`` of the non-empty array ``a`` (the percentiles ``qs``)."""
+    ps = np.percentile(a, qs)
+    return {**{f"p{q}": float(p) for q, p in zip(qs, ps)}, "max": float(a.max()), "mean": float(a.mean())}
 
 
 class Samples:
@@ -291,8 +317,7 @@ class Samples:
         if self.n == 0:
             return {"n": 0}
         a = self.buf[: min(self.n, self.buf.size)] * scale
-        return {"n": self.n, "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
-                "p99": float(np.percentile(a, 99)), "max": float(a.max()), "mean": float(a.mean())}
+        return {"n": self.n, **_percentiles(a, (50, 90, 99))}
 
 
 class StageTimes:
@@ -319,18 +344,38 @@ class StageTimes:
         self._flat[j:j + k] = marks
         self.n += 1
 
-    def summary(self) -> dict:
-        """Per stage: p50, p99, max and mean in µs over the newest cycles, and the whole cycle's."""
+    def summary(self, sums: dict[str, tuple[str, ...]] | None = None) -> dict:
+        """Per stage: p50, p99, max and mean in µs over the newest cycles, and the whole cycle's (``total``).
+
+        ``sums`` maps a name to stages whose times are added up cycle by
+        cycle (e.g. ``{"compute": ("observer", "control", "encode")}``); each
+        comes as one more entry, shaped like :meth:`Samples.summary` (``n``,
+        p50, p90, p99, max, mean; ``{"n": 0}`` before the first cycle), so a
+        loop times those intervals once, here, rather than again with
+        :class:`Samples` of their own.
+
+        Raises
+        ------
+        ValueError
+            A name of ``sums`` is a stage, ``n`` or ``total``, or one of its stages is not a stage.
+        """
+        sums = sums or {}
+        for name, parts in sums.items():
+            if name in self.stages or name in ("n", "total"):
+                raise ValueError(f"StageTimes.summary: the sum {name!r} has the name of an entry of the summary")
+            unknown = [p for p in parts if p not in self.stages]
+            if unknown or not parts:
+                raise ValueError(f"StageTimes.summary: the sum {name!r} needs stages among {', '.join(self.stages)}, "
+                                 f"got {', '.join(map(repr, parts)) or 'none'}")
         rows = np.asarray(self._flat).reshape(self._window, self._k)[: min(self.n, self._window)]
         if rows.shape[0] == 0:
-            return {"n": 0}
+            return {"n": 0, **{name: {"n": 0} for name in sums}}
         d = np.diff(rows, axis=1) * 1e6
-        total = d.sum(axis=1)
         out: dict = {"n": int(rows.shape[0])}
         for i, name in enumerate(self.stages):
-            col = d[:, i]
-            out[name] = {"p50": float(np.percentile(col, 50)), "p99": float(np.percentile(col, 99)),
-                         "max": float(col.max()), "mean": float(col.mean())}
-        out["total"] = {"p50": float(np.percentile(total, 50)), "p99": float(np.percentile(total, 99)),
-                        "max": float(total.max()), "mean": float(total.mean())}
+            out[name] = _percentiles(d[:, i])
+        out["total"] = _percentiles(d.sum(axis=1))
+        for name, parts in sums.items():
+            cols = [self.stages.index(p) for p in parts]
+            out[name] = {"n": out["n"], **_percentiles(d[:, cols].sum(axis=1), (50, 90, 99))}
         return out
