@@ -21,7 +21,8 @@ def spring_press(k_l: float, b: float, x0: float, rng, ok: bool = True) -> Palpa
     record = {"t": t, "x": x0 + d, "v": v, "f": f, "f_desired": f.copy()}
     return PalpationResult(ok=ok, phase=Phase.DONE if ok else Phase.ABORTED, abort_reason=None if ok else "test abort",
                            x0=x0, t_contact=10.0, record=record, transient=0.2, max_force=float(f.max()),
-                           max_indentation=float(d.max()), contact_point=np.array([0.2, 0.0, 0.05]))
+                           max_indentation=float(d.max()), contact_point=np.array([0.2, 0.0, 0.05]),
+                           normal=(0.0, 0.0, -1.0))
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +33,7 @@ def worker():
 
 def test_identifies_classifies_and_compares_zones(worker):
     rng = np.random.default_rng(11)
-    reply, data, event = worker.identify(spring_press(300.0, 2.0, 0.03, rng), "A", [0.2, 0.0, 0.05], 1.0, [0.0, 0.0, -1.0])
+    reply, data, event = worker.identify(spring_press(300.0, 2.0, 0.03, rng), "A", [0.2, 0.0, 0.05], 1.0)
     assert reply["ok"] and reply["schema_version"] == 1 and json.loads(data) == reply
     zone = reply["zone"]
     assert zone["id"] == "zone-1" and zone["label"] == "A" and zone["differs_from_previous"] is None
@@ -40,8 +41,10 @@ def test_identifies_classifies_and_compares_zones(worker):
     assert zone["class"] == "unknown" or zone["class"] in zone["probabilities"]
     ev = json.loads(event)
     assert ev["type"] == "identification" and len(ev["record"]["f"]) == 3000 and ev["zone"] == zone
+    assert ev["normal"] == [0.0, 0.0, -1.0]                       # the palpation's own pressing direction
+    assert set(ev["record"]) == {"t", "x", "v", "f", "f_desired"}  # not the joint log (2.5× the size)
 
-    reply2, _, _ = worker.identify(spring_press(900.0, 2.0, 0.03, rng), None, [0.21, 0.0, 0.05], 2.0, [0.0, 0.0, -1.0])
+    reply2, _, _ = worker.identify(spring_press(900.0, 2.0, 0.03, rng), None, [0.21, 0.0, 0.05], 2.0)
     z2 = reply2["zone"]
     assert z2["id"] == "zone-2" and z2["differs_from_previous"]["zone"] == "zone-1"
     assert "A" in z2["compared_with_named"]                       # compared with the newest zone of each label
@@ -53,7 +56,7 @@ def test_identifies_classifies_and_compares_zones(worker):
 
 def test_an_aborted_palpation_is_a_clear_error_reply_and_a_fault_event(worker):
     rng = np.random.default_rng(12)
-    reply, data, event = worker.identify(spring_press(300.0, 2.0, 0.03, rng, ok=False), None, [0, 0, 0], 3.0, [0, 0, -1])
+    reply, data, event = worker.identify(spring_press(300.0, 2.0, 0.03, rng, ok=False), None, [0, 0, 0], 3.0)
     assert not reply["ok"] and "palpation aborted: test abort" in reply["error"]
     assert reply["palpation"]["abort_reason"] == "test abort" and json.loads(data) == reply
     assert json.loads(event)["type"] == "fault" and json.loads(event)["schema_version"] == 1

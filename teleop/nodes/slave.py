@@ -249,12 +249,11 @@ class Slave:
         A thread waits for the answer (blocked on the pipe, without the GIL),
         publishes the event and queues the reply for :meth:`deliver_results`.
         """
-        normal = self.n.tolist()
 
         def work():
             realtime_thread(SERVICE_PRIORITY, "identification waiter")   # never preempted while holding the GIL
             try:
-                reply, data, event = self.zones.identify(result, label, position, t, normal)
+                reply, data, event = self.zones.identify(result, label, position, t)
             except PalpateError as exc:   # the worker process died
                 log.error("identification failed: %s", exc)
                 reply = error_doc(str(exc), palpation=result.summary())

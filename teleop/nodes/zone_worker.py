@@ -44,15 +44,15 @@ log = logging.getLogger("palpate.zones")
 EVENT_RECORD_KEYS = ("t", "x", "v", "f", "f_desired")
 
 
-def _identify(registry: ZoneRegistry, result: PalpationResult, label: str | None, position, t: float,
-              normal: list) -> tuple[dict, bytes, bytes]:
+def _identify(registry: ZoneRegistry, result: PalpationResult, label: str | None, position,
+              t: float) -> tuple[dict, bytes, bytes]:
     """Identify, classify and register one palpation: (reply, reply JSON, event JSON)."""
     try:
         if not result.ok:
             raise IdentificationError(f"palpation aborted: {result.abort_reason}")
         entry = registry.add_press(result.record, result.x0, result.transient, label, position, result.summary(), t)
         reply = reply_doc(ok=True, zone=entry)
-        event = reply_doc(type="identification", t=time.monotonic(), zone=entry, normal=normal,
+        event = reply_doc(type="identification", t=time.monotonic(), zone=entry, normal=list(result.normal),
                           x0=result.x0, transient=result.transient, t_contact=result.t_contact,
                           t_contact_clock="slave device time (s)",
                           record={k: result.record[k].tolist() for k in EVENT_RECORD_KEYS})
@@ -130,32 +130,6 @@ def _sigint_ignored():
         signal.signal(signal.SIGINT, previous)
 
 
-@contextlib.contextmanager
-def _normal_scheduling():
-    """Run the block under SCHED_OTHER, then restore the calling thread's real-time policy.
-
-    A child process inherits the scheduling policy of the thread that starts
-    it; started from a SCHED_FIFO loop thread, its start-up would compete
-    with the loops at their priority (it stalled the master's loop by 50–60 ms).
-    """
-    try:
-        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    except (AttributeError, OSError):
-        yield
-        return
-    if policy == os.SCHED_OTHER:
-        yield
-        return
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    try:
-        yield
-    finally:
-        try:
-            os.sched_setscheduler(0, policy, param)
-        except OSError as exc:
-            log.warning("could not restore the real-time scheduling policy %s: %s", policy, exc)
-
-
 class ZoneWorker:
     """A :class:`classification.registry.ZoneRegistry` in a child process; each call is a pipe round trip (thread-safe).
 
@@ -170,8 +144,9 @@ class ZoneWorker:
         ctx = multiprocessing.get_context("spawn")   # never fork a process that runs Zenoh's threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=serve_zones, args=(child, library_path), name="palpate-zones", daemon=True)
-        # the child's start-up (a second of imports) must not run at the loops' priority, nor die of a Ctrl-C
-        with _normal_scheduling(), _sigint_ignored():
+        # the child must not die of a Ctrl-C (it runs at normal priority: the loops' real-time policy is
+        # SCHED_RESET_ON_FORK, teleop.nodes.process.realtime_thread)
+        with _sigint_ignored():
             self._proc.start()
         child.close()
         self._lock = threading.Lock()
@@ -194,14 +169,14 @@ class ZoneWorker:
                 raise PalpateError(f"the zone worker process is gone (exit code {self._proc.exitcode}): {exc!r}") from None
             return self._receive()
 
-    def identify(self, result, label: str | None, position, t: float, normal) -> tuple[dict, bytes, bytes]:
+    def identify(self, result, label: str | None, position, t: float) -> tuple[dict, bytes, bytes]:
         """Identify and register a palpation (:class:`teleop.control.palpation.PalpationResult`).
 
         Returns (reply, reply as JSON bytes, event as JSON bytes): the reply
         holds the zone entry (``ok``) or the error; the event is the
         ``identification`` (with the pressing record) or ``fault`` event.
         """
-        return self._call("identify", result, label, [float(v) for v in position], float(t), [float(v) for v in normal])
+        return self._call("identify", result, label, [float(v) for v in position], float(t))
 
     def compare(self, a: str, b: str) -> dict:
         """Compare two zones by id or label: the reply document of
