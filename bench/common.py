@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import platform
 import sys
+import time
 
 import numpy as np
 
@@ -40,8 +41,6 @@ def steal_since(before: dict) -> str:
 def bare_loop_floor(seconds: float = 10.0) -> dict:
     """The machine's own floor for a 1 kHz loop: a bare loop (sleep to the deadline, no work) at the control
     loops' real-time priority, in this process, for ``seconds``.  Returns overrun %, lateness p99 and max (µs)."""
-    import time
-
     from teleop.transport.timing import RateLoop, realtime_thread
 
     got = realtime_thread()
@@ -49,8 +48,6 @@ def bare_loop_floor(seconds: float = 10.0) -> dict:
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
         loop.wait()
-    import os
-
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError):
