@@ -124,7 +124,8 @@ class PalpationRecord:
     v (m/s, nᵀv̂), f (N, nᵀF̂_e), f_desired (N); and the joint log they came
     from, for identification after the fact (estimation.zero_phase):
     q (N, 3) rad as measured, tau (N, 3) N·m commanded at t_k for [t_k, t_k+1]
-    (3 values a sample).  Each column is an ``array("d")``, appended to once a
+    (3 values a sample; the routine's force clamps keep it below the device's
+    torque limit, so it is the applied torque up to the DAC's quantisation).  Each column is an ``array("d")``, appended to once a
     cycle and turned into numpy by :meth:`arrays` with one buffer copy: that
     runs on the control loop's thread when a palpation ends, and takes about
     10 µs for a 3 s press at 1 kHz (converting Python lists took 0.4–1.4 ms).

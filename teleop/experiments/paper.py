@@ -104,7 +104,7 @@ def run_trial(spec: TrialSpec) -> dict:
             if len(routine.record.t) > n_rec:  # a pressing sample was recorded: log the truth beside it
                 truth = sim.ground_truth()
                 f_true.append(float(n @ truth.force_on_env))
-                if spec.keep_record or spec.keep_signals:
+                if spec.keep_signals:
                     x_true_all.append(float(n @ truth.p))
                     v_true.append(float(n @ truth.v))
             if spec.keep_record:
