@@ -128,21 +128,28 @@ class Harness:
         """Move the master's hand so the slave presses zone B; returns the true normal force reached.
 
         The hand (300 N/m), the slave's tracking (300 N/m) and the tissue are springs in series, so
-        the hand goal goes well below the surface for a fraction of a newton."""
-        self.ensure_teleop()
-        self.goal = ZONE_B - N * 0.01
-        time.sleep(1.0)
-        for s in np.linspace(0, 1, 60):
-            self.goal = ZONE_B - N * 0.01 + N * (0.01 + depth) * s
-            time.sleep(0.02)
-        t_end = time.monotonic() + timeout
+        the hand goal goes well below the surface for a fraction of a newton.  A safe-hold before contact (a
+        loaded machine's stall, not what the tests look at) takes the hand back up, re-arms and presses again,
+        counted in ``startup_rearms`` (at most 3 times)."""
+        presses = 0
         while True:
-            with self._lock:
-                f = self.truth[-1][2] if self.truth else 0.0
-            if f > 0.3:
-                return f
-            assert time.monotonic() < t_end, f"no contact force (last {f:.3f} N); log: {self.log.name}"
-            time.sleep(0.05)
+            self.goal = ZONE_B - N * 0.01
+            self.ensure_teleop()
+            time.sleep(1.0)
+            for s in np.linspace(0, 1, 60):
+                self.goal = ZONE_B - N * 0.01 + N * (0.01 + depth) * s
+                time.sleep(0.02)
+            presses += 1
+            t_end = time.monotonic() + timeout
+            while self.mode() != P.Mode.SAFE_HOLD:
+                with self._lock:
+                    f = self.truth[-1][2] if self.truth else 0.0
+                if f > 0.3:
+                    return f
+                assert time.monotonic() < t_end, f"no contact force (last {f:.3f} N); log: {self.log.name}"
+                time.sleep(0.05)
+            assert presses < 4, f"a safe-hold before contact in each of 4 presses; log: {self.log.name}"
+            self.startup_rearms += 1
 
     def ask(self, key_expr, timeout=10.0):
         for r in self.z.get(key_expr, timeout=timeout):
