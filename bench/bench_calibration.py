@@ -88,7 +88,8 @@ def _experiment_rows(dirs: list[str], trials: int, jobs: int) -> tuple[np.ndarra
     from device.tissue.materials import PAPER_SILICONES
     from teleop.experiments.paper import run_protocol
 
-    res = run_protocol(list(PAPER_SILICONES), trials=trials, seed=1, jobs=jobs, progress=False, dt=1e-3)
+    res = run_protocol(list(PAPER_SILICONES), trials=trials, seed=1, jobs=jobs, progress=False, dt=1e-3,
+                      twin=0)   # stiffnesses only: their bias needs no twin
     res = [r for r in res if r["ok"]]
     X = np.array([[r["estimated"]["k_l"], r["estimated"]["k_nl"]] for r in res])
     return X, np.array([r["material"] for r in res]), f"{len(res)} trials of a 1 kHz protocol run here (seed 1)"

@@ -1,4 +1,4 @@
-"""The default experiment protocol: 4 materials × 64 trials (32 train + 32 test), 500 Hz, 10 sub-steps.
+"""The default experiment protocol: 4 materials × 64 trials (32 train + 32 test), 500 Hz, 10 sub-steps, 2 × 4 twin runs per trial.
 
 Prints the wall time of the whole protocol on all cores (target ≤ 60 s on
 this 2-core machine) and, as the baseline in the same run, the single-core
@@ -17,7 +17,7 @@ import time
 
 from common import machine
 from device.tissue.materials import PAPER_SILICONES
-from teleop.experiments.paper import TrialSpec, experiment, run_trial
+from teleop.experiments.paper import DEFAULT_TWIN_RUNS, TrialSpec, experiment, run_trial
 
 
 def main() -> None:
@@ -28,11 +28,11 @@ def main() -> None:
     print(f"machine: {machine()}")
     c = time.perf_counter()
     for i in range(8):
-        run_trial(TrialSpec(PAPER_SILICONES[i % 4], 777 + i, "train"))
+        run_trial(TrialSpec(PAPER_SILICONES[i % 4], 777 + i, "train", twin=DEFAULT_TWIN_RUNS))
     per_trial = (time.perf_counter() - c) / 8
     n = 4 * 2 * args.trials
     ideal = per_trial * n / args.jobs
-    print(f"baseline: one trial (3 s pressing + approach/retract, ~4.2 s simulated) takes {per_trial * 1e3:.0f} ms on one core; "
+    print(f"baseline: one trial (3 s pressing + approach/retract, ~4.2 s simulated, with its {2 * DEFAULT_TWIN_RUNS} twin runs) takes {per_trial * 1e3:.0f} ms on one core; "
           f"{n} trials on {args.jobs} cores ideally {ideal:.1f} s")
     with tempfile.TemporaryDirectory() as out:
         c = time.perf_counter()

@@ -44,10 +44,25 @@ def default_library_path() -> str:
     return str(resources.files("classification") / "data" / "tissue_library.json")
 
 
+#: Why a zone entry never reports a damping as identified: the registry fits the observer's causal signals.
+DAMPING_NOT_REPORTED = ("the observer's lag biases a damping fitted to its causal signals (docs/identification.md, "
+                        "'What uses which identification'); identify the joint log after the press instead")
+
+
 def fit_summary(r: IdentificationResult) -> dict:
-    """One model's fit as it appears in a zone entry: parameters, standard errors, table units, R², RMS, x0 (SI)."""
+    """One model's fit as it appears in a zone entry: parameters, standard errors, table units, R², RMS, x0 (SI).
+
+    ``identifiable`` flags each parameter (:attr:`IdentificationResult.identifiable`), except that a
+    damping (``b…``) is never flagged identified here: the records come from the observer's causal
+    signals, whose lag biases it (``DAMPING_NOT_REPORTED``).  ``params`` keeps every value.
+    """
+    ok = {n: bool(good and not n.startswith("b")) for n, good in zip(r.parameter_names, r.identifiable)}
     return {
         "params": {n: float(v) for n, v in zip(r.parameter_names, r.theta)},
+        "identifiable": ok,
+        "not_identifiable_because": {n: ("damping: " + DAMPING_NOT_REPORTED if n.startswith("b") else
+                                         "not positive, or its standard error exceeds 25 % of it")
+                                     for n, good in ok.items() if not good},
         "stderr": {n: float(v) for n, v in zip(r.parameter_names, r.stderr)},
         "table_units": {k: float(v) for k, v in r.as_table_units().items()},
         "r2": float(r.r2),

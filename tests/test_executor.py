@@ -66,9 +66,9 @@ def test_every_executor_maps_in_order(dask_executor):
 
 
 def test_experiment_on_dask_equals_the_local_run_bit_for_bit(tmp_path, dask_executor, capsys):
-    args = ["--materials", "ecoflex-gel", "dragon-skin-30", "--trials", "2", "--seed", "3", "--quiet"]
+    args = ["--materials", "ecoflex-gel", "dragon-skin-30", "--trials", "2", "--seed", "3", "--quiet", "--twin-runs", "2"]
     local = experiment(tmp_path / "local", materials=["ecoflex-gel", "dragon-skin-30"], trials=2, seed=3, jobs=1,
-                       progress=False)
+                       progress=False, twin=2)
     assert main(["experiment", *args, "--out", str(tmp_path / "dask"), "--executor", dask_executor]) == 0
     assert dask_executor in capsys.readouterr().out          # the summary line says where it ran
     remote = json.loads((tmp_path / "dask" / "results.json").read_text())

@@ -143,7 +143,10 @@ def test_fit_summary_is_si_with_table_units():
     s = fit_summary(r)
     assert s["params"]["k_l"] == pytest.approx(300.0, rel=0.01)                 # N/m
     assert s["table_units"]["k_l"] == pytest.approx(s["params"]["k_l"] * 1e-3)  # N/mm
-    assert set(s) == {"params", "stderr", "table_units", "r2", "residual_rms_N", "x0_m"}
+    assert set(s) == {"params", "identifiable", "not_identifiable_because", "stderr", "table_units", "r2", "residual_rms_N", "x0_m"}
+    # the stiffness is resolved; a damping fitted to the observer's causal signals is never reported as identified
+    assert s["identifiable"] == {"k_l": True, "b_l": False}
+    assert "observer's lag" in s["not_identifiable_because"]["b_l"] and "k_l" not in s["not_identifiable_because"]
 
 
 def test_an_entry_compares_with_the_newest_zone_of_each_label_so_its_size_stays_bounded(library_means):

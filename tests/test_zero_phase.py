@@ -152,10 +152,10 @@ def test_palpation_identified_without_the_observers_lag():
     s = {k: np.asarray(v) for k, v in out["signals"].items()}
     fto = identify(s["x"], s["v"], s["f"], "cubic", t=s["t"], discard=1.0, x0="fit")
     assert fto.theta[1] < law["b"] - 2.0
-    zp = out["zero_phase"]
+    zp = out["estimated"]
     assert abs(zp["b_nl"] - law["b"]) < 0.5
     assert abs(zp["k_nl"] / law["k3"] - 1) < 0.02
-    assert abs(out["x0_zero_phase"] - out["surface_x"]) < 0.05e-3
+    assert abs(out["x0_identified"] - out["surface_x"]) < 0.05e-3
 
 
 def test_identify_palpation_zero_phase_needs_the_model():

@@ -15,6 +15,15 @@ correlated in time, so these standard errors are optimistic (too small) by
 roughly the square root of the residual correlation length in samples;
 trial-to-trial spread is the honest uncertainty.
 
+:func:`newey_west_covariance` is the correlation-robust alternative
+(``identify(..., correlation_time=…)``): the sandwich
+``(JᵀJ)⁻¹ S (JᵀJ)⁻¹`` with ``S = Σ_|l|≤L w_l Σ_k r_k r_{k−l} j_k j_{k−l}ᵀ``
+and Bartlett weights ``w_l = 1 − |l| / (L + 1)`` (Newey & West 1987).  On
+zero-phase signals (estimation.zero_phase, 0.1 s smoother) with L = 0.2 s
+its standard errors match the trial-to-trial spread of k3 and b within
+−30 … +45 % in simulation, where the white-residual ones are 3–7 times too
+small (docs/identification.md, "Honest uncertainty").
+
 Excitation
 ----------
 :func:`check_excitation` refuses data that cannot separate the parameters:
@@ -44,6 +53,7 @@ __all__ = [
     "MIN_VELOCITY_VARIATION",
     "check_excitation",
     "least_squares",
+    "newey_west_covariance",
     "parameter_covariance",
     "standard_errors",
     "symmetrised",
@@ -116,6 +126,35 @@ def parameter_covariance(rss: float, dof: int, inv_gram: np.ndarray) -> np.ndarr
     """
     sigma2 = rss / dof  # σ² = RSS / (N − p)
     return symmetrised(sigma2 * inv_gram)  # cov θ̂ = σ² (YᵀY)⁻¹
+
+
+def newey_west_covariance(J: np.ndarray, r: np.ndarray, lags: int) -> np.ndarray:
+    """Correlation-robust covariance of a least-squares fit (Bartlett kernel), shape (p, p).
+
+    Parameters
+    ----------
+    J : ndarray, shape (N, p)
+        The fit's Jacobian (the regressor Y, or ``[Y, −(∂Y/∂δ) θ]`` when x0 is fitted), rows in time order.
+    r : ndarray, shape (N,)
+        Residuals f − Y θ̂, N.
+    lags : int
+        Bandwidth L ≥ 0 in samples (0: White's heteroscedasticity-robust covariance).
+
+    Notes
+    -----
+    Columns are scaled to unit norm first, as in :func:`least_squares`.  A
+    hand-written sandwich rather than statsmodels' ``cov_hac``: ten lines
+    against a dependency (and pandas) for the identification layer.
+    """
+    sc = np.linalg.norm(J, axis=0)
+    sc[sc == 0] = 1.0
+    U = (J / sc) * r[:, None]                  # u_k = r_k j_k
+    S = U.T @ U                                 # l = 0
+    for lag in range(1, min(int(lags), len(r) - 1) + 1):
+        G = U[lag:].T @ U[:-lag]                # Σ_k u_k u_{k−l}ᵀ
+        S += (1.0 - lag / (lags + 1.0)) * (G + G.T)   # Bartlett weight w_l = 1 − l / (L + 1)
+    bread = np.linalg.pinv((J / sc).T @ (J / sc))       # (JᵀJ)⁻¹ of the scaled columns
+    return symmetrised((bread @ S @ bread) / np.outer(sc, sc))   # (JᵀJ)⁻¹ S (JᵀJ)⁻¹
 
 
 def standard_errors(cov: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ PRESS_MODELS = ("linear", "cubic")
 
 
 def identify_press(t, x, v, f, *, contact_x0: float | None, discard: float,
-                   x0: str | float = "contact") -> dict[str, IdentificationResult]:
+                   x0: str | float = "contact", correlation_time: float | None = None) -> dict[str, IdentificationResult]:
     """Identify the linear and cubic models (eqs 15–17) from one pressing record.
 
     Parameters
@@ -45,6 +45,9 @@ def identify_press(t, x, v, f, *, contact_x0: float | None, discard: float,
         tissue: within 0.02 mm in simulation on zero-phase signals,
         docs/identification.md).  ``"fit"``: each model fits its own x0.
         A float: given (m).
+    correlation_time : float, optional
+        Residual correlation time, s: Newey–West standard errors
+        (:func:`~estimation.identification.identify`); None: white residuals.
 
     Returns
     -------
@@ -56,7 +59,7 @@ def identify_press(t, x, v, f, *, contact_x0: float | None, discard: float,
     IdentificationError
         The data cannot identify a model (the message names why).
     """
-    kw = {"t": t, "discard": discard}
+    kw = {"t": t, "discard": discard, "correlation_time": correlation_time}
     if x0 == "linear-fit":
         lin = identify(x, v, f, "linear", x0="fit", **kw)
         return {"linear": lin, "cubic": identify(x, v, f, "cubic", x0=lin.x0, **kw)}

@@ -10,7 +10,9 @@
 5. :func:`_contact_point` — x0 given, detected or fitted (:mod:`.contact`),
    with the fallback from fit to detection;
 6. :func:`_fit_parameters` — θ̂ by least squares (17), standard errors and
-   goodness of fit (:mod:`.batch`).
+   goodness of fit (:mod:`.batch`); with ``correlation_time`` the
+   covariance is Newey–West's (:func:`~.batch.newey_west_covariance`), not
+   the white-residual one.
 
 Sample selection
 ----------------
@@ -47,6 +49,7 @@ from device.errors import ConfigError, IdentificationError
 from estimation.identification.batch import (
     check_excitation,
     least_squares,
+    newey_west_covariance,
     parameter_covariance,
     standard_errors,
     symmetrised,
@@ -76,6 +79,7 @@ def identify(
     time_window: tuple[float, float] | None = None,
     contact_threshold: float | None = 0.05,
     x0_bounds: tuple[float, float] | None = None,
+    correlation_time: float | None = None,
 ) -> IdentificationResult:
     """Identify a tissue model from position, velocity and force (eqs 15–17).
 
@@ -106,6 +110,11 @@ def identify(
         every sample is in contact (then ``"detect"`` is unavailable).
     x0_bounds : (float, float), optional
         Bracket for ``"fit"`` in m (default: :func:`~estimation.identification.contact.fit_x0`).
+    correlation_time : float, optional
+        How long the residuals stay correlated, s (needs ``t``).  Given, the
+        covariance (and x0's standard error) is the Newey–West estimate with
+        that bandwidth; None (default): ``σ² (YᵀY)⁻¹``, which assumes white
+        residuals.  For zero-phase signals use twice the smoother's window.
 
     Returns
     -------
@@ -120,7 +129,7 @@ def identify(
     """
     m = get_model(model)
     x, v, f, t = _checked_arrays(x, v, f, t)                                                    # 1
-    opts = _checked_options(x0, t, contact_threshold, discard, window, time_window, x0_bounds)  # 2
+    opts = _checked_options(x0, t, contact_threshold, discard, window, time_window, x0_bounds, correlation_time)  # 2
     keep, contact, x_detect, starts_in_contact = _time_and_contact(x, f, t, opts)               # 3
     sel, x_ref, x_shallowest = _indentation_selection(x, keep, contact, x_detect=x_detect, opts=opts)
     xs, vs, fs = x[sel], v[sel], f[sel]
@@ -129,7 +138,7 @@ def identify(
     cp = _contact_point(m, xs, vs, fs, x_ref, x_detect, x_shallowest, opts, deferred, warnings)  # 5
     if cp.method == "detected" and starts_in_contact:
         warnings.append("record starts in contact: the detected contact is only an upper bound")
-    return _fit_parameters(m, cp, warnings)                                                     # 6
+    return _fit_parameters(m, cp, warnings, _lags(opts.correlation_time, t, sel))               # 6
 
 
 # --------------------------------------------------------------------------
@@ -149,6 +158,7 @@ class _Options:
     time_window: tuple[float, float] | None     # (t_start, t_end), s
     time_window_given: object                   # as passed (for messages)
     x0_bounds: tuple[float, float] | None       # m
+    correlation_time: float | None              # s, Newey–West bandwidth (None: white residuals)
 
 
 @dataclass(frozen=True)
@@ -206,7 +216,8 @@ def _checked_arrays(x, v, f, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     return x, v, f, t
 
 
-def _checked_options(x0, t, contact_threshold, discard, window, time_window, x0_bounds) -> _Options:
+def _checked_options(x0, t, contact_threshold, discard, window, time_window, x0_bounds,
+                     correlation_time=None) -> _Options:
     """Step 2: the keyword arguments checked (ConfigError), and t non-decreasing (IdentificationError)."""
     mode, x0_val = parse_x0(x0)
     if contact_threshold is not None:
@@ -222,7 +233,14 @@ def _checked_options(x0, t, contact_threshold, discard, window, time_window, x0_
         raise ConfigError("discard and time_window need the time vector t")
     if t is not None and np.any(np.diff(t) < 0):
         raise IdentificationError("t is not non-decreasing")
+    if correlation_time is not None:
+        correlation_time = float(correlation_time)
+        if not (math.isfinite(correlation_time) and correlation_time >= 0):
+            raise ConfigError(f"correlation_time must be a finite number of seconds ≥ 0, got {correlation_time!r}")
+        if t is None:
+            raise ConfigError("correlation_time needs the time vector t")
     return _Options(
+        correlation_time=correlation_time,
         mode=mode,
         x0=x0_val,
         contact_threshold=contact_threshold,
@@ -375,7 +393,17 @@ def _contact_point(m: LinearInParametersModel, xs: np.ndarray, vs: np.ndarray, f
     return _ContactPoint(x_detect, "detected", None, None, xs, vs, fs)
 
 
-def _fit_parameters(m: LinearInParametersModel, cp: _ContactPoint, warnings: list[str]) -> IdentificationResult:
+def _lags(correlation_time: float | None, t: np.ndarray | None, sel: np.ndarray) -> int | None:
+    """The Newey–West bandwidth in samples of the fitted record (None: white residuals)."""
+    if correlation_time is None:
+        return None
+    ts = t[sel]
+    dt = float(np.median(np.diff(ts))) if ts.size > 1 else 0.0
+    return round(correlation_time / dt) if dt > 0 else 0
+
+
+def _fit_parameters(m: LinearInParametersModel, cp: _ContactPoint, warnings: list[str],
+                    lags: int | None = None) -> IdentificationResult:
     """Step 6: θ̂ by least squares (17) at the contact point, its covariance and goodness of fit."""
     p = m.n_params
     xs, vs, fs = cp.xs, cp.vs, cp.fs
@@ -391,6 +419,14 @@ def _fit_parameters(m: LinearInParametersModel, cp: _ContactPoint, warnings: lis
     else:
         dof = n - p
         cov = parameter_covariance(rss, dof, inv_gram)  # σ² (YᵀY)⁻¹, σ² = RSS / (N − p)
+    x0_stderr = cp.x0_stderr
+    if lags is not None:   # correlated residuals: the sandwich (JᵀJ)⁻¹ S (JᵀJ)⁻¹
+        r = fs - Y @ theta
+        J = Y if cp.method != "fitted" else np.column_stack([Y, -(m.regressor_derivative(delta, vs) @ theta)])
+        cov_full = newey_west_covariance(J, r, lags)
+        cov = symmetrised(cov_full[:p, :p])
+        if cp.method == "fitted":
+            x0_stderr = math.sqrt(max(float(cov_full[-1, -1]), 0.0))
     tss = float(np.sum((fs - fs.mean()) ** 2))
     r2 = 1.0 - rss / tss  # R² = 1 − RSS / Σ(f − f̄)²
     return IdentificationResult(
@@ -406,7 +442,7 @@ def _fit_parameters(m: LinearInParametersModel, cp: _ContactPoint, warnings: lis
         n_samples=int(n),
         x0=float(cp.x0),
         x0_method=cp.method,
-        x0_stderr=None if cp.x0_stderr is None else float(cp.x0_stderr),
+        x0_stderr=None if x0_stderr is None else float(x0_stderr),
         dof=int(dof),
         delta_range=(float(delta.min()), float(delta.max())),
         warnings=tuple(warnings),

@@ -9,7 +9,14 @@ import numpy as np
 
 from estimation.identification.models import get_model
 
-__all__ = ["IdentificationResult"]
+__all__ = ["MAX_RELATIVE_STDERR", "IdentificationResult"]
+
+#: A parameter counts as identified when its standard error is at most this
+#: fraction of its value (|θ| ≥ 4σ): at 2σ a reported damping is then known
+#: to ±50 % or better, and a parameter whose true value is 0 is reported by
+#: chance in about 1 of 16 000 records, so the values that are passed on are
+#: not a selection of lucky draws (docs/identification.md, "Honest uncertainty").
+MAX_RELATIVE_STDERR = 0.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,6 +54,9 @@ class IdentificationResult:
         Smallest and largest fitted indentation, m.
     warnings : tuple of str
         Caveats found while fitting (x0 at a bracket bound, fallbacks, …).
+    corrections : tuple of str
+        Corrections applied after the fit, in order (e.g. the closed-loop
+        bias removed by re-simulation, teleop.experiments.twin); empty for a plain fit.
     """
 
     model: str
@@ -65,6 +75,25 @@ class IdentificationResult:
     dof: int
     delta_range: tuple[float, float]
     warnings: tuple[str, ...] = ()
+    corrections: tuple[str, ...] = ()
+
+    @property
+    def identifiable(self) -> tuple[bool, ...]:
+        """Per parameter: resolved by the data and physical, length p.
+
+        True when ``θ > 0`` (every parameter of these models, a stiffness or a
+        damping, is positive for a passive tissue: a significantly negative
+        one says the model does not describe the data) and
+        ``stderr ≤ MAX_RELATIVE_STDERR · θ``.  A damping whose ``b v`` stays
+        below the force noise fails the second test.  The standard errors
+        are only as honest as the covariance: use ``correlation_time``
+        (:func:`~estimation.identification.identify`) for correlated residuals.
+        """
+        return tuple(bool(th > 0 and se <= MAX_RELATIVE_STDERR * th) for th, se in zip(self.theta, self.stderr))
+
+    def reported(self) -> dict[str, float | None]:
+        """``{name: value}`` in SI with None for each parameter that is not :attr:`identifiable`."""
+        return {n: (float(th) if ok else None) for n, th, ok in zip(self.parameter_names, self.theta, self.identifiable)}
 
     @property
     def params(self) -> dict[str, float]:
@@ -98,6 +127,8 @@ class IdentificationResult:
             "x0_stderr": self.x0_stderr,
             "delta_range": list(self.delta_range),
             "warnings": list(self.warnings),
+            "identifiable": list(self.identifiable),
+            "corrections": list(self.corrections),
             "table_units": {
                 "units": list(m.table_units),
                 "theta": (self.theta * f).tolist(),

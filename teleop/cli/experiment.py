@@ -11,7 +11,7 @@ from pathlib import Path
 from device.models.by_name import MODEL_NAMES, PARAMS_HELP
 from device.tissue.materials import PAPER_SILICONES, PAPER_TABLE1
 from teleop.experiments.executor import EXECUTOR_HELP, LOCAL
-from teleop.experiments.paper import calibrate_silicones, experiment, format_value
+from teleop.experiments.paper import DEFAULT_TWIN_RUNS, calibrate_silicones, experiment, format_value
 
 
 def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
@@ -25,8 +25,11 @@ def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="rigid", choices=list(MODEL_NAMES), help="model of the FTO and controller (default rigid)")
     p.add_argument("--params", metavar="SET|FILE", help=PARAMS_HELP)
     p.add_argument("--rate", type=float, default=500.0, help="control and observer rate, Hz (the paper: 500; the teleoperation slave: 1000)")
+    p.add_argument("--twin-runs", type=int, default=DEFAULT_TWIN_RUNS, metavar="B",
+                   help=f"twin runs per law that invert the cubic fit's closed-loop bias (default {DEFAULT_TWIN_RUNS}: each trial then "
+                        f"costs {2 * DEFAULT_TWIN_RUNS + 1} palpations; 0: no correction, the damping stays biased; docs/identification.md)")
     p.add_argument("--library-out", help="also write the tissue library here; the one shipped for the 1 kHz slave is made by "
-                   "'palpate experiment --rate 1000 --library-out classification/data/tissue_library.json'")
+                   "'palpate experiment --rate 1000 --twin-runs 0 --library-out classification/data/tissue_library.json' (the library holds the observer's identification, as the live zone worker makes it)")
     p.add_argument("--calibrate", metavar="FILE",
                    help="instead: calibrate the four silicones' laws and write them to FILE (device/data/silicones.json in a checkout)")
     p.add_argument("--quiet", action="store_true")
@@ -43,10 +46,11 @@ def run_experiment(args: argparse.Namespace) -> int:
         print(f"written: {args.calibrate}")
         return 0
     doc = experiment(args.out, args.materials, args.trials, args.seed, args.jobs, args.separate_test_sets, args.model,
-                     not args.quiet, args.library_out, args.rate, args.params, executor=args.executor)
+                     not args.quiet, args.library_out, args.rate, args.params, executor=args.executor, twin=args.twin_runs)
     a = doc["analysis"]
     print(f"{a['n_ok']}/{a['n_trials']} trials completed in {doc['wall_time_s']:.1f} s ({doc['executor']}); report: {Path(args.out) / 'report.md'}")
-    print("Table 1 (means, per mm)      " + "  ".join(f"{m}: k_l {a['table1'][m]['k_l']:.4f} k_nl {a['table1'][m]['k_nl']:.4f}" for m in doc["materials"]))
+    print("Table 1 (means, per mm)      " + "  ".join(f"{m}: k_l {format_value(a['table1'][m]['k_l'])} k_nl {format_value(a['table1'][m]['k_nl'])} "
+                                                   f"b_nl {format_value(a['table1'][m]['b_nl'])}" for m in doc["materials"]))
     for cname, vals in a["tables345"].items():
         print(f"{cname:14s} % correct: " + "  ".join(f"{m} {format_value(v, 4)}" for m, v in vals.items()))
     if a["aborted"]:

@@ -344,7 +344,8 @@ class Palpation:
 
 
 def identify_palpation(result: PalpationResult, x0: str | float = "contact", force: np.ndarray | None = None,
-                       signals: str = "estimated", model: RobotModel | None = None) -> dict:
+                       signals: str = "estimated", model: RobotModel | None = None,
+                       correlation_time: float | str | None = "auto") -> dict:
     """Identify the linear and cubic models (eqs 15–17) from a palpation record.
 
     The record's arrays go to :func:`estimation.identification.identify_press`,
@@ -368,6 +369,11 @@ def identify_palpation(result: PalpationResult, x0: str | float = "contact", for
         with ``model``, free of the observer's lag (docs/identification.md).
     model : RobotModel
         The observer's robot model; needed for ``signals="zero-phase"``.
+    correlation_time : float, None or "auto"
+        Residual correlation time for Newey–West standard errors, s.
+        ``"auto"`` (default): twice the smoother's window for
+        ``"zero-phase"`` (its residuals are correlated over about that
+        long, docs/identification.md), None (white residuals) for ``"estimated"``.
 
     Returns
     -------
@@ -385,12 +391,18 @@ def identify_palpation(result: PalpationResult, x0: str | float = "contact", for
         from estimation.offline import JointLog
         from estimation.zero_phase import zero_phase_estimates
 
-        zp = zero_phase_estimates(JointLog(r["t"], r["q"], r["tau"]), model).along(result.normal)
+        est = zero_phase_estimates(JointLog(r["t"], r["q"], r["tau"]), model)
+        zp = est.along(result.normal)
         t, x, v, f = zp["t"], zp["x"], zp["v"], zp["f"]
+        if correlation_time == "auto":
+            correlation_time = 2.0 * est.window
     elif signals == "estimated":
         t, x, v, f = r["t"], r["x"], r["v"], r["f"]
     else:
         raise ConfigError(f"signals must be 'estimated' or 'zero-phase', got {signals!r}")
+    if correlation_time == "auto":
+        correlation_time = None
     if force is not None:
         f = np.asarray(force, dtype=float)
-    return identify_press(t, x, v, f, contact_x0=result.x0, discard=result.transient, x0=x0)
+    return identify_press(t, x, v, f, contact_x0=result.x0, discard=result.transient, x0=x0,
+                          correlation_time=correlation_time)

@@ -4,10 +4,13 @@ For each material, N training and N test palpations (default 32 + 32) on a
 fresh per-trial draw of the material (seeded), each one: start 2 mm above
 the surface, approach, force control with eq 22 for 3 s (1 s transient
 discarded, 2 s identified), retract; FTO on the rigid-body model at 500 Hz
-(2 ms, as the paper; ``--rate``), 10 physics sub-steps.  Both models are identified from
-the estimated force and, for the paper's validation, again from the
-simulator's true contact force (paired t-tests).  Training trials give
-Tables 1–2 and the tissue library; test trials are classified by BC(k_l),
+(2 ms, as the paper; ``--rate``), 10 physics sub-steps.  Both models are identified after the
+press from its joint log (zero-phase signals, x0 fitted on the cubic model, Newey–West errors,
+the cubic fit's closed-loop bias inverted by ``--twin-runs`` twin runs; only identified
+parameters are reported: docs/identification.md), and from the observer's causal signals at the
+detected contact, as the live zone worker does: those, and again with the simulator's true
+contact force, give the paper's validation (paired t-tests) and the tissue library.  Training
+trials give Tables 1–2; test trials are classified by BC(k_l),
 BC(k_nl) and SBC(k_l, k_nl) for Tables 3–5.  Each test trial is classified
 by all three (the paper ran 32 fresh trials per classifier input;
 ``--separate-test-sets`` does that).
@@ -70,12 +73,23 @@ class TrialSpec:
     transient: float = 1.0
     material_override: object = None   # a device.tissue.laws.Material used instead of the library's
     keep_signals: bool = False         # return the pressing samples beside the simulator's truth (bench_identification_bias)
-    zero_phase: bool = True            # also identify from the zero-phase signals (the report's extra table; 15 % of a trial)
     quantisation: bool = True          # encoder quantisation (False: exact joint positions, for the bias study)
+    twin: int = 0                      # twin runs that remove the closed-loop bias of the cubic fit (0: none; DEFAULT_TWIN_RUNS)
 
 
-def run_trial(spec: TrialSpec) -> dict:
-    """One palpation trial in lockstep; returns a JSON-ready dict (SI units)."""
+#: Twin runs per law in ``palpate experiment`` (estimation.identification.twin): 4 runs at each of the two laws
+#: give the bias to ±sd/2, at 9 palpations' cost per trial
+DEFAULT_TWIN_RUNS = 4
+
+
+def run_trial(spec: TrialSpec, _keep_cubic: bool = False) -> dict:
+    """One palpation trial in lockstep; returns a JSON-ready dict (SI units).
+
+    Keys beside the spec's: ``estimated`` / ``stderr`` / ``identifiable`` (Tables 1–5: zero-phase signals,
+    x0 fitted on the cubic model, Newey–West errors, the cubic fit twin-corrected when ``spec.twin``),
+    ``observer`` (the observer's signals and the detected contact, as the live zone worker identifies),
+    ``true_force`` (the same with the simulator's force), ``twin``, quality figures, optional signals/record.
+    """
     rng = np.random.default_rng(spec.seed)
     material = spec.material_override or get_material(spec.material)
     surface = TissueSurface(point=DEFAULT_SURFACE_POINT, zones=[Zone("sample", material, (0.0, 0.0), 0.03)], seed=rng)
@@ -132,24 +146,23 @@ def run_trial(spec: TrialSpec) -> dict:
         out["rms_tracking_error_N"] = float(np.sqrt(np.mean((rec["f_desired"][used] - ft[used]) ** 2)))
         out["x0_detected"] = result.x0
         try:
-            est_id = identify_palpation(result)
-            true_id = identify_palpation(result, force=ft)
-            out["estimated"] = _params(est_id)
-            out["true_force"] = _params(true_id)
-            out["stderr"] = _params(est_id, "stderr")
-            out["x0_identified"] = est_id["linear"].x0
+            # the live zone worker's identification (observer signals, detected contact) and the paper's validation
+            obs_id = identify_palpation(result)
+            out["observer"] = _params(obs_id)
+            out["true_force"] = _params(identify_palpation(result, force=ft))
+            # the identification of Tables 1–5: zero-phase signals, x0 fitted, twin-corrected
+            ident = identify_palpation(result, x0="cubic-fit", signals="zero-phase", model=model)
+            if spec.twin:
+                ident["cubic"], out["twin"] = _twin_corrected(ident["cubic"], spec)
+            out["estimated"] = _params(ident)
+            out["stderr"] = {k: (v if math.isfinite(v) else None) for k, v in _params(ident, "stderr").items()}
+            out["identifiable"] = {k: bool(v) for k, v in _params(ident, "identifiable").items()}
+            out["x0_identified"] = ident["cubic"].x0
+            if _keep_cubic:
+                out["_cubic"] = ident["cubic"]
         except IdentificationError as exc:
             out["ok"] = False
             out["abort_reason"] = f"identification failed: {exc}"
-        if spec.zero_phase and out["ok"]:   # reported beside Tables 1–5, never a reason to drop the trial from them
-            try:
-                zp_id = identify_palpation(result, x0="cubic-fit", signals="zero-phase", model=model)
-            except IdentificationError as exc:
-                out["zero_phase_error"] = str(exc)
-            else:
-                out["zero_phase"] = _params(zp_id)
-                out["zero_phase_stderr"] = _params(zp_id, "stderr")
-                out["x0_zero_phase"] = zp_id["cubic"].x0
         if spec.keep_signals:   # the simulator's truth is for scoring only
             out["signals"] = {k: rec[k].tolist() for k in ("t", "x", "v", "f", "q", "tau")}
             out["signals"].update(x_true=x_true_all, v_true=v_true, f_true=ft.tolist(), normal=n.tolist())
@@ -170,6 +183,42 @@ def _params(ident: dict, attr: str = "theta") -> dict:
     return {"k_l": float(lin[0]), "b_l": float(lin[1]), "k_nl": float(cub[0]), "b_nl": float(cub[1])}
 
 
+def _twin_corrected(cubic, spec: TrialSpec):
+    """The cubic fit with the closed-loop bias inverted by 2 × ``spec.twin`` twin runs (estimation.identification.twin).
+
+    Each twin run is this protocol again (fresh start draw) on a material whose law is θ_1 (the identified one)
+    or θ_2 (the same without damping), the same seeds for both, identified the same way.
+    Returns (corrected result, {"runs", "failed", "bias": {k_nl, b_nl}}: bias = θ̂ − θ̃).
+    """
+    from device.tissue.laws import CubicLaw, Material
+    from estimation.identification.twin import twin_corrected, twin_laws
+
+    runs, failed = ([], []), 0
+    for j in range(spec.twin):
+        seed = int(np.random.default_rng((spec.seed, 0x7717, j)).integers(2**31))
+        got = []
+        for theta in twin_laws(cubic):
+            twin = TrialSpec(spec.material, seed, "twin", dt=spec.dt, substeps=spec.substeps, model=spec.model,
+                             params=spec.params, duration=spec.duration, transient=spec.transient,
+                             material_override=Material(f"twin of {spec.material}", CubicLaw(float(theta[0]), float(theta[1]))),
+                             quantisation=spec.quantisation)
+            got.append(_twin_run(twin))
+        if None in got:          # keep the pairs whole: the slope compares the same seeds
+            failed += 1
+        else:
+            runs[0].append(got[0])
+            runs[1].append(got[1])
+    corrected = twin_corrected(cubic, *runs)   # raises IdentificationError with fewer than 2 pairs
+    bias = cubic.theta - corrected.theta
+    return corrected, {"runs": len(runs[0]), "failed": failed, "bias": {"k_nl": float(bias[0]), "b_nl": float(bias[1])}}
+
+
+def _twin_run(spec: TrialSpec):
+    """One twin run's zero-phase cubic identification, or None if the run or its identification failed."""
+    out = run_trial(spec, _keep_cubic=True)
+    return out.get("_cubic") if out["ok"] else None
+
+
 def _run(spec: TrialSpec) -> dict:
     return run_trial(spec)
 
@@ -186,6 +235,7 @@ def run_protocol(
     dt: float = 2e-3,
     params: str | None = None,
     executor: StudyExecutor | None = None,
+    twin: int = DEFAULT_TWIN_RUNS,
 ) -> list[dict]:
     """All trials of the protocol, in a stable order.
 
@@ -198,12 +248,13 @@ def run_protocol(
     n_test = trials * (len(CLASSIFIERS) if separate_test_sets else 1)
     for mi, mat in enumerate(materials):
         base = seed * 1_000_000 + mi * 10_000
-        specs += [TrialSpec(mat, base + i, "train", dt=dt, model=model, params=params, keep_record=(i == 0)) for i in range(trials)]
+        specs += [TrialSpec(mat, base + i, "train", dt=dt, model=model, params=params, keep_record=(i == 0), twin=twin)
+                  for i in range(trials)]
         roles = [f"test{i // trials}" if separate_test_sets else "test" for i in range(n_test)]
-        specs += [TrialSpec(mat, base + 5_000 + i, roles[i], dt=dt, model=model, params=params) for i in range(n_test)]
+        specs += [TrialSpec(mat, base + 5_000 + i, roles[i], dt=dt, model=model, params=params, twin=twin) for i in range(n_test)]
     if executor is None:
         with open_executor(LOCAL, jobs) as ex:
-            return run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt, params, ex)
+            return run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt, params, ex, twin)
     return list(tqdm(executor.map(_run, specs, chunksize=4), total=len(specs), unit="trial", desc="palpations",
                      disable=not progress))
 
@@ -224,33 +275,45 @@ def analyse(results: list[dict], materials: list[str], separate_test_sets: bool 
     aborted = [r for r in results if not r["ok"]]
     train = [r for r in ok if r["role"] == "train"]
     test = [r for r in ok if r["role"].startswith("test")]
-    table1, table2 = {}, {}
+    table1, table2, reported = {}, {}, {}
     for m in materials:
-        rows = [r["estimated"] for r in train if r["material"] == m]
+        rows = [r for r in train if r["material"] == m]
         if len(rows) < 2:
             raise IdentificationError(f"material {m!r} has {len(rows)} successful training trials; need ≥ 2")
-        table1[m] = {p: float(np.mean([_mm(p, r[p]) for r in rows])) for p in PARAMS}
-        table2[m] = {p: float(np.std([_mm(p, r[p]) for r in rows], ddof=1)) for p in PARAMS}
+        table1[m], table2[m], reported[m] = {}, {}, {}
+        for p in PARAMS:
+            # a parameter enters the tables from the trials that identified it, and only if most of them did
+            vals = [_mm(p, r["estimated"][p]) for r in rows if r["identifiable"][p]]
+            reported[m][p] = len(vals)
+            use = len(vals) >= max(2, (len(rows) + 1) // 2)
+            table1[m][p] = float(np.mean(vals)) if use else None
+            table2[m][p] = float(np.std(vals, ddof=1)) if use else None
     # classification: classifiers fitted on training trials, tested on test trials
     tables345 = {}
     confusion = {}
+    unclassified = {}
     for cname, feats in CLASSIFIERS.items():
-        Xtr = np.array([[r["estimated"][f] for f in feats] for r in train])
-        ytr = np.array([r["material"] for r in train])
+        def usable(r, feats=feats):   # no number that is not identified reaches a classifier
+            return all(r["identifiable"][f] for f in feats)
+        fit_on = [r for r in train if usable(r)]
+        Xtr = np.array([[r["estimated"][f] for f in feats] for r in fit_on])
+        ytr = np.array([r["material"] for r in fit_on])
         clf = GaussianBayesClassifier().fit(Xtr, ytr, feature_names=feats)
         tset = [r for r in test if r["role"] == f"test{list(CLASSIFIERS).index(cname)}"] if separate_test_sets else test
+        unclassified[cname] = sum(1 for r in tset if not usable(r)) + sum(1 for r in train if not usable(r))
+        tset = [r for r in tset if usable(r)]
         Xte = np.array([[r["estimated"][f] for f in feats] for r in tset])
         yte = np.array([r["material"] for r in tset])
         pred = clf.predict(Xte)
         tables345[cname] = {m: float(100.0 * np.mean(pred[yte == m] == m)) if np.any(yte == m) else None for m in materials}
         confusion[cname] = {m: {p: int(np.sum((yte == m) & (pred == p))) for p in materials} for m in materials}
-    # the paper's validation: estimated vs true-force identification, paired t-tests
+    # the paper's validation: observer-estimated vs true-force identification (same signals otherwise), paired t-tests
     ttests = {}
     for m in materials:
         rows = [r for r in ok if r["material"] == m]
         ttests[m] = {}
         for p in PARAMS:
-            a = np.array([r["estimated"][p] for r in rows])
+            a = np.array([r["observer"][p] for r in rows])
             b = np.array([r["true_force"][p] for r in rows])
             t, pval = stats.ttest_rel(a, b)
             ttests[m][p] = {"t": float(t), "p": float(pval), "mean_difference_table_units": float(_mm(p, np.mean(a - b))),
@@ -265,8 +328,12 @@ def analyse(results: list[dict], materials: list[str], separate_test_sets: bool 
     return {
         "table1": table1,
         "table2": table2,
-        "zero_phase": _zero_phase_summary(ok, materials),
+        "reported": reported,
+        "observer": {m: {p: float(np.mean([_mm(p, r["observer"][p]) for r in train if r["material"] == m])) for p in PARAMS}
+                     for m in materials},
+        "coverage": coverage_summary(ok, materials),
         "tables345": tables345,
+        "unclassified": unclassified,
         "confusion": confusion,
         "ttests": ttests,
         "quality": quality,
@@ -276,34 +343,33 @@ def analyse(results: list[dict], materials: list[str], separate_test_sets: bool 
     }
 
 
-def _zero_phase_summary(ok: list[dict], materials: list[str]) -> dict:
-    """The zero-phase identification (cubic-fit x0) beside the simulator's law, per material, all completed trials.
+def coverage_summary(ok: list[dict], materials: list[str]) -> dict:
+    """The cubic model's k_nl and b_nl beside the simulator's law, per material of a cubic law, all completed trials.
 
-    Means and sds in table units; ``law`` is the law's k3 and b (a per-trial k3 draw: its mean); ``coverage``
-    the fraction of trials whose ±2σ interval of the cubic model's k_nl / b_nl contains that trial's own law value.
+    ``law``: the law's k3 and b (k3 is a per-trial draw: its mean), table units.  Per parameter: ``identified``
+    (trials that report it), ``mean`` and ``sd`` over those (table units), and ``coverage``: the share of them whose
+    ±2σ interval contains the trial's own law value (nominal 95.4 %; None when no trial reports it).
+    ``x0_error_mm``: mean fitted x0 minus the true surface.
     """
     out = {}
     for m in materials:
-        rows = [r for r in ok if r["material"] == m and "zero_phase" in r]
-        if not rows:
-            continue
+        rows = [r for r in ok if r["material"] == m]
         law = [r["law"] for r in rows]
-        if not all("k3" in w and "b" in w for w in law):
+        if not rows or not all(w.get("kind") == "cubic" for w in law):
             continue
-        k3 = np.array([w["k3"] for w in law])
-        b = np.array([w["b"] for w in law])
-        est = {p: np.array([r["zero_phase"][p] for r in rows]) for p in PARAMS}
-        se = {p: np.array([r["zero_phase_stderr"][p] for r in rows]) for p in PARAMS}
-        out[m] = {
-            "n": len(rows),
-            "failed": sum(1 for r in ok if r["material"] == m and "zero_phase_error" in r),
-            "mean": {p: float(_mm(p, np.mean(est[p]))) for p in PARAMS},
-            "sd": {p: float(_mm(p, np.std(est[p], ddof=1))) if len(rows) > 1 else None for p in PARAMS},
-            "law": {"k_nl": float(_mm("k_nl", np.mean(k3))), "b_nl": float(_mm("b_nl", np.mean(b)))},
-            "coverage": {"k_nl": float(np.mean(np.abs(est["k_nl"] - k3) <= 2 * se["k_nl"])),
-                         "b_nl": float(np.mean(np.abs(est["b_nl"] - b) <= 2 * se["b_nl"]))},
-            "x0_error_mm": float(np.mean([(r["x0_zero_phase"] - r["surface_x"]) * 1e3 for r in rows])),
-        }
+        truth = {"k_nl": np.array([w["k3"] for w in law]), "b_nl": np.array([w["b"] for w in law])}
+        entry = {"n": len(rows), "law": {p: float(_mm(p, np.mean(truth[p]))) for p in truth},
+                 "x0_error_mm": float(np.mean([(r["x0_identified"] - r["surface_x"]) * 1e3 for r in rows]))}
+        for p, true in truth.items():
+            sel = np.array([r["identifiable"][p] for r in rows])
+            est = np.array([r["estimated"][p] for r in rows])
+            se = np.array([r["stderr"][p] for r in rows])
+            n = int(sel.sum())
+            entry[p] = {"identified": n,
+                        "mean": float(_mm(p, est[sel].mean())) if n else None,
+                        "sd": float(_mm(p, est[sel].std(ddof=1))) if n > 1 else None,
+                        "coverage": float(np.mean(np.abs(est[sel] - true[sel]) <= 2 * se[sel])) if n else None}
+        out[m] = entry
     return out
 
 
@@ -312,7 +378,8 @@ def build_library(results: list[dict], materials: list[str], provenance_note: st
     from classification.library import Provenance, TissueLibrary
 
     train = [r for r in results if r["ok"] and r["role"] == "train" and r["material"] in materials]
-    X = np.array([[r["estimated"][p] for p in ("k_l", "k_nl", "b_l", "b_nl")] for r in train])
+    # the live zone worker identifies from the observer's signals at the detected contact: the library must match it
+    X = np.array([[r["observer"][p] for p in ("k_l", "k_nl", "b_l", "b_nl")] for r in train])
     y = np.array([r["material"] for r in train])
     prov = Provenance(
         source="palpate experiment on the simulated Omni (FTO force estimates)",
@@ -345,8 +412,11 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
         "Protocol: start 1.5–2.5 mm above the sample (±2 mm laterally), approach at 5 mm/s until the estimated force "
         "exceeds 0.05 N on 5 consecutive samples, eq 18 force control (k_Fi = 5, gravity compensation) tracking eq 22 "
         f"for 3 s, first 1 s discarded, FTO (K1 = 60, K2 = 1200, K3 = 8000, α = 3/4) on the {doc.get('model_params', 'rigid model')} at {doc['rate_hz']:g} Hz, 10 "
-        "physics sub-steps. x0 = the detected contact point, shared by both models. Identification repeated with the "
-        "simulator's true force (the paper's force sensor) and the same estimated velocity. Units below as printed in "
+        "physics sub-steps. Tables 1–5 identify after the press: v and F_e recomputed from the joint log by a zero-phase "
+        "smoother and eq 1 (no observer lag), x0 fitted on the cubic model and shared with the linear one, Newey–West "
+        f"standard errors, and the cubic fit's closed-loop bias removed by {doc.get('twin_runs', 0)} twin runs per trial "
+        "(docs/identification.md). A parameter is reported only where identified (σ ≤ 25 % of a positive value); "
+        "'–' marks one that most trials could not resolve. Units below as printed in "
         "the paper: k_l N/mm, b_l N·s/mm, k_nl N/mm³, b_nl N·s/mm.",
         "",
         "## Materials (simulator laws)",
@@ -373,6 +443,8 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
               "spreads within a factor 2 of Table 2):", "", "| material | k_l mean | k_nl mean | k_l sd ratio | k_nl sd ratio |", "|---|---|---|---|---|"]
         for m in paper:
             t1, t2 = a["table1"][m], a["table2"][m]
+            if None in (t1["k_l"], t1["k_nl"]):
+                continue
             L.append(
                 f"| {PAPER_LABELS[m]} | {100 * (t1['k_l'] / PAPER_TABLE1[m]['k_l'] - 1):+.1f} % | "
                 f"{100 * (t1['k_nl'] / PAPER_TABLE1[m]['k_nl'] - 1):+.1f} % | {t2['k_l'] / PAPER_TABLE2[m]['k_l']:.2f} | "
@@ -382,30 +454,44 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
         L += ["", f"## Table {3 + i} — {cname}, percent correct (simulation | paper)", "",
               "| " + " | ".join(PAPER_LABELS.get(m, m) for m in materials) + " |", "|" + "---|" * len(materials)]
         L.append("| " + " | ".join(f"{format_value(vals[m], 4)} \\| {format_value(PAPER_TABLES_345[cname].get(m), 4)}" for m in materials) + " |")
-    L += ["", "## Estimated vs true-force identification (paired t-tests, all completed trials)", "",
+    rep = a.get("reported") or {}
+    if rep:
+        L += ["", "Trials (of the training trials) that identified each parameter:", "",
+              "| material | k_l | b_l | k_nl | b_nl |", "|---|---|---|---|---|"]
+        for m in materials:
+            L.append(f"| {PAPER_LABELS.get(m, m)} | " + " | ".join(str(rep[m][p]) for p in PARAMS) + " |")
+    cov = a.get("coverage") or {}
+    if cov:
+        L += ["", "## Cubic model beside the simulator's law (all completed trials)", "",
+              "identified = trials reporting the parameter; coverage = share of those whose ±2σ interval contains the "
+              "trial's own law value (nominal 95.4 %).", "",
+              "| material | k_nl (law) | identified | coverage | b_nl (law) | identified | coverage | x0 − surface (mm) |",
+              "|---|---|---|---|---|---|---|---|"]
+        for m in materials:
+            if m not in cov:
+                continue
+            c = cov[m]
+            cells = []
+            for p in ("k_nl", "b_nl"):
+                e = c[p]
+                cv = "–" if e["coverage"] is None else f"{100 * e['coverage']:.0f} %"
+                cells += [f"{format_value(e['mean'])} ({format_value(c['law'][p])})", f"{e['identified']}/{c['n']}", cv]
+            L.append(f"| {PAPER_LABELS.get(m, m)} | " + " | ".join(cells) + f" | {c['x0_error_mm']:+.3f} |")
+    obs = a.get("observer") or {}
+    if obs:
+        L += ["", "## The observer's identification (what the live zone worker and the tissue library use)", "",
+              "The FTO's causal v̂ and F̂_e as the loop saw them, x0 = the detected contact (0.05 N), training-trial means; "
+              "its damping carries the observer's lag and its k_nl the late contact point (docs/identification.md).", "",
+              "| material | k_l | b_l | k_nl | b_nl |", "|---|---|---|---|---|"]
+        for m in materials:
+            L.append(f"| {PAPER_LABELS.get(m, m)} | " + " | ".join(format_value(obs[m][p]) for p in PARAMS) + " |")
+    L += ["", "## Observer-estimated vs true-force identification (paired t-tests, all completed trials)", "",
           "| material | parameter | mean difference (table units) | t | p | significant at 0.05 |", "|---|---|---|---|---|---|"]
     for m in materials:
         for p in PARAMS:
             tt = a["ttests"][m][p]
             L.append(f"| {PAPER_LABELS.get(m, m)} | {p} | {format_value(tt['mean_difference_table_units'], 3)} | {format_value(tt['t'], 3)} | "
                      f"{format_value(tt['p'], 3)} | {'yes' if tt['significant_at_0.05'] else 'no'} |")
-    zp = a.get("zero_phase") or {}
-    if zp:
-        L += ["", "## Zero-phase identification beside the simulator's law (not yet used for Tables 1–5 or the library)", "",
-              "v and F_e recomputed after the press from the joint log by a zero-phase smoother and eq 1 (no observer lag); "
-              "x0 fitted on the cubic model and shared. law = the simulated material's k3 and b; coverage = share of trials "
-              "whose ±2σ interval contains the trial's own law value (nominal 95.4 %). docs/identification.md explains the "
-              "damping that remains: encoder quantisation inside the force loop.", "",
-              "| material | trials (failed) | k_l | b_l | k_nl (law) | b_nl (law) | coverage k_nl | coverage b_nl | x0 − surface (mm) |",
-              "|---|---|---|---|---|---|---|---|---|"]
-        for m in materials:
-            if m not in zp:
-                continue
-            z = zp[m]
-            mu, lw, cv = z["mean"], z["law"], z["coverage"]
-            L.append(f"| {PAPER_LABELS.get(m, m)} | {z['n']} ({z['failed']}) | {format_value(mu['k_l'])} | {format_value(mu['b_l'])} | "
-                     f"{format_value(mu['k_nl'])} ({format_value(lw['k_nl'])}) | {format_value(mu['b_nl'])} ({format_value(lw['b_nl'])}) | "
-                     f"{100 * cv['k_nl']:.0f} % | {100 * cv['b_nl']:.0f} % | {z['x0_error_mm']:+.3f} |")
     L += ["", "## Force estimation and tracking (identified window)", "", "| material | RMS estimation error (N) | RMS tracking error (N) |", "|---|---|---|"]
     for m in materials:
         qd = a["quality"][m]
@@ -449,13 +535,14 @@ def write_figures(results: list[dict], out: Path, materials: list[str]) -> None:
 
 def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_test_sets=False, model="rigid",
                progress=True, library_out=None, rate: float = 500.0, params: str | None = None,
-               executor: str = LOCAL) -> dict:
+               executor: str = LOCAL, twin: int = DEFAULT_TWIN_RUNS) -> dict:
     """The paper's protocol (module docstring): trials, analysis, library, figures and report in ``out_dir``.
 
     ``model`` and ``params`` choose the FTO's and the controller's dynamic
     model and its parameter set (:func:`device.models.by_name.make_model`).
     ``executor``: ``local`` (``jobs`` processes, default all cores) or
-    ``dask://HOST:PORT`` (:mod:`teleop.experiments.executor`).
+    ``dask://HOST:PORT`` (:mod:`teleop.experiments.executor`).  ``twin``: twin runs per trial that remove the
+    cubic fit's closed-loop bias (0: none; each run costs one palpation).
     """
     materials = list(materials or PAPER_SILICONES)
     known = set(list_materials())
@@ -466,13 +553,15 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
         raise ConfigError("--trials must be at least 2 (a spread needs two)")
     if not 100.0 <= rate <= 5000.0:
         raise ConfigError(f"--rate must be within 100-5000 Hz, got {rate}")
+    if not (isinstance(twin, int) and (twin == 0 or 2 <= twin <= 64)):
+        raise ConfigError(f"--twin-runs must be 0 (no correction) or 2-64, got {twin!r}")
     model_text = describe(make_model(model, params=params, for_simulator=True))   # fails early on a bad --params
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     with open_executor(executor, jobs) as ex:
         wall = time.perf_counter()
         results = run_protocol(materials, trials, seed, jobs, separate_test_sets, model, progress, dt=1.0 / rate,
-                               params=params, executor=ex)
+                               params=params, executor=ex, twin=twin)
         wall = time.perf_counter() - wall
         jobs, ran_on = ex.workers, ex.description
     analysis = analyse(results, materials, separate_test_sets)
@@ -488,6 +577,7 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
         "model": model,
         "model_params": model_text,
         "rate_hz": rate,
+        "twin_runs": twin,
         "analysis": analysis,
     }
     library = build_library(results, materials, provenance_note=f"seed {seed}, {trials} training trials per material, "
@@ -498,15 +588,17 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
     (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
     with open(out / "trials.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["material", "role", "seed", "ok", "abort_reason", *[f"{p}_est" for p in PARAMS], *[f"{p}_true_force" for p in PARAMS],
-                    *[f"{p}_zero_phase" for p in PARAMS], *[f"{p}_zero_phase_stderr" for p in PARAMS],
-                    "rms_estimation_error_N", "rms_tracking_error_N"])
+        w.writerow(["material", "role", "seed", "ok", "abort_reason", *[f"{p}_est" for p in PARAMS],
+                    *[f"{p}_stderr" for p in PARAMS], *[f"{p}_identifiable" for p in PARAMS],
+                    *[f"{p}_observer" for p in PARAMS], *[f"{p}_true_force" for p in PARAMS],
+                    "twin_bias_k_nl", "twin_bias_b_nl", "rms_estimation_error_N", "rms_tracking_error_N"])
         for r in results:
-            est, tru = r.get("estimated", {}), r.get("true_force", {})
-            zp, zse = r.get("zero_phase", {}), r.get("zero_phase_stderr", {})
+            est, se, ok_p = r.get("estimated", {}), r.get("stderr", {}), r.get("identifiable", {})
+            obs, tru, tw = r.get("observer", {}), r.get("true_force", {}), (r.get("twin") or {}).get("bias", {})
             w.writerow([r["material"], r["role"], r["seed"], r["ok"], r.get("abort_reason") or "",
-                        *[est.get(p, "") for p in PARAMS], *[tru.get(p, "") for p in PARAMS],
-                        *[zp.get(p, "") for p in PARAMS], *[zse.get(p, "") for p in PARAMS],
+                        *[est.get(p, "") for p in PARAMS], *[se.get(p, "") for p in PARAMS], *[ok_p.get(p, "") for p in PARAMS],
+                        *[obs.get(p, "") for p in PARAMS], *[tru.get(p, "") for p in PARAMS],
+                        tw.get("k_nl", ""), tw.get("b_nl", ""),
                         r.get("rms_estimation_error_N", ""), r.get("rms_tracking_error_N", "")])
     write_figures(results, out, materials)
     (out / "report.md").write_text(report_markdown(doc, materials))
@@ -515,13 +607,13 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
 
 # ---------------------------------------------------------------- calibration of the silicones
 CALIBRATION_NOTE = (
-    "Cubic law F = k3 d^3 + b v (eq 4): within eq 22's 0.6-1.36 N the paper's (k_l, k_nl) pairs satisfy "
-    "k_nl ~ k_l^3 (sum F^(2/3) / sum F^(4/3))^3, the signature of a cubic material; a linear component "
-    "lowers k_nl below Table 1 for any k_l. Under this protocol (x0 detected at 0.05 N, [1, 3] s window) "
-    "k_nl/k_l^3 comes out about 0.83 N^-2 for any law, below the paper's 0.92-1.11, so k_l and k_nl cannot both "
-    "match: k3 is scaled until their relative errors are equal and opposite; b is Table 1's b_l. One trial's two estimates move together (d log k_nl ~ 3 d log k_l for any change of "
-    "the law or of the contact point), so material variability alone cannot give Table 2's pattern "
-    "(k_l relatively more spread than k_nl); the log-normal sd of k3 is the geometric compromise "
+    "Cubic law F = k3 d^3 + b v (eq 4), b = Table 1's b_l. Identified as Tables 1-5 are (zero-phase signals, x0 "
+    "fitted on the cubic model and shared with the linear one, [1, 3] s window, no twin correction: the stiffness "
+    "bias it removes is under 1 %), k_nl comes out within 1 % of k3 and k_l 2-9 % above Table 1 when k3 = Table 1's "
+    "k_nl: the paper's (k_l, k_nl) pairs are those of a cubic material pressed by eq 22. k3 is scaled until the "
+    "relative errors of k_l and k_nl are equal and opposite. One trial's two estimates move together (d log k_nl ~ "
+    "3 d log k_l for any change of the law or of the contact point), so material variability alone cannot give "
+    "Table 2's pattern (k_l relatively more spread than k_nl); the log-normal sd of k3 is the geometric compromise "
     "sqrt(3 s_l s_nl) of Table 2's relative spreads."
 )
 
@@ -549,7 +641,7 @@ def _calibrate_silicones(out_path, trials: int, iterations: int, seed: int, ex: 
 
     for it in range(iterations):
         specs = [
-            TrialSpec(m, seed + 100 * it + i, "train", material_override=Material(m, CubicLaw(k3[m], b[m])), zero_phase=False)
+            TrialSpec(m, seed + 100 * it + i, "train", material_override=Material(m, CubicLaw(k3[m], b[m])))
             for m in PAPER_SILICONES
             for i in range(trials)
         ]
