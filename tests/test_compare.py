@@ -55,10 +55,11 @@ def test_the_default_knobs_are_the_tuned_values(default_tuning):
         else:
             # the baselines' defaults are the tuner's grid value, rounded to 3 significant digits
             assert t["default"] == pytest.approx(t["chosen"], rel=5e-3), name
-        # and the scan has a clear minimum there: both neighbours at least 10 % worse
+        # and the scan has a clear minimum there: both neighbours at least 5 % worse (the flattest side, the
+        # momentum observer's lower neighbour, is 7.6 % worse on the silicones recalibrated in issue 20; 15 % before)
         k = t["grid"].index(t["chosen"])
         assert 0 < k < len(t["grid"]) - 1, name
-        assert min(t["rms_fn"][k - 1], t["rms_fn"][k + 1]) > 1.1 * t["rms_fn"][k], name
+        assert min(t["rms_fn"][k - 1], t["rms_fn"][k + 1]) > 1.05 * t["rms_fn"][k], name
 
 
 def test_every_observer_at_its_defaults_is_near_its_best_on_an_independent_trial():

@@ -26,7 +26,9 @@ def quantised_trial():
 
 @pytest.fixture(scope="module")
 def ideal_trial():
-    return simulate_trial(CASES["ideal"], seed=22, duration=3.0, material="dragon-skin-10")
+    # the softest silicone: on the stiffer ones (since their issue-20 recalibration, k3 3.0-4.1x higher) the arm on
+    # the tissue rings faster than the FTO's (s + 20)^3 bandwidth follows (Dragon Skin 10: 21 mN RMS, 7 ms lag)
+    return simulate_trial(CASES["ideal"], seed=22, duration=3.0, material="ecoflex-gel")
 
 
 def quantisation_bounds(model, gains: FTOGains, resolution: np.ndarray, q: np.ndarray):

@@ -116,7 +116,10 @@ def test_an_unreliable_estimate_aborts():
 
 
 def test_a_small_experiment_produces_every_table_and_figure(tmp_path):
-    doc = experiment(tmp_path, materials=["ecoflex-gel", "dragon-skin-30"], trials=3, jobs=1, progress=False)
+    # 8 training trials: from 3, a Gaussian per class can come out 2 % wide for a material that varies by 16 %
+    # (the Gel's k3), and BC(k_nl) then calls a Gel test trial 25 % off the mean Dragon Skin 30.  No twin runs:
+    # the tables do not need them (tests/test_executor.py runs the experiment with them)
+    doc = experiment(tmp_path, materials=["ecoflex-gel", "dragon-skin-30"], trials=8, jobs=1, progress=False, twin=0)
     report = (tmp_path / "report.md").read_text()
     for title in ("Table 1", "Table 2", "Table 3", "Table 4", "Table 5", "paired t-tests"):
         assert title in report
@@ -124,7 +127,7 @@ def test_a_small_experiment_produces_every_table_and_figure(tmp_path):
         assert (tmp_path / fig).stat().st_size > 5000, fig
     res = json.loads((tmp_path / "results.json").read_text())
     a = res["analysis"]
-    assert a["n_ok"] == a["n_trials"] == 12
+    assert a["n_ok"] == a["n_trials"] == 32
     # gel and Dragon Skin 30 are far apart: every classifier gets them right
     for table in a["tables345"].values():
         assert table == {"ecoflex-gel": 100.0, "dragon-skin-30": 100.0}
