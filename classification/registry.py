@@ -22,6 +22,7 @@ or network: the slave runs one in its zone worker process
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from importlib import resources
 
@@ -30,6 +31,7 @@ import numpy as np
 from classification.library import TissueLibrary
 from classification.zones import compare_zones
 from estimation.identification import IdentificationResult, identify_press
+from estimation.identification.result import MAX_RELATIVE_STDERR
 
 __all__ = ["STIFFNESS_FEATURES", "UNKNOWN_THRESHOLD", "ZoneRegistry", "classification_fields", "default_library_path", "fit_summary"]
 
@@ -53,17 +55,22 @@ def fit_summary(r: IdentificationResult) -> dict:
     """One model's fit as it appears in a zone entry: parameters, standard errors, table units, R², RMS, x0 (SI).
 
     ``identifiable`` flags each parameter (:attr:`IdentificationResult.identifiable`), except that a
-    damping (``b…``) is never flagged identified here: the records come from the observer's causal
-    signals, whose lag biases it (``DAMPING_NOT_REPORTED``).  ``params`` keeps every value.
+    damping (``b…``) of a fit that no twin corrected is never flagged identified: the registry's own
+    records come from the observer's causal signals, whose lag biases it (``DAMPING_NOT_REPORTED``).
+    ``params`` keeps every value; a non-finite standard error is None.
     """
-    ok = {n: bool(good and not n.startswith("b")) for n, good in zip(r.parameter_names, r.identifiable)}
+    twin_corrected = any("twin runs" in c for c in r.corrections)
+    why = {}
+    for n, good in zip(r.parameter_names, r.identifiable):
+        if n.startswith("b") and not twin_corrected:
+            why[n] = "damping: " + DAMPING_NOT_REPORTED
+        elif not good:
+            why[n] = f"not positive, or its standard error exceeds {MAX_RELATIVE_STDERR:.0%} of it"
     return {
         "params": {n: float(v) for n, v in zip(r.parameter_names, r.theta)},
-        "identifiable": ok,
-        "not_identifiable_because": {n: ("damping: " + DAMPING_NOT_REPORTED if n.startswith("b") else
-                                         "not positive, or its standard error exceeds 25 % of it")
-                                     for n, good in ok.items() if not good},
-        "stderr": {n: float(v) for n, v in zip(r.parameter_names, r.stderr)},
+        "identifiable": {n: n not in why for n in r.parameter_names},
+        "not_identifiable_because": why,
+        "stderr": {n: (float(v) if math.isfinite(v) else None) for n, v in zip(r.parameter_names, r.stderr)},
         "table_units": {k: float(v) for k, v in r.as_table_units().items()},
         "r2": float(r.r2),
         "residual_rms_N": float(r.residual_rms),

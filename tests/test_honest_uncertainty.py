@@ -79,35 +79,59 @@ def test_identifiable_needs_a_positive_value_resolved_to_a_quarter():
         assert (rr.reported()["b_l"] is None) is (not want)
 
 
-def _fake_runs(result, theta, bias_at, rng, B=4, sd=(1e4, 0.3)):
-    """Twin runs of a binding function m(θ) = θ + bias_at(θ), each with noise of sd and that covariance."""
+def _fake_runs(result, theta, bias_at, noise, sd=(1e4, 0.3)):
+    """Twin runs of a binding function m(θ) = θ + bias_at(θ): run i carries noise[i] (seeded, (B, 2), in sd units)."""
     cov = np.diag(np.square(sd))
-    return [dataclasses.replace(result, theta=theta + bias_at(theta) + rng.normal(0.0, sd), covariance=cov,
-                                stderr=np.sqrt(np.diag(cov))) for _ in range(B)]
+    return [dataclasses.replace(result, theta=theta + bias_at(theta) + z * np.asarray(sd), covariance=cov,
+                                stderr=np.sqrt(np.diag(cov))) for z in noise]
+
+
+def _paired_noise(rng, B, rho):
+    """(B, 2) standard normal draws for each law, correlated ρ between the laws (the same seed)."""
+    a = rng.normal(size=(B, 2))
+    return a, rho * a + np.sqrt(1 - rho**2) * rng.normal(size=(B, 2))
 
 
 def test_twin_inverts_a_damping_dependent_bias():
-    """m_b(θ) = b + 1.8 − 0.15 b (the Gel's, measured); the record's b̂ = m_b(4.7) = 5.8.  Over 400 seeded
-    corrections with B = 4 runs per law, the mean of b̃ is within 0.1 N·s/m of 4.7 and the ±2σ interval
-    (including the correction's own uncertainty) covers 4.7 in 90–99 % of them; k's flat bias is removed."""
+    """m_b(θ) = b + 1.8 − 0.15 b (the Gel's, measured); the record's b̂ = m_b(4.7) + noise.  Over 400 seeded
+    corrections with B = 4 runs per law whose noise is correlated 0.5 between the laws (as the twin's are), the
+    mean of b̃ is within 0.1 N·s/m of 4.7 and the ±2σ interval (the correction's own uncertainty included) covers
+    4.7 in 90–99 % of them.  The stiffness is left as identified, with the larger of the two variances."""
     rng = np.random.default_rng(5)
     k_true, b_true = 1.2e7, 4.7
     bias = lambda th: np.array([-1e5, 1.8 - 0.15 * th[1]])
     base = identify(*_record(rng)[1:], "cubic", x0=0.0, contact_threshold=None)
-    got, covered = [], 0
+    got, covered, slopes = [], 0, []
     for _ in range(400):
         obs = np.array([k_true, b_true]) + bias(np.array([k_true, b_true])) + rng.normal(0.0, (1e4, 0.3))
         rec = dataclasses.replace(base, theta=obs, covariance=np.diag([1e8, 0.09]), stderr=np.array([1e4, 0.3]))
         th1, th2 = twin_laws(rec)
         assert th2[1] == 0.0 and th2[0] == th1[0]
-        out = twin_corrected(rec, _fake_runs(rec, th1, bias, rng), _fake_runs(rec, th2, bias, rng))
+        z1, z2 = _paired_noise(rng, 4, 0.5)
+        out = twin_corrected(rec, _fake_runs(rec, th1, bias, z1), _fake_runs(rec, th2, bias, z2))
+        assert out.theta[0] == rec.theta[0] and out.stderr[0] >= rec.stderr[0]
         got.append(out.theta)
         covered += abs(out.theta[1] - b_true) <= 2 * out.stderr[1]
-        assert out.corrections and "damping slope" in out.corrections[-1]
+        slopes.append(float(out.corrections[-1].rsplit("damping slope ", 1)[1]))
     got = np.array(got)
     assert abs(got[:, 1].mean() - b_true) < 0.1
-    assert abs(got[:, 0].mean() / k_true - 1) < 1e-3
+    assert abs(np.mean(slopes) - 0.85) < 0.02            # the binding function's slope, 1 − 0.15
     assert 0.90 <= covered / 400 <= 0.99
+
+
+def test_twin_with_a_non_positive_damping_removes_the_bias_with_slope_one():
+    rng = np.random.default_rng(8)
+    base = identify(*_record(rng)[1:], "cubic", x0=0.0, contact_threshold=None)
+    rec = dataclasses.replace(base, theta=np.array([1e8, -2.0]), covariance=np.diag([1e10, 0.25]), stderr=np.array([1e5, 0.5]))
+    th1, th2 = twin_laws(rec)
+    assert th1[1] == th2[1] == 0.0
+    with pytest.raises(IdentificationError, match="needs runs at both laws"):
+        twin_corrected(dataclasses.replace(rec, theta=np.array([1e8, 2.0])), _fake_runs(rec, th1, lambda th: np.zeros(2), np.zeros((3, 2))))
+    runs = _fake_runs(rec, th1, lambda th: np.array([0.0, -3.0]), rng.normal(size=(4, 2)), sd=(1e5, 0.5))
+    out = twin_corrected(rec, runs)            # one law: θ̃ = θ̂ − (m̄ − θ_1)
+    m = np.mean([r.theta[1] for r in runs])
+    assert out.theta[1] == pytest.approx(-2.0 - m)
+    assert out.stderr[1] > rec.stderr[1]
 
 
 def test_twin_with_a_flat_binding_function_reports_the_damping_not_identifiable():
@@ -116,16 +140,46 @@ def test_twin_with_a_flat_binding_function_reports_the_damping_not_identifiable(
     rec = dataclasses.replace(base, theta=np.array([1e8, 9.0]), covariance=np.diag([1e10, 1.0]), stderr=np.array([1e5, 1.0]))
     flat = lambda th: np.array([0.0, 9.0 - th[1]])  # every damping identifies as 9
     th1, th2 = twin_laws(rec)
-    out = twin_corrected(rec, _fake_runs(rec, th1, flat, rng, sd=(1e5, 1e-3)), _fake_runs(rec, th2, flat, rng, sd=(1e5, 1e-3)))
+    z = rng.normal(size=(4, 2))
+    out = twin_corrected(rec, _fake_runs(rec, th1, flat, z, sd=(1e5, 1e-3)), _fake_runs(rec, th2, flat, z, sd=(1e5, 1e-3)))
+    slope = float(out.corrections[-1].rsplit("damping slope ", 1)[1])
+    assert abs(slope) < MIN_SLOPE
     assert np.isinf(out.stderr[1]) and out.identifiable == (True, False)
-    assert MIN_SLOPE > 0
 
 
 def test_twin_refuses_too_few_runs_or_another_model():
     rng = np.random.default_rng(7)
     base = identify(*_record(rng)[1:], "cubic", x0=0.0, contact_threshold=None)
+    base = dataclasses.replace(base, theta=np.abs(base.theta) + 1.0)
     with pytest.raises(IdentificationError, match="at least 2 runs"):
         twin_corrected(base, [base], [base, base])
+    with pytest.raises(IdentificationError, match="in pairs"):
+        twin_corrected(base, [base, base, base], [base, base])
     other = identify(*_record(rng)[1:], "linear", x0=0.0, contact_threshold=None)
     with pytest.raises(IdentificationError, match="'cubic' model"):
         twin_corrected(base, [base, other], [base, base])
+
+
+def test_newey_west_weights_pairs_by_their_distance_in_samples():
+    """Rows on either side of a gap in the selection are not neighbours: with the index given, a record cut in two
+    far-apart halves gets the sum of the halves' own sandwiches' meat; without it, the rows at the cut are paired."""
+    rng = np.random.default_rng(9)
+    J = rng.normal(size=(100, 2))
+    r = _ar1(rng, 100, 0.9, 1.0)
+    idx = np.r_[np.arange(50), 1000 + np.arange(50)]
+    halves = [newey_west_covariance(J[h], r[h], 10) for h in (slice(0, 50), slice(50, 100))]
+    bread = [np.linalg.inv(J[h].T @ J[h]) for h in (slice(0, 50), slice(50, 100))]
+    meat = sum(np.linalg.inv(b) @ c @ np.linalg.inv(b) for b, c in zip(bread, halves))
+    whole = np.linalg.inv(J.T @ J)
+    assert np.allclose(newey_west_covariance(J, r, 10, index=idx), whole @ meat @ whole, rtol=1e-9)
+    assert not np.allclose(newey_west_covariance(J, r, 10), whole @ meat @ whole, rtol=1e-3)
+
+
+def test_newey_west_covers_the_fitted_contact_point():
+    """x0 fitted: its standard error comes from the same sandwich, and with correlated residuals it is larger."""
+    rng = np.random.default_rng(10)
+    t, x, v, f = _record(rng)
+    white = identify(x, v, f, "linear", t=t, x0="fit", contact_threshold=None)
+    nw = identify(x, v, f, "linear", t=t, x0="fit", contact_threshold=None, correlation_time=0.4)
+    assert nw.x0 == white.x0 and nw.x0_method == "fitted"
+    assert nw.x0_stderr > 2 * white.x0_stderr

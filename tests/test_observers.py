@@ -78,6 +78,15 @@ def test_fto_without_quantisation_tracks_within_millinewtons(model, ideal_trial)
     assert m.settling_ms < 250
 
 
+def test_fto_without_quantisation_on_a_stiff_silicone(model):
+    """Dragon Skin 10 (k3 1.3e8 N/m³): the arm rings on it faster than (s + 20)³ follows, so the error is the
+    observer's bandwidth, not its discretisation (measured 21 mN RMS, 7 ms lag), still a small share of the ≈ 1 N force."""
+    tr = simulate_trial(CASES["ideal"], seed=22, duration=3.0, material="dragon-skin-10")
+    run = run_observer(FiniteTimeObserver(model, tr.dt), tr)
+    m = score(tr, run.f, run.v, run.seconds_per_update)
+    assert m.rms_fn < 0.03 and m.max_fn < 0.25 and abs(m.lag_ms) < 15
+
+
 def _linear_eso_reference(model, trial, K1, K2, K3):
     """An independent matrix implementation of the linear ESO (α = 1), forward Euler."""
     dt = trial.dt

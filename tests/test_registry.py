@@ -147,6 +147,15 @@ def test_fit_summary_is_si_with_table_units():
     # the stiffness is resolved; a damping fitted to the observer's causal signals is never reported as identified
     assert s["identifiable"] == {"k_l": True, "b_l": False}
     assert "observer's lag" in s["not_identifiable_because"]["b_l"] and "k_l" not in s["not_identifiable_because"]
+    # a twin-corrected fit (identified elsewhere and added) keeps its own flags; an infinite error is None in JSON
+    import dataclasses
+    import json
+    tw = dataclasses.replace(r, corrections=("closed-loop bias inverted by 8 twin runs: ...",))
+    assert fit_summary(tw)["identifiable"] == dict(zip(r.parameter_names, r.identifiable))
+    inf = dataclasses.replace(tw, stderr=np.array([r.stderr[0], np.inf]))
+    assert fit_summary(inf)["stderr"]["b_l"] is None and fit_summary(inf)["identifiable"]["b_l"] is False
+    json.dumps(fit_summary(inf), allow_nan=False)
+    json.dumps(dataclasses.replace(inf, covariance=np.diag([1.0, np.inf])).to_dict(), allow_nan=False)
 
 
 def test_an_entry_compares_with_the_newest_zone_of_each_label_so_its_size_stays_bounded(library_means):

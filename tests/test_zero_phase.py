@@ -188,3 +188,24 @@ def test_identify_palpation_zero_phase_needs_the_model():
         identify_palpation(res, signals="smoothed")
     ids = identify_palpation(res, x0="cubic-fit", signals="zero-phase", model=MODEL)
     assert ids["linear"].x0 == ids["cubic"].x0
+
+
+def test_the_twin_corrects_the_gels_damping_and_a_failed_twin_keeps_the_trial(monkeypatch):
+    """Quantised encoders, one Gel palpation: uncorrected, the zero-phase b_nl is 1–2 N·s/m high (the closed loop's
+    quantisation bias, docs/identification.md); with 2 + 2 twin runs it is within 1 N·s/m of the law's 4.7 and
+    reported identified.  When the twin runs fail, the trial stays in (ok), its damping not identifiable."""
+    from teleop.experiments import paper
+
+    plain = run_trial(TrialSpec("ecoflex-gel", 12, "train"))
+    twin = run_trial(TrialSpec("ecoflex-gel", 12, "train", twin=2))
+    b = twin["law"]["b"]
+    assert plain["ok"] and twin["ok"]
+    assert plain["estimated"]["b_nl"] - b > 0.8                       # the bias the twin removes
+    assert abs(twin["estimated"]["b_nl"] - b) < 1.0 and twin["identifiable"]["b_nl"]
+    assert twin["twin"]["runs"] == 2 and twin["twin"]["bias"]["b_nl"] > 0.5
+    assert twin["estimated"]["k_nl"] == plain["estimated"]["k_nl"]    # the stiffness is left as identified
+    monkeypatch.setattr(paper, "_twin_run", lambda spec: None)
+    failed = paper.run_trial(TrialSpec("ecoflex-gel", 12, "train", twin=2))
+    assert failed["ok"] and "at least 2 runs" in failed["twin"]["error"]
+    assert failed["identifiable"]["b_nl"] is False and failed["stderr"]["b_nl"] is None
+    assert failed["identifiable"]["k_nl"] is True

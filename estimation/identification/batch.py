@@ -128,7 +128,7 @@ def parameter_covariance(rss: float, dof: int, inv_gram: np.ndarray) -> np.ndarr
     return symmetrised(sigma2 * inv_gram)  # cov θ̂ = σ² (YᵀY)⁻¹
 
 
-def newey_west_covariance(J: np.ndarray, r: np.ndarray, lags: int) -> np.ndarray:
+def newey_west_covariance(J: np.ndarray, r: np.ndarray, lags: int, index: np.ndarray | None = None) -> np.ndarray:
     """Correlation-robust covariance of a least-squares fit (Bartlett kernel), shape (p, p).
 
     Parameters
@@ -139,6 +139,10 @@ def newey_west_covariance(J: np.ndarray, r: np.ndarray, lags: int) -> np.ndarray
         Residuals f − Y θ̂, N.
     lags : int
         Bandwidth L ≥ 0 in samples (0: White's heteroscedasticity-robust covariance).
+    index : ndarray of int, shape (N,), optional
+        Each row's sample number in the original record, increasing.  Given, the weight of a pair is
+        that of its distance in samples, so rows on either side of a gap in the selection are not
+        treated as neighbours; None: consecutive rows are one sample apart.
 
     Notes
     -----
@@ -150,9 +154,15 @@ def newey_west_covariance(J: np.ndarray, r: np.ndarray, lags: int) -> np.ndarray
     sc[sc == 0] = 1.0
     U = (J / sc) * r[:, None]                  # u_k = r_k j_k
     S = U.T @ U                                 # l = 0
-    for lag in range(1, min(int(lags), len(r) - 1) + 1):
-        G = U[lag:].T @ U[:-lag]                # Σ_k u_k u_{k−l}ᵀ
-        S += (1.0 - lag / (lags + 1.0)) * (G + G.T)   # Bartlett weight w_l = 1 − l / (L + 1)
+    idx = None if index is None else np.asarray(index)
+    for m in range(1, min(int(lags), len(r) - 1) + 1):   # rows m apart (≥ m samples apart)
+        if idx is None:
+            G = U[m:].T @ U[:-m]                # Σ_k u_k u_{k−l}ᵀ
+            S += (1.0 - m / (lags + 1.0)) * (G + G.T)   # Bartlett weight w_l = 1 − l / (L + 1)
+        else:
+            w = np.clip(1.0 - (idx[m:] - idx[:-m]) / (lags + 1.0), 0.0, None)   # w of the pair's distance in samples
+            G = (U[m:] * w[:, None]).T @ U[:-m]
+            S += G + G.T
     bread = np.linalg.pinv((J / sc).T @ (J / sc))       # (JᵀJ)⁻¹ of the scaled columns
     return symmetrised((bread @ S @ bread) / np.outer(sc, sc))   # (JᵀJ)⁻¹ S (JᵀJ)⁻¹
 

@@ -132,10 +132,10 @@ def identify(
     opts = _checked_options(x0, t, contact_threshold, discard, window, time_window, x0_bounds, correlation_time)  # 2
     keep, contact, x_detect, starts_in_contact = _time_and_contact(x, f, t, opts)               # 3
     sel, x_ref, x_shallowest = _indentation_selection(x, keep, contact, x_detect=x_detect, opts=opts)
-    xs, vs, fs = x[sel], v[sel], f[sel]
+    xs, vs, fs, idx = x[sel], v[sel], f[sel], np.flatnonzero(sel)
     deferred = _check_fitted_samples(m, fs, opts.mode, x_detect)                                # 4
     warnings: list[str] = []
-    cp = _contact_point(m, xs, vs, fs, x_ref, x_detect, x_shallowest, opts, deferred, warnings)  # 5
+    cp = _contact_point(m, xs, vs, fs, idx, x_ref, x_detect, x_shallowest, opts, deferred, warnings)  # 5
     if cp.method == "detected" and starts_in_contact:
         warnings.append("record starts in contact: the detected contact is only an upper bound")
     return _fit_parameters(m, cp, warnings, _lags(opts.correlation_time, t, sel))               # 6
@@ -172,6 +172,7 @@ class _ContactPoint:
     xs: np.ndarray                  # (N,) position, m
     vs: np.ndarray                  # (N,) velocity, m/s
     fs: np.ndarray                  # (N,) force, N
+    idx: np.ndarray                 # (N,) sample numbers in the record (for the Newey–West weights)
 
 
 def _as_1d(name: str, a) -> np.ndarray:
@@ -362,7 +363,7 @@ def _check_fitted_samples(m: LinearInParametersModel, fs: np.ndarray, mode: str,
     return err
 
 
-def _contact_point(m: LinearInParametersModel, xs: np.ndarray, vs: np.ndarray, fs: np.ndarray,
+def _contact_point(m: LinearInParametersModel, xs: np.ndarray, vs: np.ndarray, fs: np.ndarray, idx: np.ndarray,
                    x_ref: float, x_detect: float | None, x_shallowest: float, o: _Options,
                    deferred: IdentificationError | None, warnings: list[str]) -> _ContactPoint:
     """Step 5: x0 by the chosen rule; the default rule falls back from the fit to the detected contact.
@@ -370,7 +371,7 @@ def _contact_point(m: LinearInParametersModel, xs: np.ndarray, vs: np.ndarray, f
     Appends to ``warnings`` (fit at a bracket bound, fallback).
     """
     if o.mode in ("given", "detect"):
-        return _ContactPoint(x_ref, "given" if o.mode == "given" else "detected", None, None, xs, vs, fs)
+        return _ContactPoint(x_ref, "given" if o.mode == "given" else "detected", None, None, xs, vs, fs, idx)
     if deferred is not None:
         fallback = f"{deferred} with x0 fitted"
     else:
@@ -382,15 +383,15 @@ def _contact_point(m: LinearInParametersModel, xs: np.ndarray, vs: np.ndarray, f
             fallback = f"x0 fit impossible ({exc})"
         else:
             warnings.extend(warn)
-            return _ContactPoint(x0_hat, "fitted", x0_stderr, cov_full, xs, vs, fs)
+            return _ContactPoint(x0_hat, "fitted", x0_stderr, cov_full, xs, vs, fs, idx)
     # mode "auto": use the detected contact instead
     warnings.append(f"{fallback}; fell back to the detected contact")
     keep_pos = xs - x_detect >= 0
-    xs, vs, fs = xs[keep_pos], vs[keep_pos], fs[keep_pos]
+    xs, vs, fs, idx = xs[keep_pos], vs[keep_pos], fs[keep_pos], idx[keep_pos]
     err = _too_few(xs.size, m.n_params)
     if err is not None:
         raise err
-    return _ContactPoint(x_detect, "detected", None, None, xs, vs, fs)
+    return _ContactPoint(x_detect, "detected", None, None, xs, vs, fs, idx)
 
 
 def _lags(correlation_time: float | None, t: np.ndarray | None, sel: np.ndarray) -> int | None:
@@ -423,7 +424,7 @@ def _fit_parameters(m: LinearInParametersModel, cp: _ContactPoint, warnings: lis
     if lags is not None:   # correlated residuals: the sandwich (JᵀJ)⁻¹ S (JᵀJ)⁻¹
         r = fs - Y @ theta
         J = Y if cp.method != "fitted" else np.column_stack([Y, -(m.regressor_derivative(delta, vs) @ theta)])
-        cov_full = newey_west_covariance(J, r, lags)
+        cov_full = newey_west_covariance(J, r, lags, index=cp.idx)
         cov = symmetrised(cov_full[:p, :p])
         if cp.method == "fitted":
             x0_stderr = math.sqrt(max(float(cov_full[-1, -1]), 0.0))

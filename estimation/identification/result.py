@@ -14,8 +14,9 @@ __all__ = ["MAX_RELATIVE_STDERR", "IdentificationResult"]
 #: A parameter counts as identified when its standard error is at most this
 #: fraction of its value (|θ| ≥ 4σ): at 2σ a reported damping is then known
 #: to ±50 % or better, and a parameter whose true value is 0 is reported by
-#: chance in about 1 of 16 000 records, so the values that are passed on are
-#: not a selection of lucky draws (docs/identification.md, "Honest uncertainty").
+#: chance in about 1 of 32 000 records (one-sided: it must also be positive),
+#: so for a parameter the data cannot resolve, what is passed on is not a
+#: selection of lucky draws (docs/identification.md, "Honest uncertainty").
 MAX_RELATIVE_STDERR = 0.25
 
 
@@ -106,7 +107,8 @@ class IdentificationResult:
         return dict(zip(self.parameter_names, map(float, self.theta * f)))
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dictionary (SI values plus a ``table_units`` block)."""
+        """JSON-ready dictionary (SI values plus a ``table_units`` block; a non-finite value, e.g. the infinite
+        variance of a damping the twin cannot resolve, is None)."""
         m = get_model(self.model)
         f = m.table_factors
         return {
@@ -115,8 +117,8 @@ class IdentificationResult:
             "parameter_names": list(self.parameter_names),
             "units": list(self.units),
             "theta": self.theta.tolist(),
-            "stderr": self.stderr.tolist(),
-            "covariance": self.covariance.tolist(),
+            "stderr": _finite(self.stderr),
+            "covariance": [_finite(row) for row in self.covariance],
             "r2": self.r2,
             "residual_rms": self.residual_rms,
             "condition_number": self.condition_number,
@@ -132,7 +134,11 @@ class IdentificationResult:
             "table_units": {
                 "units": list(m.table_units),
                 "theta": (self.theta * f).tolist(),
-                "stderr": (self.stderr * f).tolist(),
+                "stderr": _finite(self.stderr * f),
             },
         }
 
+
+def _finite(a) -> list:
+    """``a`` as a list with None for every non-finite value (JSON has no infinity)."""
+    return [float(v) if np.isfinite(v) else None for v in np.asarray(a, dtype=float)]

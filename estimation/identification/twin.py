@@ -16,11 +16,18 @@ slope is 1).  With m(θ) the mean identified value when the twin's law is θ::
     θ_2 = θ_1 with the damping set to 0,            m̄_2 = mean_b θ*_b(θ_2)   (the same seeds)
     s   = (m̄_1 − m̄_2) / (θ_1 − θ_2)                 slope of m along the damping (1 for k: its bias is flat)
     θ̃   = θ_1 + (θ̂ − m̄_1) / s                        solves m(θ̃) = θ̂ to first order
-    var θ̃ = (var θ̂ + var m̄_1) / s² + ((θ̂ − m̄_1) / s²)² var s,   var m̄ = var θ* / B
+    var θ̃ = var θ̂ / s² + (a² var θ*_1 + b² var θ*_2 − 2ab cov(θ*_1, θ*_2)) / B     (delta method)
+            a = 1/s + (θ̂ − m̄_1)/(s² (θ_1 − θ_2)),  b = (θ̂ − m̄_1)/(s² (θ_1 − θ_2))
+
+cov(θ*_1, θ*_2) comes from the paired differences (runs of one seed are
+correlated, 0.3–0.5 in simulation).  Only the damping is moved: the
+stiffness's bias is under 1 % and moving it would only add the twin's
+Monte-Carlo noise.  When θ̂'s damping is ≤ 0 the two laws are the same and
+the damping's bias is removed with s = 1 from the first law's runs alone.
 
 var θ̂ and var θ* are each the larger of two estimates of the same spread:
 the record's own (Newey–West) and the twin runs' sample variance (pooled
-over both laws, 2B − 2 degrees of freedom; a parametric bootstrap).  In
+over both laws for var θ̂; a parametric bootstrap).  In
 simulation Newey–West alone leaves the stiffness's ±2σ coverage at
 84–90 %: the closed loop correlates the residuals in ways one record
 cannot show, and the twin runs, which reproduce the whole loop, can.
@@ -41,6 +48,7 @@ the experiment (:func:`teleop.experiments.paper.run_trial`, ``TrialSpec.twin``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -71,65 +79,84 @@ def twin_laws(result: IdentificationResult) -> tuple[np.ndarray, np.ndarray]:
     return theta1, theta2
 
 
-def _spread(runs1: Sequence[IdentificationResult], runs2: Sequence[IdentificationResult]) -> np.ndarray:
-    """Pooled sample variance of the twin runs' parameters over both laws, shape (p,)."""
-    return np.mean([np.var([r.theta for r in runs], axis=0, ddof=1) for runs in (runs1, runs2)], axis=0)
+def _variance(runs: Sequence[IdentificationResult]) -> np.ndarray:
+    """var θ* of one law's runs: the larger of their mean reported variance and their sample variance, (p,)."""
+    stars = np.array([r.theta for r in runs])
+    return np.maximum(np.mean([np.diag(r.covariance) for r in runs], axis=0), np.var(stars, axis=0, ddof=1))
 
 
 def twin_corrected(result: IdentificationResult, runs1: Sequence[IdentificationResult],
-                   runs2: Sequence[IdentificationResult]) -> IdentificationResult:
-    """``result`` with the closed-loop bias inverted by twin runs at θ_1 and θ_2 (module docstring).
+                   runs2: Sequence[IdentificationResult] | None = None) -> IdentificationResult:
+    """``result`` with the closed-loop bias of its damping inverted by twin runs at θ_1 and θ_2 (module docstring).
 
     Parameters
     ----------
     result : IdentificationResult
         The identification to correct (θ̂, cov θ̂).
     runs1, runs2 : sequence of IdentificationResult
-        The same model identified the same way from B ≥ 2 twin runs each, with the laws
-        θ_1 and θ_2 of :func:`twin_laws` (the same seeds for both).
+        The same model identified the same way from B ≥ 2 twin runs each, with the laws θ_1 and θ_2 of
+        :func:`twin_laws`, run i of both with the same seed.  ``runs2`` is None when the two laws are
+        the same (θ̂'s damping ≤ 0): the bias is then removed with slope 1.
 
     Returns
     -------
     IdentificationResult
-        θ̃ and a diagonal cov θ̃ (the correction's cross terms are not estimated); ``corrections`` says what
-        was removed, per parameter in SI, and the damping's slope.
+        θ̃ and a diagonal cov θ̃.  Only the damping is moved; every parameter's variance is the larger of
+        the record's own and the twin runs' spread (which reproduces the whole loop).  ``corrections``
+        says what was removed, in SI, and the damping's slope.
 
     Raises
     ------
     IdentificationError
-        Fewer than two runs at a law, unpaired runs, or runs of another model.
+        Fewer than two runs at a law, unpaired runs, runs of another model, or a missing ``runs2``.
     """
-    for runs in (runs1, runs2):
+    theta1, theta2 = twin_laws(result)
+    i = damping_index(result)
+    sloped = i is not None and theta1[i] > theta2[i]
+    if sloped and runs2 is None:
+        raise IdentificationError("the damping is positive: the twin needs runs at both laws (runs2)")
+    pairs = (runs1, runs2) if sloped else (runs1,)
+    for runs in pairs:
         if len(runs) < 2:
             raise IdentificationError(f"a twin correction needs at least 2 runs per law, got {len(runs)}")
         if any(r.model != result.model for r in runs):
             raise IdentificationError(f"twin runs must identify the {result.model!r} model like the record")
-    if len(runs1) != len(runs2):
+    if sloped and len(runs1) != len(runs2):
         raise IdentificationError(f"the twin runs come in pairs (the same seeds at both laws): {len(runs1)} and {len(runs2)}")
-    theta1, theta2 = twin_laws(result)
     B = len(runs1)
-    spread = _spread(runs1, runs2)                                         # var θ*, the twin's own measure
-    m1 = np.mean([r.theta for r in runs1], axis=0)
-    m2 = np.mean([r.theta for r in runs2], axis=0)
-    var_m1 = np.maximum(np.mean([np.diag(r.covariance) for r in runs1], axis=0), spread) / B   # var m̄ = var θ* / B
-    var_m2 = np.maximum(np.mean([np.diag(r.covariance) for r in runs2], axis=0), spread) / len(runs2)
-    s = np.ones_like(theta1)
-    var_s = np.zeros_like(theta1)
-    i = damping_index(result)
-    if i is not None and theta1[i] > theta2[i]:
-        d = theta1[i] - theta2[i]
-        s[i] = (m1[i] - m2[i]) / d                       # s = (m̄_1 − m̄_2) / (θ_1 − θ_2)
-        var_s[i] = (var_m1[i] + var_m2[i]) / d**2
-    gap = result.theta - m1                              # θ̂ − m̄_1
-    var_theta = np.maximum(np.diag(result.covariance), spread)              # the larger of the two estimates
-    ok = s >= MIN_SLOPE
-    s_safe = np.where(ok, s, 1.0)
-    theta = np.where(ok, theta1 + gap / s_safe, theta1)  # θ̃ = θ_1 + (θ̂ − m̄_1) / s
-    var = np.where(ok, (var_theta + var_m1) / s_safe**2 + (gap / s_safe**2) ** 2 * var_s, np.inf)
+    t1 = np.array([r.theta for r in runs1])
+    m1, v1 = t1.mean(axis=0), _variance(runs1)                      # m̄_1, var θ*_1
+    spread = v1 if not sloped else 0.5 * (v1 + _variance(runs2))   # the twin's own measure of var θ̂
+    var_hat = np.maximum(np.diag(result.covariance), spread)       # the larger of the two estimates
+    theta = np.asarray(result.theta, dtype=float).copy()
+    var = var_hat.copy()
+    slope = 1.0
+    if i is not None:
+        g = result.theta[i] - m1[i]                                 # g = θ̂ − m̄_1
+        if not sloped:                                              # bias correction, slope 1
+            theta[i] = theta1[i] + g                                # θ̃ = θ̂ − (m̄_1 − θ_1)
+            var[i] = var_hat[i] + v1[i] / B
+        else:
+            t2 = np.array([r.theta for r in runs2])
+            m2, v2 = t2.mean(axis=0), _variance(runs2)
+            d = theta1[i] - theta2[i]
+            slope = (m1[i] - m2[i]) / d                             # s = (m̄_1 − m̄_2) / (θ_1 − θ_2)
+            # the runs of one seed are correlated: cov(θ*_1, θ*_2) from the paired differences
+            vd = float(np.var(t1[:, i] - t2[:, i], ddof=1))
+            c12 = float(np.clip(0.5 * (v1[i] + v2[i] - vd), -math.sqrt(v1[i] * v2[i]), math.sqrt(v1[i] * v2[i])))
+            if slope >= MIN_SLOPE:
+                theta[i] = theta1[i] + g / slope                    # θ̃ = θ_1 + (θ̂ − m̄_1) / s
+                a = 1.0 / slope + g / (slope**2 * d)                # −∂θ̃/∂m̄_1
+                b = g / (slope**2 * d)                              # ∂θ̃/∂m̄_2
+                var[i] = var_hat[i] / slope**2 + (a * a * v1[i] + b * b * v2[i] - 2.0 * a * b * c12) / B   # delta method
+            else:                                                   # the identification cannot tell dampings apart
+                theta[i] = theta1[i]
+                var[i] = np.inf
     cov = np.diag(var)
-    note = f"closed-loop bias inverted by {len(runs1)} + {len(runs2)} twin runs: " + ", ".join(
+    n_runs = B * len(pairs)
+    note = f"closed-loop bias inverted by {n_runs} twin runs: " + ", ".join(
         f"{n} {b:+.4g} {u}" for n, b, u in zip(result.parameter_names, result.theta - theta, result.units))
     if i is not None:
-        note += f"; damping slope {s[i]:.3g}"
+        note += f"; damping slope {slope:.3g}"
     return dataclasses.replace(result, theta=theta, covariance=cov, stderr=np.sqrt(var),
                                corrections=(*result.corrections, note))

@@ -26,7 +26,7 @@ def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", metavar="SET|FILE", help=PARAMS_HELP)
     p.add_argument("--rate", type=float, default=500.0, help="control and observer rate, Hz (the paper: 500; the teleoperation slave: 1000)")
     p.add_argument("--twin-runs", type=int, default=DEFAULT_TWIN_RUNS, metavar="B",
-                   help=f"twin runs per law that invert the cubic fit's closed-loop bias (default {DEFAULT_TWIN_RUNS}: each trial then "
+                   help=f"twin runs per law that invert the damping's closed-loop bias (default {DEFAULT_TWIN_RUNS}: each trial then "
                         f"costs {2 * DEFAULT_TWIN_RUNS + 1} palpations; 0: no correction, the damping stays biased; docs/identification.md)")
     p.add_argument("--library-out", help="also write the tissue library here; the one shipped for the 1 kHz slave is made by "
                    "'palpate experiment --rate 1000 --twin-runs 0 --library-out classification/data/tissue_library.json' (the library holds the observer's identification, as the live zone worker makes it)")

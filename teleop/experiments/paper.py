@@ -6,7 +6,7 @@ the surface, approach, force control with eq 22 for 3 s (1 s transient
 discarded, 2 s identified), retract; FTO on the rigid-body model at 500 Hz
 (2 ms, as the paper; ``--rate``), 10 physics sub-steps.  Both models are identified after the
 press from its joint log (zero-phase signals, x0 fitted on the cubic model, Newey–West errors,
-the cubic fit's closed-loop bias inverted by ``--twin-runs`` twin runs; only identified
+the damping's closed-loop bias inverted by ``--twin-runs`` twin runs; only identified
 parameters are reported: docs/identification.md), and from the observer's causal signals at the
 detected contact, as the live zone worker does: those, and again with the simulator's true
 contact force, give the paper's validation (paired t-tests) and the tissue library.  Training
@@ -31,6 +31,7 @@ The results are the same bit for bit with either; only ``created``,
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime as _dt
 import json
 import math
@@ -82,13 +83,12 @@ class TrialSpec:
 DEFAULT_TWIN_RUNS = 4
 
 
-def run_trial(spec: TrialSpec, _keep_cubic: bool = False) -> dict:
-    """One palpation trial in lockstep; returns a JSON-ready dict (SI units).
+def _simulate(spec: TrialSpec, truth: bool = True):
+    """One palpation of ``spec`` in lockstep: (PalpationResult, robot model, surface, logs).
 
-    Keys beside the spec's: ``estimated`` / ``stderr`` / ``identifiable`` (Tables 1–5: zero-phase signals,
-    x0 fitted on the cubic model, Newey–West errors, the cubic fit twin-corrected when ``spec.twin``),
-    ``observer`` (the observer's signals and the detected contact, as the live zone worker identifies),
-    ``true_force`` (the same with the simulator's force), ``twin``, quality figures, optional signals/record.
+    ``logs``: the simulator's normal force per pressing sample (``f_true``, scoring only; with
+    ``keep_signals`` also ``x_true``, ``v_true``) and, with ``keep_record``, the timeline (``t``, ``x``,
+    ``f_est``).  ``truth=False`` (twin runs) logs no truth at all.
     """
     rng = np.random.default_rng(spec.seed)
     material = spec.material_override or get_material(spec.material)
@@ -115,18 +115,32 @@ def run_trial(spec: TrialSpec, _keep_cubic: bool = False) -> dict:
             est = observer.update(st.q, tau_prev, st.t)
             n_rec = len(routine.record.t)
             tau = routine.step(st.t, st.q, est)
-            if len(routine.record.t) > n_rec:  # a pressing sample was recorded: log the truth beside it
-                truth = sim.ground_truth()
-                f_true.append(float(n @ truth.force_on_env))
+            if truth and len(routine.record.t) > n_rec:  # a pressing sample was recorded: log the truth beside it
+                gt = sim.ground_truth()
+                f_true.append(float(n @ gt.force_on_env))
                 if spec.keep_signals:
-                    x_true_all.append(float(n @ truth.p))
-                    v_true.append(float(n @ truth.v))
+                    x_true_all.append(float(n @ gt.p))
+                    v_true.append(float(n @ gt.v))
             if spec.keep_record:
                 t_all.append(st.t)
                 x_all.append(float(n @ kin.fk(st.q)))
                 fest_all.append(float(n @ est.f))
             tau_prev = sim.write(tau)
-    result = routine.result()
+    return routine.result(), model, surface, {"f_true": f_true, "t": t_all, "x": x_all, "x_true": x_true_all,
+                                              "f_est": fest_all, "v_true": v_true}
+
+
+def run_trial(spec: TrialSpec) -> dict:
+    """One palpation trial in lockstep; returns a JSON-ready dict (SI units).
+
+    Keys beside the spec's: ``estimated`` / ``stderr`` / ``identifiable`` (Tables 1–5: zero-phase signals,
+    x0 fitted on the cubic model, Newey–West errors, the cubic fit twin-corrected when ``spec.twin``),
+    ``observer`` (the observer's signals and the detected contact, as the live zone worker identifies),
+    ``true_force`` (the same with the simulator's force), ``twin``, quality figures, optional signals/record.
+    """
+    result, model, surface, logs = _simulate(spec)
+    n = surface.n
+    f_true, t_all, x_all, x_true_all, fest_all, v_true = (logs[k] for k in ("f_true", "t", "x", "x_true", "f_est", "v_true"))
     out = {
         "material": spec.material,
         "seed": spec.seed,
@@ -158,8 +172,6 @@ def run_trial(spec: TrialSpec, _keep_cubic: bool = False) -> dict:
             out["stderr"] = {k: (v if math.isfinite(v) else None) for k, v in _params(ident, "stderr").items()}
             out["identifiable"] = {k: bool(v) for k, v in _params(ident, "identifiable").items()}
             out["x0_identified"] = ident["cubic"].x0
-            if _keep_cubic:
-                out["_cubic"] = ident["cubic"]
         except IdentificationError as exc:
             out["ok"] = False
             out["abort_reason"] = f"identification failed: {exc}"
@@ -184,39 +196,51 @@ def _params(ident: dict, attr: str = "theta") -> dict:
 
 
 def _twin_corrected(cubic, spec: TrialSpec):
-    """The cubic fit with the closed-loop bias inverted by 2 × ``spec.twin`` twin runs (estimation.identification.twin).
+    """The cubic fit with its damping's closed-loop bias inverted by twin runs (estimation.identification.twin).
 
-    Each twin run is this protocol again (fresh start draw) on a material whose law is θ_1 (the identified one)
-    or θ_2 (the same without damping), the same seeds for both, identified the same way.
-    Returns (corrected result, {"runs", "failed", "bias": {k_nl, b_nl}}: bias = θ̂ − θ̃).
+    ``spec.twin`` runs at θ_1 (the identified law) and, when its damping is positive, as many at θ_2 (the same
+    without damping), seed i the same for both; each is this protocol again (a fresh start draw) on the twin
+    law, identified the same way.  Returns (result, {"runs", "failed", "bias": {k_nl, b_nl}} with bias = θ̂ − θ̃).
+    When fewer than 2 runs succeed, the fit is kept uncorrected with its damping's variance infinite (reported
+    not identifiable) and the dict says why ("error"): a trial is never dropped for its twin.
     """
     from device.tissue.laws import CubicLaw, Material
     from estimation.identification.twin import twin_corrected, twin_laws
 
-    runs, failed = ([], []), 0
+    theta1, theta2 = twin_laws(cubic)
+    laws = [theta1] if np.array_equal(theta1, theta2) else [theta1, theta2]
+    runs, failed = [[] for _ in laws], 0
     for j in range(spec.twin):
         seed = int(np.random.default_rng((spec.seed, 0x7717, j)).integers(2**31))
-        got = []
-        for theta in twin_laws(cubic):
-            twin = TrialSpec(spec.material, seed, "twin", dt=spec.dt, substeps=spec.substeps, model=spec.model,
-                             params=spec.params, duration=spec.duration, transient=spec.transient,
-                             material_override=Material(f"twin of {spec.material}", CubicLaw(float(theta[0]), float(theta[1]))),
-                             quantisation=spec.quantisation)
-            got.append(_twin_run(twin))
-        if None in got:          # keep the pairs whole: the slope compares the same seeds
+        got = [_twin_run(dataclasses.replace(
+            spec, seed=seed, role="twin", twin=0, keep_record=False, keep_signals=False,
+            material_override=Material(f"twin of {spec.material}", CubicLaw(float(th[0]), float(th[1]))))) for th in laws]
+        if any(g is None for g in got):   # keep the pairs whole: the slope compares the same seeds
             failed += 1
         else:
-            runs[0].append(got[0])
-            runs[1].append(got[1])
-    corrected = twin_corrected(cubic, *runs)   # raises IdentificationError with fewer than 2 pairs
+            for r, g in zip(runs, got):
+                r.append(g)
+    try:
+        corrected = twin_corrected(cubic, *runs)
+    except IdentificationError as exc:
+        var = np.diag(cubic.covariance).copy()
+        var[1] = np.inf
+        kept = dataclasses.replace(cubic, covariance=np.diag(var), stderr=np.sqrt(var),
+                                   corrections=(*cubic.corrections, f"twin correction failed ({exc}): damping not identifiable"))
+        return kept, {"runs": len(runs[0]), "failed": failed, "bias": None, "error": str(exc)}
     bias = cubic.theta - corrected.theta
     return corrected, {"runs": len(runs[0]), "failed": failed, "bias": {"k_nl": float(bias[0]), "b_nl": float(bias[1])}}
 
 
 def _twin_run(spec: TrialSpec):
-    """One twin run's zero-phase cubic identification, or None if the run or its identification failed."""
-    out = run_trial(spec, _keep_cubic=True)
-    return out.get("_cubic") if out["ok"] else None
+    """One twin run's zero-phase cubic identification (no truth logged, no other identification), or None."""
+    result, model, _, _ = _simulate(spec, truth=False)
+    if not result.ok:
+        return None
+    try:
+        return identify_palpation(result, x0="cubic-fit", signals="zero-phase", model=model)["cubic"]
+    except IdentificationError:
+        return None
 
 
 def _run(spec: TrialSpec) -> dict:
@@ -282,10 +306,11 @@ def analyse(results: list[dict], materials: list[str], separate_test_sets: bool 
             raise IdentificationError(f"material {m!r} has {len(rows)} successful training trials; need ≥ 2")
         table1[m], table2[m], reported[m] = {}, {}, {}
         for p in PARAMS:
-            # a parameter enters the tables from the trials that identified it, and only if most of them did
-            vals = [_mm(p, r["estimated"][p]) for r in rows if r["identifiable"][p]]
-            reported[m][p] = len(vals)
-            use = len(vals) >= max(2, (len(rows) + 1) // 2)
+            # a parameter enters the tables only if most trials identified it; its mean and sd are then over every
+            # trial (over the identified ones alone they would be truncated: selected on θ̂ ≥ 4σ)
+            reported[m][p] = n_id = sum(1 for r in rows if r["identifiable"][p])
+            vals = [_mm(p, r["estimated"][p]) for r in rows]
+            use = n_id >= max(2, (len(rows) + 1) // 2)
             table1[m][p] = float(np.mean(vals)) if use else None
             table2[m][p] = float(np.std(vals, ddof=1)) if use else None
     # classification: classifiers fitted on training trials, tested on test trials
@@ -300,7 +325,7 @@ def analyse(results: list[dict], materials: list[str], separate_test_sets: bool 
         ytr = np.array([r["material"] for r in fit_on])
         clf = GaussianBayesClassifier().fit(Xtr, ytr, feature_names=feats)
         tset = [r for r in test if r["role"] == f"test{list(CLASSIFIERS).index(cname)}"] if separate_test_sets else test
-        unclassified[cname] = sum(1 for r in tset if not usable(r)) + sum(1 for r in train if not usable(r))
+        unclassified[cname] = {"test": sum(1 for r in tset if not usable(r)), "train": sum(1 for r in train if not usable(r))}
         tset = [r for r in tset if usable(r)]
         Xte = np.array([[r["estimated"][f] for f in feats] for r in tset])
         yte = np.array([r["material"] for r in tset])
@@ -414,7 +439,7 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
         f"for 3 s, first 1 s discarded, FTO (K1 = 60, K2 = 1200, K3 = 8000, α = 3/4) on the {doc.get('model_params', 'rigid model')} at {doc['rate_hz']:g} Hz, 10 "
         "physics sub-steps. Tables 1–5 identify after the press: v and F_e recomputed from the joint log by a zero-phase "
         "smoother and eq 1 (no observer lag), x0 fitted on the cubic model and shared with the linear one, Newey–West "
-        f"standard errors, and the cubic fit's closed-loop bias removed by {doc.get('twin_runs', 0)} twin runs per trial "
+        f"standard errors, and the damping's closed-loop bias removed by {doc.get('twin_runs', 0)} twin runs per trial "
         "(docs/identification.md). A parameter is reported only where identified (σ ≤ 25 % of a positive value); "
         "'–' marks one that most trials could not resolve. Units below as printed in "
         "the paper: k_l N/mm, b_l N·s/mm, k_nl N/mm³, b_nl N·s/mm.",
@@ -454,6 +479,9 @@ def report_markdown(doc: dict, materials: list[str]) -> str:
         L += ["", f"## Table {3 + i} — {cname}, percent correct (simulation | paper)", "",
               "| " + " | ".join(PAPER_LABELS.get(m, m) for m in materials) + " |", "|" + "---|" * len(materials)]
         L.append("| " + " | ".join(f"{format_value(vals[m], 4)} \\| {format_value(PAPER_TABLES_345[cname].get(m), 4)}" for m in materials) + " |")
+        skipped = (a.get("unclassified") or {}).get(cname) or {}
+        if skipped.get("test") or skipped.get("train"):
+            L += ["", f"Left out (a feature not identified): {skipped['test']} test and {skipped['train']} training trial(s)."]
     rep = a.get("reported") or {}
     if rep:
         L += ["", "Trials (of the training trials) that identified each parameter:", "",
@@ -542,7 +570,7 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
     model and its parameter set (:func:`device.models.by_name.make_model`).
     ``executor``: ``local`` (``jobs`` processes, default all cores) or
     ``dask://HOST:PORT`` (:mod:`teleop.experiments.executor`).  ``twin``: twin runs per trial that remove the
-    cubic fit's closed-loop bias (0: none; each run costs one palpation).
+    damping's closed-loop bias (0: none; each run costs one palpation).
     """
     materials = list(materials or PAPER_SILICONES)
     known = set(list_materials())
@@ -594,7 +622,7 @@ def experiment(out_dir, materials=None, trials=32, seed=0, jobs=None, separate_t
                     "twin_bias_k_nl", "twin_bias_b_nl", "rms_estimation_error_N", "rms_tracking_error_N"])
         for r in results:
             est, se, ok_p = r.get("estimated", {}), r.get("stderr", {}), r.get("identifiable", {})
-            obs, tru, tw = r.get("observer", {}), r.get("true_force", {}), (r.get("twin") or {}).get("bias", {})
+            obs, tru, tw = r.get("observer", {}), r.get("true_force", {}), ((r.get("twin") or {}).get("bias") or {})
             w.writerow([r["material"], r["role"], r["seed"], r["ok"], r.get("abort_reason") or "",
                         *[est.get(p, "") for p in PARAMS], *[se.get(p, "") for p in PARAMS], *[ok_p.get(p, "") for p in PARAMS],
                         *[obs.get(p, "") for p in PARAMS], *[tru.get(p, "") for p in PARAMS],
