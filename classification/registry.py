@@ -32,6 +32,7 @@ from classification.library import TissueLibrary
 from classification.zones import compare_zones
 from estimation.identification import IdentificationResult, identify_press
 from estimation.identification.result import MAX_RELATIVE_STDERR
+from estimation.identification.twin import CORRECTION_NOTE
 
 __all__ = ["STIFFNESS_FEATURES", "UNKNOWN_THRESHOLD", "ZoneRegistry", "classification_fields", "default_library_path", "fit_summary"]
 
@@ -59,7 +60,7 @@ def fit_summary(r: IdentificationResult) -> dict:
     records come from the observer's causal signals, whose lag biases it (``DAMPING_NOT_REPORTED``).
     ``params`` keeps every value; a non-finite standard error is None.
     """
-    twin_corrected = any("twin runs" in c for c in r.corrections)
+    twin_corrected = any(c.startswith(CORRECTION_NOTE) for c in r.corrections)
     why = {}
     for n, good in zip(r.parameter_names, r.identifiable):
         if n.startswith("b") and not twin_corrected:

@@ -32,7 +32,8 @@ def _without_run_fields(doc):
 
 @pytest.fixture(scope="module")
 def dask_executor():
-    distributed = pytest.importorskip("distributed")
+    import distributed   # in the test extra (pyproject.toml): these tests run wherever the README's test command does
+
     port = free_port()
     cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
                                        host="127.0.0.1", scheduler_port=port, silence_logs=40)

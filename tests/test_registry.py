@@ -150,7 +150,8 @@ def test_fit_summary_is_si_with_table_units():
     # a twin-corrected fit (identified elsewhere and added) keeps its own flags; an infinite error is None in JSON
     import dataclasses
     import json
-    tw = dataclasses.replace(r, corrections=("closed-loop bias inverted by 8 twin runs: ...",))
+    from estimation.identification.twin import CORRECTION_NOTE
+    tw = dataclasses.replace(r, corrections=(f"{CORRECTION_NOTE} (8): ...",))
     assert fit_summary(tw)["identifiable"] == dict(zip(r.parameter_names, r.identifiable))
     inf = dataclasses.replace(tw, stderr=np.array([r.stderr[0], np.inf]))
     assert fit_summary(inf)["stderr"]["b_l"] is None and fit_summary(inf)["identifiable"]["b_l"] is False

@@ -218,7 +218,7 @@ def _checked_arrays(x, v, f, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
 
 
 def _checked_options(x0, t, contact_threshold, discard, window, time_window, x0_bounds,
-                     correlation_time=None) -> _Options:
+                     correlation_time) -> _Options:
     """Step 2: the keyword arguments checked (ConfigError), and t non-decreasing (IdentificationError)."""
     mode, x0_val = parse_x0(x0)
     if contact_threshold is not None:

@@ -57,7 +57,7 @@ class IdentificationResult:
         Caveats found while fitting (x0 at a bracket bound, fallbacks, …).
     corrections : tuple of str
         Corrections applied after the fit, in order (e.g. the closed-loop
-        bias removed by re-simulation, teleop.experiments.twin); empty for a plain fit.
+        bias removed by re-simulation, estimation.identification.twin); empty for a plain fit.
     """
 
     model: str

@@ -14,7 +14,7 @@ slope is 1).  With m(θ) the mean identified value when the twin's law is θ::
 
     θ_1 = θ̂ made physical (negative values → 0),   m̄_1 = mean_b θ*_b(θ_1)
     θ_2 = θ_1 with the damping set to 0,            m̄_2 = mean_b θ*_b(θ_2)   (the same seeds)
-    s   = (m̄_1 − m̄_2) / (θ_1 − θ_2)                 slope of m along the damping (1 for k: its bias is flat)
+    s   = (m̄_1 − m̄_2) / (θ_1 − θ_2)                 slope of m along the damping
     θ̃   = θ_1 + (θ̂ − m̄_1) / s                        solves m(θ̃) = θ̂ to first order
     var θ̃ = var θ̂ / s² + (a² var θ*_1 + b² var θ*_2 − 2ab cov(θ*_1, θ*_2)) / B     (delta method)
             a = 1/s + (θ̂ − m̄_1)/(s² (θ_1 − θ_2)),  b = (θ̂ − m̄_1)/(s² (θ_1 − θ_2))
@@ -56,7 +56,10 @@ import numpy as np
 from device.errors import IdentificationError
 from estimation.identification.result import IdentificationResult
 
-__all__ = ["MIN_SLOPE", "damping_index", "twin_corrected", "twin_laws"]
+__all__ = ["CORRECTION_NOTE", "MIN_SLOPE", "damping_index", "twin_corrected", "twin_laws"]
+
+#: How a twin correction starts its entry in ``IdentificationResult.corrections`` (the zone registry looks for it).
+CORRECTION_NOTE = "closed-loop bias inverted by twin runs"
 
 #: Below this slope of m along the damping the twin cannot invert the identification: the damping is
 #: given an infinite variance (not identifiable).
@@ -153,8 +156,7 @@ def twin_corrected(result: IdentificationResult, runs1: Sequence[IdentificationR
                 theta[i] = theta1[i]
                 var[i] = np.inf
     cov = np.diag(var)
-    n_runs = B * len(pairs)
-    note = f"closed-loop bias inverted by {n_runs} twin runs: " + ", ".join(
+    note = f"{CORRECTION_NOTE} ({B * len(pairs)}): " + ", ".join(
         f"{n} {b:+.4g} {u}" for n, b, u in zip(result.parameter_names, result.theta - theta, result.units))
     if i is not None:
         note += f"; damping slope {slope:.3g}"

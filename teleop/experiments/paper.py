@@ -75,7 +75,7 @@ class TrialSpec:
     material_override: object = None   # a device.tissue.laws.Material used instead of the library's
     keep_signals: bool = False         # return the pressing samples beside the simulator's truth (bench_identification_bias)
     quantisation: bool = True          # encoder quantisation (False: exact joint positions, for the bias study)
-    twin: int = 0                      # twin runs that remove the closed-loop bias of the cubic fit (0: none; DEFAULT_TWIN_RUNS)
+    twin: int = 0                      # twin runs per law that invert the damping's closed-loop bias (0: none; DEFAULT_TWIN_RUNS)
 
 
 #: Twin runs per law in ``palpate experiment`` (estimation.identification.twin): 4 runs at each of the two laws
@@ -205,7 +205,7 @@ def _twin_corrected(cubic, spec: TrialSpec):
     not identifiable) and the dict says why ("error"): a trial is never dropped for its twin.
     """
     from device.tissue.laws import CubicLaw, Material
-    from estimation.identification.twin import twin_corrected, twin_laws
+    from estimation.identification.twin import damping_index, twin_corrected, twin_laws
 
     theta1, theta2 = twin_laws(cubic)
     laws = [theta1] if np.array_equal(theta1, theta2) else [theta1, theta2]
@@ -224,7 +224,7 @@ def _twin_corrected(cubic, spec: TrialSpec):
         corrected = twin_corrected(cubic, *runs)
     except IdentificationError as exc:
         var = np.diag(cubic.covariance).copy()
-        var[1] = np.inf
+        var[damping_index(cubic)] = np.inf
         kept = dataclasses.replace(cubic, covariance=np.diag(var), stderr=np.sqrt(var),
                                    corrections=(*cubic.corrections, f"twin correction failed ({exc}): damping not identifiable"))
         return kept, {"runs": len(runs[0]), "failed": failed, "bias": None, "error": str(exc)}
