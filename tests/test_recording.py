@@ -526,21 +526,64 @@ def test_record_in_process_stops_on_event(tmp_path):
     assert res["s"].scene and res["s"].lost == 0
 
 
+class _WatchedLog:
+    """The supervisor's output, to a file, with the first ``ws://`` URL a process prints (``palpate foxglove``)."""
+
+    def __init__(self, path: Path) -> None:
+        self.fh = open(path, "w")
+        self.url: str | None = None
+        self.got_url = threading.Event()
+
+    def write(self, text: str) -> None:
+        self.fh.write(text)
+        if self.url is None and "ws://" in text:
+            import re
+
+            self.url = re.search(r"ws://[0-9.]+:[0-9]+", text).group(0)
+            self.got_url.set()
+
+    def flush(self) -> None:
+        self.fh.flush()
+
+
 def test_a_recorded_loopback_session_round_trips(tmp_path):
-    """Record a short loopback session, read it back, re-run the FTO offline: the online estimates, to float tolerance.
+    """Record a short loopback session with a Foxglove client watching it (``--foxglove``); read the recording back,
+    re-run the FTO offline: the online estimates, to float tolerance; and the force the client was served is the
+    recorded one.
 
     The recorder may join after the slave's first cycles, so the offline FTO is resumed from the first recorded
     estimate (its q̂, q̂̇, ζ̂ are the observer's whole state) and then fed the recorded (q_k, τ_{k−1}).
     """
     from device.models.by_name import make_model
     from estimation.observers.fto import FiniteTimeObserver
+    from foxglove_client import FoxgloveClient
     from teleop.nodes.loopback import loopback
 
     lf = tmp_path / "one.toml"
     lf.write_text((ROOT / "launch" / "loopback.toml").read_text().replace(
         'command = ["operator", "--report"', 'command = ["operator", "--visits", "B", "--report"'))
     rec_path = tmp_path / "loopback.mcap"
-    report = loopback(duration=40, seed=2, record=str(rec_path), launch_file=str(lf), stream=open(tmp_path / "log.txt", "w"))
+    log = _WatchedLog(tmp_path / "log.txt")
+    seen: dict = {}
+
+    def watch() -> None:   # a Foxglove client, as a user's app would connect to the printed URL
+        if not log.got_url.wait(120):
+            seen["error"] = "no ws:// URL printed"
+            return
+        try:
+            with FoxgloveClient(log.url, timeout=30) as client:
+                seen["channels"] = client.wait_for_channels(["/slave/estimate", "/master/state", "/sim/truth", "/tf",
+                                                             "/scene/arms", "/scene/tissue", "/slave/palpation"], 30)
+                client.subscribe(sorted(client.channels))
+                seen["msgs"] = client.receive(90, until=lambda ms: {"/slave/palpation", "/slave/identification"}
+                                              <= {m.topic for m in ms})
+        except Exception as exc:   # reported below
+            seen["error"] = repr(exc)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    report = loopback(duration=40, seed=2, record=str(rec_path), launch_file=str(lf), stream=log, foxglove=0)
+    watcher.join(30)
     assert report["status"] == 0 and report["zones"][0]["ok"], (tmp_path / "log.txt").read_text()[-2000:]
     rec = read_recording(rec_path)
     st, est = rec.stream("slave/state"), rec.stream("slave/estimate")
@@ -565,3 +608,13 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
         worst = max(worst, float(np.max(np.abs(out.f - est.field("f")[i_est[s]]))))
     assert worst <= 1e-12   # N: the same arithmetic on the same numbers (float tolerance; measured 0.0)
     assert np.max(np.abs(est.field("f"))) > 0.3   # the session pressed tissue (it identified zone B)
+    # Foxglove: schemas advertised, and the force served live is the session's (the recorded raw stream)
+    assert "error" not in seen, seen.get("error")
+    assert seen["channels"]["/tf"].schema_name == "foxglove.FrameTransforms"
+    assert seen["channels"]["/slave/estimate"].schema_encoding == "jsonschema"
+    f_rec = {int(s): v for s, v in zip(est.seq, est.field("f"))}
+    served = [m.data for m in seen["msgs"] if m.topic == "/slave/estimate" and m.data["seq"] in f_rec]
+    assert len(served) > 500   # 100 Hz while the client watched
+    assert max(float(np.max(np.abs([d["f"][c] for c in "xyz"] - f_rec[d["seq"]]))) for d in served) <= 1e-9
+    palpation = [m.data for m in seen["msgs"] if m.topic == "/slave/palpation"]
+    assert max(d["f_normal"] for d in palpation) > 0.3 and max(d["indentation"] or 0.0 for d in palpation) > 1e-3

@@ -38,8 +38,10 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "classify": ("teleop.cli.classification", "classify", "classify parameter estimates with a tissue library"),
     "phantoms": ("teleop.cli.classification", "phantoms", "identify and classify the 190 measured phantom curves"),
     "view": ("teleop.cli.view", "view", "live 3-D meshcat view of a session"),
+    "foxglove": ("teleop.cli.foxglove", "foxglove", "serve a live session or a recording to Foxglove (WebSocket)"),
     "record": ("teleop.cli.record", "record", "record every session topic to an MCAP file"),
     "replay": ("teleop.cli.record", "replay", "republish an MCAP recording over Zenoh"),
+    "export": ("teleop.cli.record", "export", "add the decoded channels Foxglove plots to an existing recording"),
     "recover": ("teleop.cli.record", "recover", "complete the .part of a recorder that was killed (keeps every intact chunk)"),
     "plot": ("teleop.cli.plot", "plot", "PNG figures of a recording"),
 }

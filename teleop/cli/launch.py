@@ -40,6 +40,13 @@ def check_commands(lf: LaunchFile) -> LaunchFile:
     return lf
 
 
+def add_foxglove_option(p: argparse.ArgumentParser) -> None:
+    """``--foxglove [PORT]``: also serve the session to Foxglove (``palpate foxglove``; the URL is printed)."""
+    p.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="also serve the session to Foxglove over WebSocket on PORT (default 8765; 0: any free "
+                        "port); the process prints the ws:// URL to open")
+
+
 def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="launch file (path, or the name of a shipped one: loopback, master, slave, router)")
     p.add_argument("--seed", type=int, default=0)
@@ -48,13 +55,14 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, help="stop everything after this many seconds")
     p.add_argument("--view", action="store_true", help="also start the meshcat viewer")
     p.add_argument("--record", metavar="FILE.mcap", help="also record every session topic to this MCAP file")
+    add_foxglove_option(p)
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
 
 
 def run_launch(args: argparse.Namespace) -> int:
     if args.timeout is not None and not args.timeout > 0:
         raise ConfigError(f"--timeout must be a positive number of seconds, got {args.timeout:g}")
-    lf = with_observers(check_commands(load_launch_file(args.file)), args.view, args.record)
+    lf = with_observers(check_commands(load_launch_file(args.file)), args.view, args.record, args.foxglove)
     sup = Supervisor(lf, seed=args.seed, run_dir=args.run_dir, session=args.session)
     if args.dry_run:
         for role, cmd in sup.commands().items():

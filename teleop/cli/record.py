@@ -52,7 +52,24 @@ def add_record_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunk-seconds", type=float, default=DEFAULT_CHUNK_SECONDS, metavar="S",
                    help=f"flush the open chunk to the file at least every S seconds: the most a crash of the "
                         f"recorder loses (default {DEFAULT_CHUNK_SECONDS:g}; up to {MAX_CHUNK_SECONDS:g})")
+    _add_decoded_rate(p)
+    p.add_argument("--no-decoded", action="store_true",
+                   help="write only the raw channels (no decoded channels for Foxglove; 'palpate export' adds them)")
     add_zenoh_arguments(p)
+
+
+def _add_decoded_rate(p: argparse.ArgumentParser) -> None:
+    from teleop.record.decoded import DEFAULT_RATE
+
+    p.add_argument("--decoded-rate", type=float, default=DEFAULT_RATE, metavar="HZ",
+                   help=f"most messages per second on each decoded channel (default {DEFAULT_RATE:g}, as the live "
+                        f"Foxglove view; 0: every sample); the raw channels keep every sample")
+
+
+def _decoded_rate(args) -> float:
+    if not (args.decoded_rate >= 0 and math.isfinite(args.decoded_rate)):
+        raise ConfigError(f"--decoded-rate must be ≥ 0 Hz (0: every sample), got {args.decoded_rate}")
+    return args.decoded_rate
 
 
 def run_record(args: argparse.Namespace) -> int:
@@ -63,6 +80,7 @@ def run_record(args: argparse.Namespace) -> int:
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
     if not (args.poll_zones >= 0 and math.isfinite(args.poll_zones)):
         raise ConfigError(f"--poll-zones must be ≥ 0 Hz, got {args.poll_zones}")
+    rate = _decoded_rate(args)
     # --chunk-seconds and --compression are checked by the writer, before anything is opened
     conf = options_from_args(args).config()
     if not args.zenoh_config:
@@ -81,7 +99,7 @@ def run_record(args: argparse.Namespace) -> int:
     with _StopOnSignals(stop):
         summary = record(conf, args.session, args.output, duration=args.duration, stop=stop,
                          poll_zones=args.poll_zones, compression=args.compression, on_ready=ready,
-                         chunk_seconds=args.chunk_seconds)
+                         chunk_seconds=args.chunk_seconds, decoded=not args.no_decoded, decoded_rate=rate)
     print(f"wrote {summary.path}: {summary.messages} messages in {summary.duration:.1f} s"
           f"{', scene attached' if summary.scene else ''}")
     for topic, c in sorted(summary.channels.items()):
@@ -89,6 +107,8 @@ def run_record(args: argparse.Namespace) -> int:
         extra += f", {c['stale']} stale" if c["stale"] else ""
         extra += f", {c['malformed']} malformed" if c["malformed"] else ""
         print(f"  {topic}: {c['messages']} ({c['encoding']}{extra})")
+    if summary.decoded:
+        print(f"  decoded for Foxglove: {sum(summary.decoded.values())} messages on {len(summary.decoded)} channels")
     if summary.lost:
         print(f"palpate record: warning: {summary.lost} samples were lost between the senders and the recorder "
               f"(sequence gaps)", file=sys.stderr)
@@ -124,6 +144,33 @@ def run_replay(args: argparse.Namespace) -> int:
                          wait=args.wait, on_ready=ready)
     print(f"published {summary.messages} messages in {summary.duration:.1f} s"
           f"{f' ({summary.late} more than 5 ms late)' if summary.late else ''}")
+    return 0
+
+
+def add_export_arguments(p: argparse.ArgumentParser) -> None:
+    from teleop.record.writer import COMPRESSION
+
+    p.add_argument("recording", metavar="FILE.mcap", help="recording written by 'palpate record' (any version)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.mcap",
+                   help="file to write: every record of FILE.mcap plus the decoded channels")
+    p.add_argument("--force", action="store_true", help="overwrite the output if it exists")
+    p.add_argument("--compression", default="zstd", choices=list(COMPRESSION),
+                   help="chunk compression of the output (default zstd)")
+    _add_decoded_rate(p)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from teleop.record.export import export_recording
+
+    s = export_recording(args.recording, args.output, overwrite=args.force, compression=args.compression,
+                         rate=_decoded_rate(args))
+    print(f"wrote {s.output}: {s.raw_messages} raw messages of {s.source} and {s.decoded_messages} decoded messages "
+          f"on {len(s.decoded)} channels" + (f" (replacing {s.replaced} decoded earlier)" if s.replaced else ""))
+    for topic, n in sorted(s.decoded.items()):
+        print(f"  {topic}: {n}")
+    if s.rejected:
+        print(f"palpate export: warning: {sum(s.rejected.values())} samples could not be decoded: "
+              f"{', '.join(f'{k} ({v})' for k, v in list(s.rejected.items())[:5])}", file=sys.stderr)
     return 0
 
 

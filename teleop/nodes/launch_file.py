@@ -8,7 +8,7 @@ A launch file names a session and lists processes::
     host = "127.0.0.1"            # endpoints tcp/<host>:<port>
     multicast_scouting = false
     [[process]]
-    role = "master"               # master, slave, operator, router, recorder, viewer, replay
+    role = "master"               # master, slave, operator, router, recorder, viewer, foxglove, replay
     command = ["master", "--device", "sim", "--seed", "{seed}"]
     listen = "auto"               # a free port; or an endpoint "tcp/0.0.0.0:7447"; or "" (none)
     connect = []                  # extra endpoints; peers of this file are connected automatically
@@ -52,6 +52,7 @@ ROLE_COMMANDS = {
     "router": "router",
     "recorder": "record",
     "viewer": "view",
+    "foxglove": "foxglove",
     "replay": "replay",
 }
 #: the placeholders a command may use
@@ -247,11 +248,13 @@ def load_launch_file(path: str | Path) -> LaunchFile:
     return LaunchFile(str(path), checked.session.name, checked.zenoh.host, checked.zenoh.multicast_scouting, procs)
 
 
-def with_observers(lf: LaunchFile, view: bool, record: str | None) -> LaunchFile:
-    """Add the optional viewer and recorder processes."""
+def with_observers(lf: LaunchFile, view: bool, record: str | None, foxglove: int | None = None) -> LaunchFile:
+    """Add the optional viewer, recorder and Foxglove server (on port ``foxglove``; 0: a free one) processes."""
     procs = list(lf.processes)
     if record:
         procs.append(ProcessSpec("recorder", ["record", "-o", record], listen="auto", optional=True))
     if view:
         procs.append(ProcessSpec("viewer", ["view"], listen="auto", optional=True))
+    if foxglove is not None:
+        procs.append(ProcessSpec("foxglove", ["foxglove", "--port", str(int(foxglove))], listen="auto", optional=True))
     return LaunchFile(lf.path, lf.session, lf.host, lf.multicast_scouting, procs)

@@ -342,6 +342,8 @@ def _open_mcap(path: Path):
 def _read_records(path: Path):
     """All records of an MCAP file in one validating pass; raises DataFormatError naming the problem.
 
+    The messages of decoded channels (metadata ``decoded_from``: derived for
+    Foxglove by :mod:`teleop.record.decoded`) are validated and skipped.
     Memory: the messages themselves (grouped by channel) plus one record at
     a time, each bounded by :data:`MAX_RECORD_BYTES`.
     """
@@ -350,12 +352,15 @@ def _read_records(path: Path):
     header = None
     schemas, channels, attachments, metadata = {}, {}, [], []
     by_channel: dict[int, list] = {}
+    derived: set[int] = set()
     n = 0
     ended = footer = False
     with _open_mcap(path) as fh:
         try:
             for rec, _, _ in _iter_records(fh):
                 if isinstance(rec, Message):
+                    if rec.channel_id in derived:
+                        continue
                     msgs = by_channel.get(rec.channel_id)
                     if msgs is None:
                         if rec.channel_id not in channels:
@@ -369,7 +374,10 @@ def _read_records(path: Path):
                 elif isinstance(rec, Schema):
                     schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
+                    if "decoded_from" in rec.metadata:
+                        derived.add(rec.id)
+                    else:
+                        channels[rec.id] = rec
                 elif isinstance(rec, Attachment):
                     attachments.append(rec)
                 elif isinstance(rec, Metadata):

@@ -26,7 +26,7 @@ import zenoh
 
 from teleop.transport import protocol as P
 from teleop.transport.query import try_ask
-from teleop.record.schema import ALIVE_STREAM, SCENE_ATTACHMENT, ZONES_ATTACHMENT, ZONES_STREAM
+from teleop.record.schema import ALIVE_STREAM, ZONES_ATTACHMENT, ZONES_STREAM
 from teleop.record.writer import DEFAULT_CHUNK_SECONDS, RecordingWriter
 
 
@@ -38,6 +38,7 @@ class RecordSummary:
     duration: float
     channels: dict[str, dict]
     scene: bool
+    decoded: dict[str, int]      # decoded messages per decoded channel (empty without decoding)
 
     @property
     def messages(self) -> int:
@@ -50,7 +51,8 @@ class RecordSummary:
 
 def record(conf, session: str, path, *, duration: float | None = None, stop: threading.Event | None = None,
            poll_zones: float = 1.0, compression: str = "zstd", on_ready=None,
-           chunk_seconds: float = DEFAULT_CHUNK_SECONDS, fsync: bool = True) -> RecordSummary:
+           chunk_seconds: float = DEFAULT_CHUNK_SECONDS, fsync: bool = True, decoded: bool = True,
+           decoded_rate: float | None = None) -> RecordSummary:
     """Record ``palpate/<session>/**`` to an MCAP file until ``stop`` is set or ``duration`` s have passed.
 
     Parameters
@@ -71,11 +73,21 @@ def record(conf, session: str, path, *, duration: float | None = None, stop: thr
         Longest wait of a sample before it is flushed to the file (the most a crash loses).
     fsync : bool
         fsync the file at every flush (survives a power loss too).
+    decoded : bool
+        Also write the decoded channels Foxglove plots (:mod:`teleop.record.decoded`, docs/foxglove.md).
+    decoded_rate : Hz, optional
+        Most messages per second per decoded channel (0: every sample; default: the live view's).
     """
     keys = P.Keys(session)
     stop = stop or threading.Event()
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    writer = RecordingWriter(path, session, compression=compression, chunk_seconds=chunk_seconds, fsync=fsync)
+    decoder = None
+    if decoded:
+        from teleop.record.decoded import DEFAULT_RATE, SessionDecoder
+
+        decoder = SessionDecoder(rate=DEFAULT_RATE if decoded_rate is None else decoded_rate)
+    writer = RecordingWriter(path, session, compression=compression, chunk_seconds=chunk_seconds, fsync=fsync,
+                             decoder=decoder)
     got_scene = threading.Event()
 
     def on_sample(sample) -> None:
@@ -111,7 +123,7 @@ def record(conf, session: str, path, *, duration: float | None = None, stop: thr
         elif kind == "json":
             writer.add_json(item[1], item[2], item[3])
         elif kind == "scene":
-            writer.add_attachment(SCENE_ATTACHMENT, json.dumps(item[1], indent=1).encode(), log_time_ns=item[2])
+            writer.add_scene(item[1], item[2])
 
     t0 = time.monotonic()
     try:
@@ -158,4 +170,4 @@ def record(conf, session: str, path, *, duration: float | None = None, stop: thr
                 writer.part.unlink(missing_ok=True)
         raise
     return RecordSummary(writer.path, time.monotonic() - t0, {t: s.to_dict() for t, s in writer.stats.items()},
-                         got_scene.is_set())
+                         got_scene.is_set(), writer.decoded_messages)

@@ -43,6 +43,7 @@ from teleop.record.schema import (
     JSON_STREAMS,
     PROFILE,
     RAW_ENCODING,
+    SCENE_ATTACHMENT,
     SCHEMA_ENCODING,
     STREAM_TYPES,
     ZONES_STREAM,
@@ -129,11 +130,15 @@ class RecordingWriter:
     fsync : bool
         ``os.fsync`` after every flush, so that a power loss too keeps every
         flushed chunk (a killed process needs only the flush).
+    decoder : teleop.record.decoded.SessionDecoder, optional
+        Also write the decoded channels Foxglove plots (docs/foxglove.md),
+        beside the raw ones: every sample given to :meth:`add` and every
+        scene given to :meth:`add_scene` goes through it.
     """
 
     def __init__(self, path, session: str, compression: str = "zstd", metadata: dict | None = None, *,
                  chunk_seconds: float = DEFAULT_CHUNK_SECONDS, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
-                 fsync: bool = True) -> None:
+                 fsync: bool = True, decoder=None) -> None:
         from mcap.writer import Writer
 
         self.keys = P.Keys(session)  # validates the name
@@ -169,8 +174,14 @@ class RecordingWriter:
                               f"{self.part} -o OTHER.mcap' or delete it, then record again") from None
         self._writer = Writer(self._fh, chunk_size=chunk_bytes, compression=comp)
         self._writer.start(profile=PROFILE, library=f"palpate {_palpate_version()}")
+        self.decoder = decoder
+        self._decoded = None
+        if decoder is not None:
+            from teleop.record.decoded import McapSink
+
+            self._decoded = McapSink(self._writer)
         self._schemas: dict[object, int] = {}
-        self._channels: dict[str, tuple[int, str]] = {}
+        self._channels: dict[str, tuple[int, str, str]] = {}
         self.stats: dict[str, ChannelStats] = {}
         self.closed = False
         self.started_monotonic_ns = time.monotonic_ns()
@@ -203,7 +214,7 @@ class RecordingWriter:
         self._schemas[key] = sid
         return sid
 
-    def _channel(self, topic: str, data: bytes) -> tuple[int, str]:
+    def _channel(self, topic: str, data: bytes) -> tuple[int, str, str]:
         ch = self._channels.get(topic)
         if ch is not None:
             return ch
@@ -221,15 +232,19 @@ class RecordingWriter:
             encoding, sid, meta = RAW_ENCODING, 0, {"stream": rel}
         if rel in (ZONES_STREAM, ALIVE_STREAM):
             meta["origin"] = "recorder"
+        if encoding != JSON_ENCODING:   # Foxglove cannot decode these: say so, and where the decoded form is
+            meta["raw"] = "true"
+            if self.decoder is not None and f"/{rel}" in self._decoded.specs:
+                meta["decoded_topic"] = f"/{rel}"
         cid = self._writer.register_channel(topic, encoding, sid, meta)
-        self._channels[topic] = (cid, encoding)
+        self._channels[topic] = (cid, encoding, rel)
         self.stats[topic] = ChannelStats(topic, encoding)
-        return cid, encoding
+        return cid, encoding, rel
 
     # ------------------------------------------------------------ writing
     def add(self, topic: str, data: bytes, log_time_ns: int) -> None:
         """Write one received sample (raw payload) on the channel of ``topic``."""
-        cid, encoding = self._channel(topic, data)
+        cid, encoding, rel = self._channel(topic, data)
         st = self.stats[topic]
         publish, seq = log_time_ns, st.messages % 2**32
         if encoding == BINARY_ENCODING:
@@ -249,6 +264,8 @@ class RecordingWriter:
                     st._last_seq = seq
         self._writer.add_message(cid, log_time=int(log_time_ns), data=bytes(data), publish_time=publish, sequence=seq)
         st.messages += 1
+        if self.decoder is not None:
+            self._decoded.write(self.decoder.decode(rel, data, int(log_time_ns)))
         self._unflushed += 1
         self.tick()
 
@@ -263,6 +280,22 @@ class RecordingWriter:
         self._writer.add_attachment(create_time=time.time_ns(), log_time=t, name=name, media_type=media_type,
                                     data=bytes(data))
         self.flush()
+
+    @property
+    def decoded_messages(self) -> dict[str, int]:
+        """Decoded messages written so far, per decoded channel (empty without a decoder)."""
+        return {} if self._decoded is None else dict(self._decoded.messages)
+
+    def add_scene(self, doc: dict, log_time_ns: int) -> None:
+        """Write a ``sim/scene`` reply as the attachment :data:`~teleop.record.schema.SCENE_ATTACHMENT` (and decoded).
+
+        The open chunk is flushed first, so the attachment follows in the file every sample that arrived before
+        it (``palpate export`` decodes in file order, as this writer did).
+        """
+        self.flush()
+        self.add_attachment(SCENE_ATTACHMENT, json.dumps(doc, indent=1).encode(), log_time_ns=log_time_ns)
+        if self.decoder is not None:
+            self._decoded.write(self.decoder.scene(doc, int(log_time_ns)))
 
     def add_metadata(self, name: str, data: dict) -> None:
         """Write a metadata record (outside the chunks) and flush it to the file."""
@@ -301,6 +334,9 @@ class RecordingWriter:
             self._writer.add_metadata("palpate.stats", {
                 "stopped_monotonic_ns": str(time.monotonic_ns()),
                 "channels": json.dumps({t: s.to_dict() for t, s in self.stats.items()}),
+                **({} if self._decoded is None else {
+                    "decoded": json.dumps(self._decoded.messages),
+                    "decoder_rejected": json.dumps(self.decoder.reasons)}),
             })
             self._writer.finish()
             self._fh.flush()

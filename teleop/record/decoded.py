@@ -1,0 +1,719 @@
+"""A session's streams as channels Foxglove decodes: JSON with JSON schemas, and Foxglove's own schemas (docs/foxglove.md).
+
+:class:`SessionDecoder` turns what a session sends (the binary stream
+messages of :mod:`teleop.transport.protocol`, the JSON events, the
+``sim/scene`` and ``slave/zones`` replies, liveliness changes) into
+*decoded* messages, each on one of the channels of :data:`CHANNELS`:
+
+* one JSON channel per binary stream (``/slave/estimate``, ``/sim/truth``,
+  ...), every field by name and unit; Cartesian vectors as ``{x, y, z}``
+  (with their norm), joint vectors as arrays of three, mode, faults and
+  observer flags also by name;
+* ``/slave/palpation`` while the slave palpates: desired and estimated
+  normal force and the indentation (the slave's contact rule, mirrored);
+* Foxglove's well-known schemas, encoded by the official ``foxglove-sdk``
+  (protobuf): ``foxglove.JointStates`` of both arms,
+  ``foxglove.FrameTransforms`` (``slave_base`` → ``slave_tip``,
+  ``master_tip``), ``foxglove.SceneUpdate`` of the arms and forces
+  (``/scene/arms``) and of the phantom and its classified zones
+  (``/scene/tissue``), ``foxglove.Log`` for events.
+
+The same decoder serves the live WebSocket view
+(:mod:`teleop.viewer.foxglove`), the recorder's decoded channels and
+``palpate export``, so a recording shows exactly what was seen live.  It
+is a pure translator: no Zenoh, no clock (every output carries the log
+time it was given), and rates are decimated on those log times, so the
+same input gives the same output.
+
+Times: ``log_time`` is what the caller gives (the recorder's receive time,
+CLOCK_MONOTONIC ns); a message's ``timestamp`` is its sender timestamp.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from device.errors import ProtocolError
+from teleop.record.schema import ALIVE_STREAM, FIELD_DOCS, STREAM_TYPES, ZONES_STREAM
+from teleop.transport import protocol as P
+
+log = logging.getLogger("palpate.decoded")
+
+JSON = "json"
+PROTOBUF = "protobuf"
+#: value blocks that are Cartesian vectors (decoded as {x, y, z} with a norm); other 3-blocks are joint vectors
+CARTESIAN = frozenset({"f", "v", "f_reflected", "f_true", "p_tip", "p_goal"})
+#: blocks of one value decoded as integers
+INTEGERS = frozenset({"mode", "faults", "watchdog_trips", "rejected", "overruns", "zones", "echo_seq", "grip"})
+JOINT_NAMES = ("waist", "shoulder", "elbow")
+#: the slave's contact rule, mirrored for /slave/palpation's indentation: the estimated normal force above
+#: this (N) on this many consecutive samples (teleop.control.palpation.PalpationConfig's defaults; a test
+#: checks they agree)
+CONTACT_THRESHOLD = 0.05
+CONTACT_DEBOUNCE = 5
+#: the palpation's default normal (base frame) until a scene or an identification event gives one
+DEFAULT_NORMAL = (0.0, 0.0, -1.0)
+#: a truth sample older than this (s, on the log-time clock) is not paired with an estimate
+TRUTH_MAX_AGE = 0.05
+#: Hz: default rate of each decoded stream channel, /slave/palpation and the joint states (live and recorded:
+#: the raw channels keep every sample)
+DEFAULT_RATE = 100.0
+#: Hz: default rate of the 3-D channels (/tf, /scene/arms)
+DEFAULT_SCENE_RATE = 30.0
+#: s: the phantom (/scene/tissue) is sent again at least this often (for viewers that join late)
+TISSUE_REFRESH = 2.0
+#: m per N: length of the force arrows in the 3-D scene
+FORCE_SCALE = 0.02
+SURFACE_THICKNESS = 0.01
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """One decoded channel: its topic, schema and message encoding.
+
+    ``schema_encoding`` is ``jsonschema`` (then ``message_encoding`` is
+    ``json``) or ``protobuf`` (a FileDescriptorSet from foxglove-sdk).
+    """
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+    description: str
+    source: str          # the session stream(s) it is decoded from
+
+    def metadata(self) -> dict[str, str]:
+        return {"decoded_from": self.source, "description": self.description}
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """One decoded message: its channel's topic, the encoded bytes and its times (ns)."""
+
+    topic: str
+    data: bytes
+    log_time: int
+    publish_time: int
+
+
+# ---------------------------------------------------------------- schemas
+def _vector_schema(unit: str, description: str) -> dict:
+    return {"type": "object", "description": description, "x-unit": unit,
+            "properties": {c: {"type": "number"} for c in "xyz"}, "required": list("xyz")}
+
+
+_TIMESTAMP = {"type": "object", "description": "sender timestamp (CLOCK_MONOTONIC)",
+              "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}, "required": ["sec", "nsec"]}
+
+
+def stream_schema(msg_type: P.MsgType) -> dict:
+    """JSON schema of the decoded form of one binary message type (what :meth:`SessionDecoder.decode` writes)."""
+    props: dict = {"timestamp": _TIMESTAMP,
+                   "seq": {"type": "integer", "description": "sender sequence number"},
+                   "flags": {"type": "integer"}}
+    for name, n, _ in P.LAYOUT[msg_type]:
+        unit, meaning = FIELD_DOCS[msg_type][name]
+        if name in CARTESIAN:
+            props[name] = _vector_schema(unit, meaning)
+            props[f"{name}_norm"] = {"type": "number", "x-unit": unit, "description": f"|{name}|"}
+        elif n == 1:
+            props[name] = {"type": "integer" if name in INTEGERS else "number", "x-unit": unit, "description": meaning}
+        else:
+            props[name] = {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n,
+                           "x-unit": unit, "description": meaning}
+    if msg_type == P.MsgType.ESTIMATE:
+        props["flag_names"] = {"type": "array", "items": {"type": "string"}, "description": "observer flags set"}
+    if msg_type == P.MsgType.STATUS:
+        props["mode_name"] = {"type": "string", "enum": [m.name for m in P.Mode]}
+        props["fault_names"] = {"type": "array", "items": {"type": "string"}}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"palpate decoded {msg_type.name}",
+            "type": "object", "properties": props, "required": list(props)}
+
+
+PALPATION_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "palpate palpation (live)",
+    "description": "while the slave palpates: forces along the palpation normal n and the indentation",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIMESTAMP,
+        "f_desired": {"type": "number", "x-unit": "N", "description": "desired normal force F_d (slave/state)"},
+        "f_normal": {"type": "number", "x-unit": "N", "description": "estimated normal force nᵀF̂_e"},
+        "f_normal_true": {"type": ["number", "null"], "x-unit": "N",
+                          "description": "true normal force nᵀF_e (simulation; null without a recent truth sample)"},
+        "x": {"type": "number", "x-unit": "m", "description": "tip position along n, nᵀp(q)"},
+        "indentation": {"type": ["number", "null"], "x-unit": "m",
+                        "description": "x − x0 since contact (the slave's contact rule); null before contact"},
+        "normal": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+    },
+    "required": ["timestamp", "f_desired", "f_normal", "f_normal_true", "x", "indentation", "normal"],
+}
+IDENTIFICATION_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "palpate zone entry",
+    "description": "the newest identification: the zone entry of a slave/events identification event",
+    "type": "object",
+    "additionalProperties": True,
+}
+
+#: decoded topic -> session stream, for the per-stream JSON channels
+STREAM_TOPICS = {f"/{name}": name for name in STREAM_TYPES}
+
+
+def _foxglove_schema(message_class):
+    s = message_class.get_schema()
+    return s.name, s.encoding, bytes(s.data)
+
+
+def _channels() -> dict[str, ChannelSpec]:
+    from foxglove import messages as fm
+
+    out: dict[str, ChannelSpec] = {}
+
+    def add(topic, name, enc, data, msg_enc, description, source):
+        out[topic] = ChannelSpec(topic, name, enc, data, msg_enc, description, source)
+
+    for topic, stream in STREAM_TOPICS.items():
+        mt = STREAM_TYPES[stream]
+        add(topic, f"palpate.{mt.name}", "jsonschema", json.dumps(stream_schema(mt)).encode(), JSON,
+            f"{stream} decoded (SI units)", stream)
+    add("/slave/palpation", "palpate.Palpation", "jsonschema", json.dumps(PALPATION_SCHEMA).encode(), JSON,
+        "palpation forces and indentation while palpating", "slave/estimate, slave/state, sim/truth, slave/status")
+    add("/slave/identification", "palpate.ZoneEntry", "jsonschema", json.dumps(IDENTIFICATION_SCHEMA).encode(), JSON,
+        "identification results (zone entries)", "slave/events")
+    for topic, cls, description, source in (
+        ("/master/joint_states", fm.JointStates, "master joints: q (rad), q̇ (rad/s)", "master/state"),
+        ("/slave/joint_states", fm.JointStates, "slave joints: q (rad), applied τ (N·m) as effort", "slave/state"),
+        ("/tf", fm.FrameTransforms, "slave_base -> slave_tip, master_tip (m)", "slave/state, master/state, sim/scene"),
+        ("/scene/arms", fm.SceneUpdate, "slave arm, master ghost and force arrows",
+         "slave/state, master/state, slave/estimate, sim/truth"),
+        ("/scene/tissue", fm.SceneUpdate, "phantom surface, zones and their classification", "sim/scene, slave/zones"),
+        ("/log", fm.Log, "events: identifications, mode changes, faults, peers", "slave/events, alive"),
+    ):
+        add(topic, *_foxglove_schema(cls), PROTOBUF, description, source)
+    return out
+
+
+_CHANNELS: dict[str, ChannelSpec] | None = None
+
+
+def channels() -> dict[str, ChannelSpec]:
+    """Every decoded channel by topic (built once; foxglove-sdk supplies the protobuf schemas)."""
+    global _CHANNELS
+    if _CHANNELS is None:
+        _CHANNELS = _channels()
+    return _CHANNELS
+
+
+# ---------------------------------------------------------------- helpers
+def _stamp(t: float) -> dict:
+    sec = math.floor(t)
+    nsec = min(round((t - sec) * 1e9), 999_999_999)
+    return {"sec": int(sec), "nsec": nsec}
+
+
+def _vec(v) -> dict:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def decode_values(msg: P.Message) -> dict:
+    """The decoded JSON document of one stream message (:func:`stream_schema`)."""
+    doc: dict = {"timestamp": _stamp(msg.t), "seq": int(msg.seq), "flags": int(msg.flags)}
+    i = 0
+    vals = msg.values.tolist()
+    for name, n, _ in P.LAYOUT[msg.type]:
+        block = vals[i : i + n]
+        i += n
+        if name in CARTESIAN:
+            doc[name] = _vec(block)
+            doc[f"{name}_norm"] = math.sqrt(sum(x * x for x in block))
+        elif n == 1:
+            doc[name] = int(block[0]) if name in INTEGERS else block[0]
+        else:
+            doc[name] = block
+    if msg.type == P.MsgType.ESTIMATE:
+        from estimation.observers.interface import Flags
+
+        doc["flag_names"] = [f.name for f in Flags if f and msg.flags & int(f)]
+    elif msg.type == P.MsgType.STATUS:
+        mode = doc["mode"]
+        doc["mode_name"] = P.Mode(mode).name if mode in P.Mode._value2member_map_ else f"MODE_{mode}"
+        doc["fault_names"] = [f.name for f in P.Fault if f and doc["faults"] & int(f)]
+    return doc
+
+
+def _quat(R: np.ndarray) -> dict:
+    import pinocchio as pin
+
+    x, y, z, w = pin.Quaternion(np.asarray(R, dtype=float)).coeffs()
+    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
+
+
+def _rotation_x_to(d: np.ndarray) -> np.ndarray:
+    """A rotation taking +x to the unit vector d (Foxglove's arrows point along their pose's +x)."""
+    x = np.array([1.0, 0.0, 0.0])
+    v = np.cross(x, d)
+    s, c = float(np.linalg.norm(v)), float(x @ d)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([-1.0, -1.0, 1.0])
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / s
+    ang = math.atan2(s, c)
+    return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+
+
+def _color(c, alpha: float = 1.0) -> dict:
+    """Foxglove colour of an (r, g, b[, a]) in [0, 1] or 0xRRGGBB."""
+    if isinstance(c, (int, np.integer)):
+        c = (((c >> 16) & 255) / 255, ((c >> 8) & 255) / 255, (c & 255) / 255)
+    r, g, b = (min(1.0, max(0.0, float(v))) for v in list(c)[:3])
+    return {"r": r, "g": g, "b": b, "a": float(alpha)}
+
+
+class _ArmGeometry:
+    """The URDF's visual primitives (cylinders, spheres) placed by Pinocchio's forward kinematics."""
+
+    def __init__(self) -> None:
+        import coal
+        import pinocchio as pin
+
+        from device.models.rigid import RigidOmniModel, default_urdf_path
+
+        path = default_urdf_path()
+        self.model = RigidOmniModel(path)
+        pm = self.model.pin_model
+        self._pin = pin
+        self.visual = pin.buildGeomFromUrdf(pm, str(path), pin.GeometryType.VISUAL)
+        self.data, self.vdata = pm.createData(), self.visual.createData()
+        self.shapes = []   # (kind, dims) per geometry object
+        for obj in self.visual.geometryObjects:
+            g = obj.geometry
+            if isinstance(g, coal.Cylinder):
+                self.shapes.append(("cylinder", (2 * g.radius, 2 * g.radius, 2 * g.halfLength)))
+            elif isinstance(g, coal.Sphere):
+                self.shapes.append(("sphere", (2 * g.radius,) * 3))
+            else:
+                self.shapes.append((None, None))
+
+    def placements(self, q) -> list[tuple[str, tuple, np.ndarray]]:
+        """(kind, size (m), 4×4 pose in the base frame) of each visual for q (3,) rad."""
+        pin, pm = self._pin, self.model.pin_model
+        pin.forwardKinematics(pm, self.data, np.asarray(q, dtype=float))
+        pin.updateGeometryPlacements(pm, self.data, self.visual, self.vdata)
+        return [(kind, dims, self.vdata.oMg[i].homogeneous) for i, (kind, dims) in enumerate(self.shapes) if kind]
+
+
+@dataclass
+class _State:
+    """What the decoder remembers between messages."""
+
+    slave_q: np.ndarray | None = None
+    master_q: np.ndarray | None = None
+    f_est: np.ndarray | None = None
+    truth: tuple[int, np.ndarray, np.ndarray] | None = None   # (log time ns, f_true, p_tip)
+    f_desired: float = 0.0
+    mode: int | None = None
+    normal: np.ndarray = field(default_factory=lambda: np.array(DEFAULT_NORMAL))
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    scale: float = 1.0
+    above: int = 0                 # consecutive samples above the contact threshold
+    first_above_x: float | None = None
+    x0: float | None = None
+    scene: dict | None = None
+    zones: list = field(default_factory=list)
+    tissue_sent: int | None = None
+
+
+class SessionDecoder:
+    """Translate one session's samples into decoded messages (module docstring).
+
+    Parameters
+    ----------
+    rate : Hz or None
+        Most messages per second on each JSON stream channel,
+        ``/slave/palpation`` and the joint states (None or 0: every sample).
+    scene_rate : Hz
+        Most messages per second on ``/tf`` and ``/scene/arms``.
+
+    Every method returns a list of :class:`Decoded` (possibly empty) and
+    never raises on what a session sends: a sample that fails the
+    protocol's validation is counted in :attr:`rejected` and skipped.
+    """
+
+    def __init__(self, rate: float | None = DEFAULT_RATE, scene_rate: float = DEFAULT_SCENE_RATE) -> None:
+        for name, value, zero in (("rate", rate, True), ("scene_rate", scene_rate, False)):
+            if value is None and zero:
+                continue
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and (value > 0 or (zero and value == 0))):
+                raise ValueError(f"{name} must be a {'non-negative' if zero else 'positive'} number of Hz, got {value!r}")
+        self.channels = channels()
+        period = int(1e9 / rate) if rate else 0
+        self._period = {t: period for t in (*STREAM_TOPICS, "/slave/palpation", "/master/joint_states",
+                                            "/slave/joint_states")}
+        for t in ("/tf", "/scene/arms"):
+            self._period[t] = int(1e9 / scene_rate)
+        self._last: dict[str, int] = {}
+        self.s = _State()
+        self.rejected = 0
+        self.reasons: dict[str, int] = {}
+        self._arms: _ArmGeometry | None = None
+        self._fm = None
+
+    # ------------------------------------------------------------ plumbing
+    @property
+    def fm(self):
+        if self._fm is None:
+            from foxglove import messages
+
+            self._fm = messages
+        return self._fm
+
+    @property
+    def arms(self) -> _ArmGeometry:
+        if self._arms is None:
+            self._arms = _ArmGeometry()
+        return self._arms
+
+    def _due(self, topic: str, log_time: int) -> bool:
+        """Whether ``topic`` may send at ``log_time``: at most one message per period, on average one per
+        period of a faster input even when it arrives in bursts (the schedule advances by whole periods)."""
+        period = self._period.get(topic, 0)
+        last = self._last.get(topic)
+        if last is not None and log_time - last < period:
+            return False
+        self._last[topic] = log_time if last is None else max(last + period, log_time - period)
+        return True
+
+    @staticmethod
+    def _json(topic: str, doc: dict, log_time: int, publish: int | None = None) -> Decoded:
+        return Decoded(topic, json.dumps(doc, allow_nan=False).encode(), log_time, log_time if publish is None else publish)
+
+    @staticmethod
+    def _proto(topic: str, msg, log_time: int) -> Decoded:
+        return Decoded(topic, bytes(msg.encode()), log_time, log_time)
+
+    def _timestamp(self, log_time: int):
+        return self.fm.Timestamp(sec=log_time // 1_000_000_000, nsec=log_time % 1_000_000_000)
+
+    # ------------------------------------------------------------ entry points
+    def decode(self, stream: str, data: bytes, log_time: int) -> list[Decoded]:
+        """Decode one sample of ``stream`` (relative name, e.g. ``slave/estimate``) received at ``log_time`` ns."""
+        mtype = STREAM_TYPES.get(stream)
+        try:
+            if mtype is not None:
+                return self._binary(stream, P.decode(data, mtype), log_time)
+            if stream == "slave/events":
+                return self.event(json.loads(data), log_time)
+            if stream == ZONES_STREAM:
+                return self.zones(json.loads(data), log_time)
+            if stream == ALIVE_STREAM:
+                return self.alive(json.loads(data), log_time)
+        except (ProtocolError, ValueError, TypeError, KeyError, AttributeError) as exc:
+            self.rejected += 1
+            reason = f"{stream}: {str(exc)[:60]}"
+            if len(self.reasons) < 32 or reason in self.reasons:
+                self.reasons[reason] = self.reasons.get(reason, 0) + 1
+        return []
+
+    def _binary(self, stream: str, msg: P.Message, log_time: int) -> list[Decoded]:
+        out: list[Decoded] = []
+        s = self.s
+        topic = f"/{stream}"
+        if self._due(topic, log_time):
+            out.append(self._json(topic, decode_values(msg), log_time, max(0, round(msg.t * 1e9))))
+        if msg.type == P.MsgType.SLAVE_STATE:
+            s.slave_q = msg.values[0:3].copy()
+            s.f_desired = float(msg.values[6])
+            out += self._joints("/slave/joint_states", s.slave_q, None, msg.values[3:6], log_time)
+            out += self._scene_frame(log_time)
+        elif msg.type == P.MsgType.MASTER_STATE:
+            s.master_q = msg.values[0:3].copy()
+            out += self._joints("/master/joint_states", s.master_q, msg.values[3:6], None, log_time)
+        elif msg.type == P.MsgType.ESTIMATE:
+            s.f_est = msg.values[0:3].copy()
+            out += self._palpation(msg, log_time)
+        elif msg.type == P.MsgType.TRUTH:
+            s.truth = (log_time, msg.values[0:3].copy(), msg.values[3:6].copy())
+        elif msg.type == P.MsgType.STATUS:
+            self._set_mode(int(msg.values[0]))
+        return out
+
+    def _set_mode(self, mode: int) -> None:
+        s = self.s
+        if mode != s.mode:
+            s.mode = mode
+            s.above, s.first_above_x, s.x0 = 0, None, None
+
+    # ------------------------------------------------------------ derived channels
+    def _joints(self, topic: str, q, qd, tau, log_time: int) -> list[Decoded]:
+        if not self._due(topic, log_time):
+            return []
+        fm = self.fm
+        joints = [fm.JointState(name=name, position=float(q[i]),
+                                velocity=None if qd is None else float(qd[i]),
+                                effort=None if tau is None else float(tau[i])) for i, name in enumerate(JOINT_NAMES)]
+        return [self._proto(topic, fm.JointStates(timestamp=self._timestamp(log_time), joints=joints), log_time)]
+
+    def _palpation(self, msg: P.Message, log_time: int) -> list[Decoded]:
+        s = self.s
+        if s.mode != P.Mode.PALPATING or s.slave_q is None:
+            return []
+        n = s.normal
+        f_n = float(n @ msg.values[0:3])
+        x = float(n @ self.arms.model.kinematics.fk(s.slave_q))
+        if s.x0 is None:   # the slave's rule: above the threshold on CONTACT_DEBOUNCE samples, x0 at the first
+            if f_n > CONTACT_THRESHOLD:
+                s.first_above_x = x if s.above == 0 else s.first_above_x
+                s.above += 1
+                if s.above >= CONTACT_DEBOUNCE:
+                    s.x0 = s.first_above_x
+            else:
+                s.above = 0
+        if not self._due("/slave/palpation", log_time):
+            return []
+        truth = s.truth if s.truth is not None and log_time - s.truth[0] <= TRUTH_MAX_AGE * 1e9 else None
+        doc = {"timestamp": _stamp(msg.t), "f_desired": s.f_desired, "f_normal": f_n,
+               "f_normal_true": None if truth is None else float(n @ truth[1]),
+               "x": x, "indentation": None if s.x0 is None else x - s.x0, "normal": n.tolist()}
+        return [self._json("/slave/palpation", doc, log_time, max(0, round(msg.t * 1e9)))]
+
+    def _scene_frame(self, log_time: int) -> list[Decoded]:
+        """/tf and /scene/arms at the scene rate (driven by slave/state), and the phantom when it is due."""
+        out = self._tissue_if_due(log_time)
+        if not self._due("/scene/arms", log_time):
+            return out
+        fm, s = self.fm, self.s
+        stamp = self._timestamp(log_time)
+        kin = self.arms.model.kinematics
+        tip = kin.fk(s.slave_q)
+        transforms = [fm.FrameTransform(timestamp=stamp, parent_frame_id="slave_base", child_frame_id="slave_tip",
+                                        translation=fm.Vector3(**_vec(tip)), rotation=fm.Quaternion(w=1.0))]
+        if s.master_q is not None:
+            pm = s.offset + s.scale * kin.fk(s.master_q)
+            transforms.append(fm.FrameTransform(timestamp=stamp, parent_frame_id="slave_base", child_frame_id="master_tip",
+                                                translation=fm.Vector3(**_vec(pm)), rotation=fm.Quaternion(w=1.0)))
+        entities = [self._arm_entity("slave", s.slave_q, np.eye(4), 1.0, (0.30, 0.45, 0.75), stamp)]
+        if s.master_q is not None:
+            M = np.eye(4)
+            M[:3, :3] *= s.scale
+            M[:3, 3] = s.offset
+            entities.append(self._arm_entity("master", s.master_q, M, s.scale, (0.85, 0.55, 0.20), stamp, alpha=0.3))
+        arrows = []
+        if s.f_est is not None:
+            arrows.append(self._arrow(tip, s.f_est, (0.85, 0.10, 0.10)))
+        if s.truth is not None and log_time - s.truth[0] <= TRUTH_MAX_AGE * 1e9:
+            arrows.append(self._arrow(s.truth[2], s.truth[1], (0.10, 0.65, 0.20), alpha=0.5))
+        entities.append(fm.SceneEntity(timestamp=stamp, frame_id="slave_base", id="forces",
+                                       arrows=[a for a in arrows if a is not None]))
+        update = fm.SceneUpdate(entities=entities)
+        return out + [self._proto("/tf", fm.FrameTransforms(transforms=transforms), log_time),
+                      self._proto("/scene/arms", update, log_time)]
+
+    def _pose(self, M: np.ndarray):
+        fm = self.fm
+        return fm.Pose(position=fm.Vector3(**_vec(M[:3, 3])), orientation=fm.Quaternion(**_quat(M[:3, :3])))
+
+    def _arm_entity(self, name: str, q, M: np.ndarray, scale: float, color, stamp, alpha: float = 1.0):
+        fm = self.fm
+        cylinders, spheres = [], []
+        for kind, dims, T in self.arms.placements(q):
+            T = M @ T
+            R = T[:3, :3] / scale
+            pose = fm.Pose(position=fm.Vector3(**_vec(T[:3, 3])), orientation=fm.Quaternion(**_quat(R)))
+            size = fm.Vector3(**_vec(np.asarray(dims) * scale))
+            if kind == "cylinder":
+                cylinders.append(fm.CylinderPrimitive(pose=pose, size=size, bottom_scale=1.0, top_scale=1.0,
+                                                      color=fm.Color(**_color(color, alpha))))
+            else:
+                spheres.append(fm.SpherePrimitive(pose=pose, size=size, color=fm.Color(**_color(color, alpha))))
+        return fm.SceneEntity(timestamp=stamp, frame_id="slave_base", id=f"arm/{name}", cylinders=cylinders,
+                              spheres=spheres)
+
+    def _arrow(self, end, f, color, alpha: float = 1.0):
+        """An arrow of FORCE_SCALE·|F| ending at ``end`` (the force the tip exerts, pointing into the tissue)."""
+        f = np.asarray(f, dtype=float)
+        mag = float(np.linalg.norm(f))
+        if not math.isfinite(mag) or mag < 1e-3:
+            return None
+        fm = self.fm
+        d = f / mag
+        length = FORCE_SCALE * mag
+        head = min(0.006, 0.5 * length)
+        M = np.eye(4)
+        M[:3, :3] = _rotation_x_to(d)
+        M[:3, 3] = np.asarray(end, dtype=float) - length * d
+        return fm.ArrowPrimitive(pose=self._pose(M), shaft_length=length - head, shaft_diameter=0.002,
+                                 head_length=head, head_diameter=0.005, color=fm.Color(**_color(color, alpha)))
+
+    # ------------------------------------------------------------ the phantom
+    def scene(self, doc: dict, log_time: int) -> list[Decoded]:
+        """A ``sim/scene`` reply: the phantom's geometry, the palpation normal and the master→slave map."""
+        if not isinstance(doc, dict) or doc.get("schema_version") != 1:
+            self.rejected += 1
+            return []
+        s = self.s
+        surf = doc.get("surface") or {}
+        n = np.asarray(surf.get("normal", DEFAULT_NORMAL), dtype=float)
+        if n.shape == (3,) and np.all(np.isfinite(n)) and np.linalg.norm(n) > 0:
+            s.normal = n / np.linalg.norm(n)
+        m2s = doc.get("master_to_slave") or {}
+        s.offset = np.asarray(m2s.get("offset", (0.0, 0.0, 0.0)), dtype=float)
+        s.scale = float(m2s.get("scale", 1.0))
+        s.scene = doc
+        return self._tissue(log_time)
+
+    def zones(self, listing, log_time: int) -> list[Decoded]:
+        """A ``slave/zones`` listing: the classified zones drawn on the phantom."""
+        zones = listing.get("zones", []) if isinstance(listing, dict) else listing
+        if not isinstance(zones, list):
+            raise TypeError("zones listing is not a list")
+        self.s.zones = [z for z in zones if isinstance(z, dict) and z.get("position") is not None]
+        return self._tissue(log_time)
+
+    def _tissue_if_due(self, log_time: int) -> list[Decoded]:
+        sent = self.s.tissue_sent
+        if self.s.scene is None or (sent is not None and log_time - sent < TISSUE_REFRESH * 1e9):
+            return []
+        return self._tissue(log_time)
+
+    def _tissue(self, log_time: int) -> list[Decoded]:
+        from device.tissue.laws import DEFAULT_SURFACE_POINT, tangent_basis
+
+        fm, s = self.fm, self.s
+        s.tissue_sent = log_time
+        stamp = self._timestamp(log_time)
+        n = s.normal
+        doc = s.scene or {}
+        point = np.asarray((doc.get("surface") or {}).get("point", DEFAULT_SURFACE_POINT), dtype=float)
+        tang = doc.get("tangents")
+        t1, t2 = (np.asarray(t, dtype=float) for t in tang) if tang and len(tang) == 2 else tangent_basis(n)
+        R = np.column_stack([t1, np.cross(-n, t1), -n])   # local z out of the tissue
+        zones = [z for z in doc.get("zones") or [] if "center" in z]
+        colors = {str(z.get("material")): z.get("color", (0.6, 0.6, 0.6)) for z in zones}
+        entities = []
+        if s.scene is not None:
+            centers = np.array([z["center"] for z in zones], dtype=float) if zones else point[None, :]
+            uv = np.column_stack([(centers - point) @ t1, (centers - point) @ t2])
+            margin = 0.02 + max([float(z.get("radius", 0.01)) for z in zones] or [0.0])
+            lo, hi = uv.min(axis=0) - margin, uv.max(axis=0) + margin
+            mid = point + 0.5 * (lo[0] + hi[0]) * t1 + 0.5 * (lo[1] + hi[1]) * t2
+            M = np.eye(4)
+            M[:3, :3], M[:3, 3] = R, mid + n * (0.5 * SURFACE_THICKNESS)
+            cubes = [fm.CubePrimitive(pose=self._pose(M), size=fm.Vector3(x=max(hi[0] - lo[0], 0.1),
+                                      y=max(hi[1] - lo[1], 0.1), z=SURFACE_THICKNESS),
+                                      color=fm.Color(**_color((0.93, 0.80, 0.74), 0.6)))]
+            discs, texts = [], []
+            for z in zones:
+                M = np.eye(4)
+                M[:3, :3], M[:3, 3] = R, np.asarray(z["center"], dtype=float) - n * 0.0005
+                r = float(z.get("radius", 0.01))
+                discs.append(fm.CylinderPrimitive(pose=self._pose(M), size=fm.Vector3(x=2 * r, y=2 * r, z=0.001),
+                                                  bottom_scale=1.0, top_scale=1.0,
+                                                  color=fm.Color(**_color(z.get("color", (0.6, 0.6, 0.6))))))
+                M[:3, 3] = np.asarray(z["center"], dtype=float) - n * 0.012
+                texts.append(fm.TextPrimitive(pose=self._pose(M), billboard=True, font_size=14.0, scale_invariant=True,
+                                              color=fm.Color(**_color((0.1, 0.1, 0.1))),
+                                              text=f"{z.get('name', '?')}: {z.get('material', '?')}"))
+            entities.append(fm.SceneEntity(timestamp=stamp, frame_id="slave_base", id="tissue", cubes=cubes,
+                                           cylinders=discs, texts=texts))
+        rings, labels = [], []
+        for i, z in enumerate(s.zones):
+            p = np.asarray(z["position"], dtype=float)
+            cls = z.get("class")
+            probs = z.get("probabilities") or {}
+            M = np.eye(4)
+            M[:3, :3], M[:3, 3] = R, p - n * 0.0012
+            rings.append(fm.CylinderPrimitive(pose=self._pose(M), size=fm.Vector3(x=0.022, y=0.022, z=0.0004),
+                                              bottom_scale=1.0, top_scale=1.0,
+                                              color=fm.Color(**_color(colors.get(str(cls), (0.5, 0.5, 0.5)), 0.8))))
+            text = f"{z.get('label') or z.get('id') or i + 1}: {cls or '?'}"
+            if cls in probs:
+                text += f" {100 * float(probs[cls]):.0f}%"
+            differs = z.get("differs_from_previous")
+            if isinstance(differs, dict) and differs.get("differs"):
+                text += f"  ≠ {differs.get('previous', 'previous')}"
+            M[:3, 3] = p - n * (0.025 + 0.008 * (i % 3))
+            labels.append(fm.TextPrimitive(pose=self._pose(M), billboard=True, font_size=16.0, scale_invariant=True,
+                                           color=fm.Color(**_color((0.0, 0.0, 0.0))), text=text))
+        entities.append(fm.SceneEntity(timestamp=stamp, frame_id="slave_base", id="classes", cylinders=rings,
+                                       texts=labels))
+        return [self._proto("/scene/tissue", fm.SceneUpdate(entities=entities), log_time)]
+
+    # ------------------------------------------------------------ events
+    def _log(self, text: str, level: str, name: str, log_time: int) -> Decoded:
+        fm = self.fm
+        msg = fm.Log(timestamp=self._timestamp(log_time), level=getattr(fm.LogLevel, level.capitalize()), message=text, name=name)
+        return self._proto("/log", msg, log_time)
+
+    def event(self, doc: dict, log_time: int) -> list[Decoded]:
+        """A ``slave/events`` document: a Log line, and the zone entry of an identification."""
+        kind = doc["type"]
+        out = []
+        if kind == "identification":
+            zone = doc.get("zone") or {}
+            normal = doc.get("normal")
+            if isinstance(normal, list) and len(normal) == 3:
+                n = np.asarray(normal, dtype=float)
+                if np.all(np.isfinite(n)) and np.linalg.norm(n) > 0:
+                    self.s.normal = n / np.linalg.norm(n)
+            cls = zone.get("class")
+            p = (zone.get("probabilities") or {}).get(cls)
+            text = f"zone {zone.get('label') or zone.get('id')}: {cls}" + (f" ({100 * float(p):.0f} %)" if p is not None else "")
+            for key, what in (("differs_from_previous", "previous"), ("differs_from_earlier_visit", "zone")):
+                d = zone.get(key)
+                if isinstance(d, dict) and "differs" in d:
+                    text += f"; {'differs from' if d['differs'] else 'same as'} {d.get(what)}"
+            out.append(self._log(text, "INFO", "identification", log_time))
+            out.append(self._json("/slave/identification", zone, log_time))
+        elif kind == "mode":
+            mode = doc.get("mode")
+            if mode in P.Mode.__members__:
+                self._set_mode(int(P.Mode[mode]))
+            why = doc.get("why")
+            level = "WARNING" if mode == "SAFE_HOLD" else "INFO"
+            out.append(self._log(f"mode {mode}" + (f" ({why})" if why else ""), level, "mode", log_time))
+        elif kind == "fault":
+            out.append(self._log(f"fault: {doc.get('error')}", "ERROR", "fault", log_time))
+        else:
+            out.append(self._log(f"{kind}: {json.dumps(doc)[:200]}", "INFO", str(kind), log_time))
+        return out
+
+    def alive(self, doc: dict, log_time: int) -> list[Decoded]:
+        """A liveliness change (the recorder's ``alive`` pseudo-stream)."""
+        role = doc["role"]
+        return [self._log(f"{role} {'joined' if doc['alive'] else 'left'} the session", "INFO", "alive", log_time)]
+
+
+class McapSink:
+    """Writes :class:`Decoded` messages to an ``mcap.writer.Writer``, registering each channel on first use.
+
+    ``messages`` counts what was written, by topic.
+    """
+
+    def __init__(self, writer) -> None:
+        self.writer = writer
+        self.specs = channels()
+        self._ids: dict[str, int] = {}
+        self.messages: dict[str, int] = {}
+
+    def channel_id(self, topic: str) -> int:
+        cid = self._ids.get(topic)
+        if cid is None:
+            spec = self.specs[topic]
+            sid = self.writer.register_schema(spec.schema_name, spec.schema_encoding, spec.schema_data)
+            cid = self._ids[topic] = self.writer.register_channel(topic, spec.message_encoding, sid, spec.metadata())
+            self.messages[topic] = 0
+        return cid
+
+    def write(self, items: list[Decoded]) -> None:
+        for d in items:
+            cid = self.channel_id(d.topic)
+            seq = self.messages[d.topic]
+            self.writer.add_message(cid, log_time=d.log_time, data=d.data, publish_time=d.publish_time,
+                                    sequence=seq % 2**32)
+            self.messages[d.topic] = seq + 1

@@ -1,0 +1,289 @@
+"""``palpate foxglove``: a session (or a recording) served live to Foxglove over its WebSocket protocol (docs/foxglove.md).
+
+The server is the official ``foxglove-sdk`` (``foxglove.start_server``);
+what it serves is :class:`teleop.record.decoded.SessionDecoder`'s decoded
+channels, the same as the recorder writes, so a live view and a recording
+opened in Foxglove show the same thing.
+
+Live (:func:`main`): a Zenoh peer that only listens.  Every sample of
+``palpate/<session>/**`` waits in a Zenoh FIFO channel (Rust, no Python on
+Zenoh's threads) and one thread of this process drains it into the decoder,
+which decimates to ``rate`` Hz per channel before anything reaches the
+browser; ``sim/scene`` and ``slave/zones`` are asked by the viewer's poller
+(:class:`teleop.viewer.state.QueryPoller`), liveliness changes arrive on a
+second channel.  Nothing is ever sent to the session, so the control loops
+cannot be slowed by a browser; a browser that cannot keep up loses the
+oldest messages in the SDK's per-client buffer.
+
+Replay (:func:`replay`): a recording's raw channels, in the order they were
+received and at the pace they were received (``speed``), through the same
+decoder to the same server.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from device.errors import ConfigError, DataFormatError
+from teleop.record.decoded import DEFAULT_RATE, DEFAULT_SCENE_RATE, Decoded, SessionDecoder, channels
+from teleop.record.reader import _open_mcap
+from teleop.record.schema import SCENE_ATTACHMENT, relative_name
+from teleop.transport import protocol as P
+
+log = logging.getLogger("palpate.foxglove")
+
+DEFAULT_PORT = 8765
+#: samples waiting between Zenoh and the decoder (about 1 s of a session's streams)
+QUEUE_CAPACITY = 4096
+
+
+@dataclass
+class FoxgloveSummary:
+    """What a :func:`main` or :func:`replay` run served."""
+
+    url: str
+    received: int = 0                 # session samples taken from Zenoh (or read from the file)
+    published: dict[str, int] = field(default_factory=dict)   # decoded messages per channel
+    rejected: dict[str, int] = field(default_factory=dict)    # samples the decoder refused, by reason
+    duration: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"url": self.url, "received": self.received, "published": self.published,
+                "rejected": self.rejected, "duration_s": self.duration}
+
+
+class _Server:
+    """A foxglove-sdk WebSocket server with one channel per decoded channel (in its own Context).
+
+    ``subscribed`` is set once a client has subscribed to a channel.
+    """
+
+    def __init__(self, name: str, host: str, port: int) -> None:
+        import foxglove
+        from foxglove.websocket import ServerListener
+
+        self.subscribed = threading.Event()
+        subscribed = self.subscribed
+
+        class Listener(ServerListener):
+            def on_subscribe(self, client, channel) -> None:
+                subscribed.set()
+
+        if not (isinstance(port, int) and 0 <= port <= 65535):
+            raise ConfigError(f"the Foxglove port must be an integer in [0, 65535] (0: any free port), got {port!r}")
+        self.context = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
+                                                server_listener=Listener())
+        except Exception as exc:   # the SDK raises its own error type for a port in use or a bad host
+            raise ConfigError(f"cannot serve Foxglove on {host}:{port} ({exc}); choose another --port "
+                              f"(0 picks a free one) or --host") from None
+        self.host = host
+        self.channels = {}
+        for topic, spec in channels().items():
+            schema = foxglove.Schema(name=spec.schema_name, encoding=spec.schema_encoding, data=spec.schema_data)
+            self.channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding=spec.message_encoding,
+                                                    context=self.context, metadata=spec.metadata())
+        self.published: dict[str, int] = {}
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.server.port}"
+
+    def app_url(self) -> str | None:
+        try:
+            return self.server.app_url()
+        except Exception:   # the SDK's helper; the ws:// URL is what matters
+            return None
+
+    def publish(self, items: list[Decoded]) -> None:
+        for d in items:
+            self.channels[d.topic].log(d.data, log_time=d.log_time)
+            self.published[d.topic] = self.published.get(d.topic, 0) + 1
+
+    def stop(self) -> None:
+        self.server.stop()
+
+
+def _check_rates(rate, scene_rate) -> None:
+    if rate is not None and not (isinstance(rate, (int, float)) and 0 <= rate < float("inf")):
+        raise ConfigError(f"--rate must be a non-negative number of Hz (0: every sample), got {rate!r}")
+    if not (isinstance(scene_rate, (int, float)) and 0 < scene_rate < float("inf")):
+        raise ConfigError(f"--scene-rate must be a positive number of Hz, got {scene_rate!r}")
+
+
+def main(conf, session: str, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: float = DEFAULT_RATE,
+         scene_rate: float = DEFAULT_SCENE_RATE, stop: threading.Event | None = None, duration: float | None = None,
+         on_url=None, zones_period: float = 1.0, scene_retry: float = 1.0) -> FoxgloveSummary:
+    """Serve session ``session`` to Foxglove until ``stop`` is set or ``duration`` s have passed.
+
+    Parameters
+    ----------
+    conf : zenoh.Config
+    session : str
+    host, port : where the WebSocket server listens (port 0: any free port)
+    rate : Hz
+        Most messages per second per decoded channel (0: every sample).
+    scene_rate : Hz
+        Most messages per second on the 3-D channels.
+    on_url : callable, optional
+        Called with the ``ws://`` URL (and the Foxglove app URL or None) once the server listens.
+    zones_period, scene_retry : s
+        How often ``slave/zones`` is asked, and ``sim/scene`` until it answers.
+
+    Raises
+    ------
+    ConfigError
+        A rate or the port is out of range, or the port is taken.
+    """
+    import zenoh
+
+    from teleop.viewer.state import QueryPoller
+
+    _check_rates(rate, scene_rate)
+    keys = P.Keys(session)
+    stop = stop or threading.Event()
+    decoder = SessionDecoder(rate=rate, scene_rate=scene_rate)
+    server = _Server(f"palpate {session}", host, port)
+    summary = FoxgloveSummary(server.url)
+    t0 = time.monotonic()
+    try:
+        if on_url is not None:
+            on_url(server.url, server.app_url())
+        with zenoh.open(conf) as z:
+            samples = z.declare_subscriber(keys.all, zenoh.handlers.FifoChannel(QUEUE_CAPACITY))
+            alive = z.liveliness().declare_subscriber(keys.alive_all, zenoh.handlers.FifoChannel(64), history=True)
+            token = z.liveliness().declare_token(keys.alive("foxglove"))
+            poller = QueryPoller(z, session, zones_period, scene_retry)
+            poller.start()
+            t_end = None if duration is None else t0 + duration
+            try:
+                while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+                    busy = False
+                    while (s := samples.try_recv()) is not None:
+                        busy = True
+                        summary.received += 1
+                        if s.kind == zenoh.SampleKind.PUT:
+                            rel = relative_name(str(s.key_expr), session)
+                            server.publish(decoder.decode(rel, s.payload.to_bytes(), time.monotonic_ns()))
+                    while (a := alive.try_recv()) is not None:
+                        role = str(a.key_expr).rsplit("/", 1)[-1]
+                        server.publish(decoder.alive({"role": role, "alive": a.kind == zenoh.SampleKind.PUT},
+                                                     time.monotonic_ns()))
+                    for kind, doc in poller.drain():
+                        if kind == "scene":
+                            server.publish(decoder.scene(doc, time.monotonic_ns()))
+                            poller.have_scene.set()
+                        else:
+                            server.publish(decoder.zones(doc, time.monotonic_ns()))
+                    if not busy:
+                        stop.wait(0.005)
+            finally:
+                poller.close()
+                token.undeclare()
+                alive.undeclare()
+                samples.undeclare()
+    finally:
+        server.stop()
+    summary.published, summary.rejected = dict(server.published), dict(decoder.reasons)
+    summary.duration = time.monotonic() - t0
+    return summary
+
+
+def replay(path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: float = DEFAULT_RATE,
+           scene_rate: float = DEFAULT_SCENE_RATE, speed: float = 1.0, stop: threading.Event | None = None,
+           on_url=None, wait_for_client: float = 0.0, linger: float = 0.0, on_done=None) -> FoxgloveSummary:
+    """Serve a recording's session to Foxglove as it was live: its raw samples at the pace they were received.
+
+    Parameters
+    ----------
+    path : a palpate recording (.mcap)
+    speed : float
+        Playback speed (2: twice as fast; ``inf``: as fast as possible).
+    wait_for_client : s
+        Wait up to this long for a client to subscribe to a channel before playing (0: play at once).
+    linger : s
+        Keep serving this long after the last message (``inf``: until ``stop``), so a browser keeps the session.
+    on_done : callable, optional
+        Called with the summary once the whole recording has been played (before lingering).
+
+    Raises
+    ------
+    DataFormatError
+        ``path`` is not a readable MCAP recording.
+    ConfigError
+        Bad rate, speed or port.
+    """
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    _check_rates(rate, scene_rate)
+    if not (isinstance(speed, (int, float)) and speed > 0):
+        raise ConfigError(f"--speed must be positive (inf: as fast as possible), got {speed!r}")
+    path = Path(path)
+    stop = stop or threading.Event()
+    decoder = SessionDecoder(rate=rate, scene_rate=scene_rate)
+    with _open_mcap(path) as fh:
+        try:
+            reader = make_reader(fh)
+            summ = reader.get_summary()
+            session = None
+            for m in reader.iter_metadata():
+                if m.name == "palpate":
+                    session = m.metadata.get("session")
+            scene = None
+            for a in reader.iter_attachments():
+                if a.name == SCENE_ATTACHMENT:
+                    scene = (json.loads(a.data), a.log_time)
+        except (McapError, ValueError, EOFError) as exc:
+            raise DataFormatError(f"{path}: cannot read it as a recording ({exc}); check it with 'palpate recover "
+                                  f"{path} -o FIXED.mcap'") from None
+        raw = {cid for cid, ch in (summ.channels if summ else {}).items() if "decoded_from" not in ch.metadata}
+        server = _Server(f"palpate replay {path.name}", host, port)
+        summary = FoxgloveSummary(server.url)
+        t0 = time.monotonic()
+        try:
+            if on_url is not None:
+                on_url(server.url, server.app_url())
+            if wait_for_client > 0:
+                deadline = time.monotonic() + wait_for_client
+                while not (server.subscribed.is_set() or stop.is_set()) and time.monotonic() < deadline:
+                    server.subscribed.wait(0.05)
+                stop.wait(0.2)   # the client's other subscriptions of the same moment
+            start_wall = time.monotonic()
+            start_log = None
+            for _schema, channel, message in reader.iter_messages(log_time_order=True):
+                if stop.is_set():
+                    break
+                if channel.id not in raw:
+                    continue
+                if start_log is None:
+                    start_log = message.log_time
+                if scene is not None and message.log_time >= scene[1]:
+                    server.publish(decoder.scene(*scene))
+                    scene = None
+                if speed != float("inf"):
+                    delay = start_wall + (message.log_time - start_log) * 1e-9 / speed - time.monotonic()
+                    if delay > 0 and stop.wait(delay):
+                        break
+                summary.received += 1
+                server.publish(decoder.decode(relative_name(channel.topic, session), message.data, message.log_time))
+            else:   # played to the end
+                summary.published, summary.rejected = dict(server.published), dict(decoder.reasons)
+                if on_done is not None:
+                    on_done(summary)
+                if linger > 0:
+                    stop.wait(None if linger == float("inf") else linger)
+        except (McapError, ValueError, EOFError) as exc:
+            raise DataFormatError(f"{path}: the recording is damaged ({exc}); 'palpate recover {path} -o FIXED.mcap' "
+                                  f"keeps every intact chunk") from None
+        finally:
+            server.stop()
+    summary.published, summary.rejected = dict(server.published), dict(decoder.reasons)
+    summary.duration = time.monotonic() - t0
+    return summary
