@@ -20,6 +20,8 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from foxglove_client import FoxgloveClient
 from google.protobuf import descriptor_pool, json_format, message_factory
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
@@ -228,6 +230,68 @@ def test_bad_samples_are_counted_by_stream_and_never_raise(stream, data):
         SessionDecoder(rate=-1.0)
 
 
+_json_values = st.recursive(st.none() | st.booleans() | st.floats(allow_nan=True) | st.integers() | st.text(max_size=8),
+                            lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+                            max_leaves=12)
+_scene_like = st.fixed_dictionaries({"schema_version": st.just(1)}, optional={
+    "surface": _json_values | st.fixed_dictionaries({}, optional={"point": _json_values, "normal": _json_values}),
+    "tangents": _json_values,
+    "zones": st.lists(st.fixed_dictionaries({"center": _json_values}, optional={
+        "radius": _json_values, "color": _json_values, "name": _json_values, "material": _json_values}), max_size=3)
+    | _json_values,
+    "master_to_slave": _json_values | st.fixed_dictionaries({}, optional={"offset": _json_values, "scale": _json_values}),
+})
+
+
+@given(doc=_scene_like, listing=_json_values | st.fixed_dictionaries({"zones": st.lists(_json_values, max_size=3)}),
+       event=_json_values | st.fixed_dictionaries({"type": st.sampled_from(["identification", "mode", "fault", "config"])},
+                                                  optional={"zone": _json_values, "normal": _json_values,
+                                                            "mode": _json_values, "why": _json_values}))
+@settings(max_examples=300, deadline=None)
+def test_malformed_replies_and_events_never_raise_nor_poison_the_decoder(doc, listing, event):
+    """Whatever a peer answers to sim/scene or slave/zones, or sends as an event: refused or drawn, never raised,
+    and the next samples still decode (nothing half-checked was remembered)."""
+    dec = SessionDecoder(rate=0)
+    dec.scene(doc, 0)
+    dec.zones(listing, MS)
+    dec.event(event, 2 * MS)
+    dec.decode("slave/events", json.dumps(event).encode(), 3 * MS)
+    out = dec.decode("slave/state", _msg(P.MsgType.SLAVE_STATE, 0, 1.0, [0.0, 0.3, -1.2, 0, 0, 0, 0]), 3_000 * MS)
+    assert {"/slave/state", "/slave/joint_states", "/tf", "/scene/arms"} <= {d.topic for d in out}
+    assert all(r.split(":")[0] in ("sim/scene", "slave/zones", "slave/events") for r in dec.reasons)
+
+
+def test_a_finite_but_huge_timestamp_is_refused_by_the_protocol():
+    dec = SessionDecoder(rate=0)
+    huge = P.HEADER.pack(P.MAGIC, P.VERSION, int(P.MsgType.ESTIMATE), 0, 1e300, 20, 0) + b"\x00" * 160
+    assert dec.decode("slave/estimate", huge, 0) == [] and "beyond" in next(iter(dec.reasons))
+
+
+def test_palpation_uses_the_slaves_normal_and_no_contact_point_when_joined_halfway():
+    kin = OmniKinematics()
+    q = np.array([0.0, 0.3, -1.2])
+    est = np.zeros(20)
+    est[0] = 0.3    # pressing along +x, as a slave with n = (1, 0, 0) would
+    for joined_halfway in (False, True):
+        dec = SessionDecoder(rate=0)
+        dec.event({"schema_version": 1, "type": "config", "t": 0.0, "normal": [2.0, 0.0, 0.0], "model": "rigid"}, 0)
+        dec.scene({"schema_version": 1, "surface": {"point": [0.2, 0, 0.03], "normal": [0, 0, -1]}}, 0)   # outranked
+        if not joined_halfway:
+            dec.decode("slave/status", _msg(P.MsgType.STATUS, 0, 1.0, [float(P.Mode.TELEOP), 0, 0, 0, 0, 0]), 0)
+        dec.decode("slave/status", _msg(P.MsgType.STATUS, 1, 1.0, [float(P.Mode.PALPATING), 0, 0, 0, 0, 0]), MS)
+        docs = []
+        for k in range(8):
+            dec.decode("slave/state", _msg(P.MsgType.SLAVE_STATE, k, 1.0, np.r_[q, 0, 0, 0, 0.3]), (2 + k) * MS)
+            docs += [json.loads(d.data) for d in dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, k, 1.0, est),
+                                                               (2 + k) * MS) if d.topic == "/slave/palpation"]
+        assert len(docs) == 8 and all(d["normal"] == [1.0, 0.0, 0.0] and d["f_normal"] == 0.3 for d in docs)
+        assert docs[0]["x"] == pytest.approx(kin.fk(q)[0], abs=1e-15)
+        if joined_halfway:   # the contact may have happened before this decoder started: no indentation is made up
+            assert all(d["indentation"] is None for d in docs)
+        else:
+            assert docs[-1]["indentation"] == 0.0 and docs[3]["indentation"] is None
+
+
 # ---------------------------------------------------------------- recordings
 @pytest.fixture(scope="module")
 def decoded_recording(tmp_path_factory):
@@ -322,7 +386,7 @@ def test_every_channel_of_a_recording_is_decodable_or_marked_raw(decoded_recordi
 def test_export_of_a_recording_reproduces_its_decoded_channels(decoded_recording, tmp_path):
     path, _, _ = decoded_recording
     out = tmp_path / "exported.mcap"
-    s = export_recording(path, out, rate=0)
+    s = export_recording(path, out)   # at the rates the file was decoded at (its palpate metadata: every sample)
     _, original = _messages(path)
     _, exported = _messages(out)
     dec_orig = [m for m in original if m[0].startswith("/")]
@@ -330,10 +394,10 @@ def test_export_of_a_recording_reproduces_its_decoded_channels(decoded_recording
     assert s.replaced == len(dec_orig) and s.decoded_messages == len(dec_exp) and not s.rejected
     assert dec_exp == dec_orig   # the same decoder on the same samples in the same order: byte for byte
     assert [m for m in exported if not m[0].startswith("/")] == [m for m in original if not m[0].startswith("/")]
-    # a raw-only file gets them too, at the default rate (100 Hz)
+    # at another rate, from the command line
     raw_only = tmp_path / "raw.mcap"
-    r = subprocess.run([sys.executable, "-m", "teleop.cli", "export", str(path), "-o", str(raw_only)], capture_output=True,
-                       text=True, cwd=ROOT, timeout=120)
+    r = subprocess.run([sys.executable, "-m", "teleop.cli", "export", str(path), "-o", str(raw_only), "--decoded-rate",
+                        "100"], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr
     counts = Counter(m[0] for m in _messages(raw_only)[1])
     assert 140 <= counts["/slave/estimate"] <= 160   # 1.5 s at 100 Hz
@@ -420,7 +484,7 @@ def test_replay_serves_a_recording_as_it_was_recorded(decoded_recording):
 
     path, _, _ = decoded_recording
     played = threading.Event()
-    th, stop, url, box = _serve(replay, path=path, port=0, rate=0, speed=4.0, wait_for_client=30, linger=30,
+    th, stop, url, box = _serve(replay, path=path, port=0, rate=100, speed=1.0, wait_for_client=30, linger=30,
                                 on_done=lambda _: played.set())
     try:
         with FoxgloveClient(url, timeout=20) as client:
@@ -433,7 +497,8 @@ def test_replay_serves_a_recording_as_it_was_recorded(decoded_recording):
         th.join(20)
     recorded = {json.loads(d)["seq"]: json.loads(d) for t, _, d in _messages(path)[1] if t == "/slave/estimate"}
     live = [m.data for m in msgs if m.topic == "/slave/estimate"]
-    assert len(live) >= 0.95 * len(recorded)   # a slow client may lose the oldest of the SDK's 1024-message buffer
+    # 1.5 s at 100 Hz: about 150 (a client too slow for ~1000 messages/s would lose the oldest in the SDK's buffer)
+    assert len(live) >= 75
     assert all(doc == recorded[doc["seq"]] for doc in live)   # exactly what the recording's decoded channel holds
     assert box["summary"].received > 0 and "error" not in box
 

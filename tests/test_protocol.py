@@ -59,7 +59,8 @@ def test_arbitrary_bytes_never_raise_anything_but_protocol_errors(data):
 def test_corrupted_messages_are_rejected_with_a_reason(m, data):
     t, seq, ts, vals, flags = m
     raw = bytearray(encode(t, seq, ts, vals, flags))
-    how = data.draw(st.sampled_from(["truncate", "extend", "magic", "version", "type", "count", "nan", "range"]))
+    how = data.draw(st.sampled_from(["truncate", "extend", "magic", "version", "type", "count", "nan", "range",
+                                     "timestamp"]))
     if how == "truncate":
         raw = raw[: data.draw(st.integers(0, len(raw) - 1))]
     elif how == "extend":
@@ -76,6 +77,8 @@ def test_corrupted_messages_are_rejected_with_a_reason(m, data):
         struct.pack_into("<d", raw, HEADER_SIZE + 8 * data.draw(st.integers(0, COUNTS[t] - 1)), float("nan"))
     elif how == "range":
         struct.pack_into("<d", raw, HEADER_SIZE, 1e300)
+    elif how == "timestamp":   # finite but beyond what a recording's nanosecond times can hold
+        struct.pack_into("<d", raw, 8, data.draw(st.sampled_from([1.8e10 * 1.0001, -1e300, 1e300, float("inf")])))
     with pytest.raises(ProtocolError):
         decode(bytes(raw), t)
 

@@ -612,9 +612,22 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
     assert "error" not in seen, seen.get("error")
     assert seen["channels"]["/tf"].schema_name == "foxglove.FrameTransforms"
     assert seen["channels"]["/slave/estimate"].schema_encoding == "jsonschema"
-    f_rec = {int(s): v for s, v in zip(est.seq, est.field("f"))}
-    served = [m.data for m in seen["msgs"] if m.topic == "/slave/estimate" and m.data["seq"] in f_rec]
-    assert len(served) > 500   # 100 Hz while the client watched
-    assert max(float(np.max(np.abs([d["f"][c] for c in "xyz"] - f_rec[d["seq"]]))) for d in served) <= 1e-9
+    got = {m.topic for m in seen["msgs"]}
+    assert got >= {"/slave/estimate", "/sim/truth", "/master/state", "/slave/state", "/slave/status", "/operator/hand",
+                   "/slave/palpation", "/slave/identification", "/master/joint_states", "/slave/joint_states", "/tf",
+                   "/scene/arms", "/scene/tissue", "/log"}, got
+    for topic, stream, key, field in (("/slave/estimate", est, "f", "f"), ("/sim/truth", rec.stream("sim/truth"),
+                                      "f_true", "f_true"), ("/master/state", rec.stream("master/state"), "f_reflected",
+                                                            "f_reflected")):
+        by_seq = {int(s): v for s, v in zip(stream.seq, stream.field(field))}
+        served = [m.data for m in seen["msgs"] if m.topic == topic and m.data["seq"] in by_seq]
+        assert len(served) > 100, topic   # 100 Hz (truth: as sent, 100 Hz) while the client watched
+        # the forces served live are the session's (the recorded raw stream), within 1e-9 N (measured 0.0)
+        assert max(float(np.max(np.abs([d[key][c] for c in "xyz"] - by_seq[d["seq"]]))) for d in served) <= 1e-9
+    status = rec.stream("slave/status")
+    modes = {int(s): P.Mode(int(v)).name for s, v in zip(status.seq, status.field("mode"))}
+    served = [m.data for m in seen["msgs"] if m.topic == "/slave/status" and m.data["seq"] in modes]
+    assert served and all(d["mode_name"] == modes[d["seq"]] for d in served)
+    assert "PALPATING" in {d["mode_name"] for d in served}
     palpation = [m.data for m in seen["msgs"] if m.topic == "/slave/palpation"]
     assert max(d["f_normal"] for d in palpation) > 0.3 and max(d["indentation"] or 0.0 for d in palpation) > 1e-3

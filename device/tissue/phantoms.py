@@ -21,6 +21,31 @@ from device.tissue.materials import get_material
 SURFACE_POINT = DEFAULT_SURFACE_POINT
 
 
+def slab_extent(point, t1, t2, centers, radii, margin: float = 0.02, minimum: float = 0.1):
+    """Where a viewer draws the phantom's slab: a rectangle on the surface covering every zone.
+
+    Parameters
+    ----------
+    point : (3,) m          a point of the surface
+    t1, t2 : (3,)           unit tangents of the surface
+    centers : list of (3,) m, radii : list of m   the zones
+    margin : m              beyond the largest zone radius, on every side
+    minimum : m             the smallest side
+
+    Returns
+    -------
+    mid : (3,) m            the rectangle's centre, on the surface
+    size_u, size_v : m      its sides along t1 and t2
+    """
+    point, t1, t2 = (np.asarray(v, dtype=float) for v in (point, t1, t2))
+    c = np.asarray(centers, dtype=float).reshape(-1, 3) if len(centers) else point[None, :]
+    uv = np.column_stack([(c - point) @ t1, (c - point) @ t2])
+    m = margin + max([float(r) for r in radii] or [0.0])
+    lo, hi = uv.min(axis=0) - m, uv.max(axis=0) + m
+    mid = point + 0.5 * (lo[0] + hi[0]) * t1 + 0.5 * (lo[1] + hi[1]) * t2
+    return mid, max(float(hi[0] - lo[0]), minimum), max(float(hi[1] - lo[1]), minimum)
+
+
 @dataclass(frozen=True)
 class ZoneSpec:
     label: str

@@ -40,11 +40,23 @@ def check_commands(lf: LaunchFile) -> LaunchFile:
     return lf
 
 
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is an integer in [0, 65535] (0: any free port), got {text!r}")
+    return port
+
+
 def add_foxglove_option(p: argparse.ArgumentParser) -> None:
     """``--foxglove [PORT]``: also serve the session to Foxglove (``palpate foxglove``; the URL is printed)."""
-    p.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
-                   help="also serve the session to Foxglove over WebSocket on PORT (default 8765; 0: any free "
-                        "port); the process prints the ws:// URL to open")
+    from teleop.viewer.foxglove import DEFAULT_PORT
+
+    p.add_argument("--foxglove", type=_port, nargs="?", const=DEFAULT_PORT, metavar="PORT",
+                   help=f"also serve the session to Foxglove over WebSocket on PORT (default {DEFAULT_PORT}; 0: any "
+                        "free port); the process prints the ws:// URL to open")
 
 
 def add_launch_arguments(p: argparse.ArgumentParser) -> None:

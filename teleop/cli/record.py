@@ -156,14 +156,16 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite the output if it exists")
     p.add_argument("--compression", default="zstd", choices=list(COMPRESSION),
                    help="chunk compression of the output (default zstd)")
-    _add_decoded_rate(p)
+    p.add_argument("--decoded-rate", type=float, metavar="HZ",
+                   help="most messages per second on each decoded channel (0: every sample; default: the rate the "
+                        "recording's decoded channels were written with, else 100 as the live Foxglove view)")
 
 
 def run_export(args: argparse.Namespace) -> int:
     from teleop.record.export import export_recording
 
     s = export_recording(args.recording, args.output, overwrite=args.force, compression=args.compression,
-                         rate=_decoded_rate(args))
+                         rate=None if args.decoded_rate is None else _decoded_rate(args))
     print(f"wrote {s.output}: {s.raw_messages} raw messages of {s.source} and {s.decoded_messages} decoded messages "
           f"on {len(s.decoded)} channels" + (f" (replacing {s.replaced} decoded earlier)" if s.replaced else ""))
     for topic, n in sorted(s.decoded.items()):

@@ -32,17 +32,16 @@ CLOCK_MONOTONIC ns); a message's ``timestamp`` is its sender timestamp.
 from __future__ import annotations
 
 import json
-import logging
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from device.errors import ProtocolError
-from teleop.record.schema import ALIVE_STREAM, FIELD_DOCS, STREAM_TYPES, ZONES_STREAM
+from device.tissue.laws import DEFAULT_SURFACE_POINT, tangent_basis
+from device.tissue.phantoms import slab_extent
+from teleop.record.schema import ALIVE_STREAM, BINARY_ENCODING, FIELD_DOCS, JSON_ENCODING, STREAM_TYPES, ZONES_STREAM
 from teleop.transport import protocol as P
-
-log = logging.getLogger("palpate.decoded")
 
 JSON = "json"
 PROTOBUF = "protobuf"
@@ -275,6 +274,92 @@ def _color(c, alpha: float = 1.0) -> dict:
     return {"r": r, "g": g, "b": b, "a": float(alpha)}
 
 
+def _vector(value, what: str, default=None) -> np.ndarray:
+    """A finite (3,) vector from JSON, else ValueError naming ``what``."""
+    if value is None and default is not None:
+        value = default
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} is not a vector of 3 numbers: {str(value)[:40]}") from None
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{what} is not a finite vector of 3 numbers: {str(value)[:40]}")
+    return v
+
+
+def _number(value, what: str, default: float, positive: bool = False) -> float:
+    x = default if value is None else value
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or (positive and x <= 0):
+        raise ValueError(f"{what} must be a finite{' positive' if positive else ''} number, got {str(value)[:40]}")
+    return float(x)
+
+
+def _rgb(value) -> tuple[float, float, float]:
+    """An (r, g, b) in [0, 1] from JSON (grey when absent or malformed: a colour is never worth a refusal)."""
+    try:
+        r, g, b = (min(1.0, max(0.0, float(c))) for c in list(value)[:3])
+        return (r, g, b) if all(math.isfinite(c) for c in (r, g, b)) else (0.6, 0.6, 0.6)
+    except (TypeError, ValueError):
+        return (0.6, 0.6, 0.6)
+
+
+def _clean_scene(doc) -> dict:
+    """A ``sim/scene`` reply checked and reduced to what is drawn (arrays, floats); ValueError/TypeError naming
+    the field otherwise."""
+    if not isinstance(doc, dict) or doc.get("schema_version") != 1:
+        raise ValueError("a sim/scene reply is a JSON object with schema_version 1")
+    surf = doc.get("surface") or {}
+    if not isinstance(surf, dict):
+        raise TypeError("sim/scene 'surface' is not an object")
+    point = _vector(surf.get("point"), "surface.point", DEFAULT_SURFACE_POINT)
+    n = _vector(surf.get("normal"), "surface.normal", DEFAULT_NORMAL)
+    if np.linalg.norm(n) < 1e-9:
+        raise ValueError("surface.normal is zero")
+    n = n / np.linalg.norm(n)
+    tang = doc.get("tangents")
+    if tang is not None and isinstance(tang, list) and len(tang) == 2:
+        t1, t2 = _vector(tang[0], "tangents[0]"), _vector(tang[1], "tangents[1]")
+    else:
+        t1, t2 = tangent_basis(n)
+    zones = doc.get("zones") or []
+    if not isinstance(zones, list):
+        raise TypeError("sim/scene 'zones' is not a list")
+    clean = []
+    for i, z in enumerate(zones):
+        if not isinstance(z, dict) or "center" not in z:
+            continue
+        clean.append({"name": str(z.get("name", f"zone {i + 1}"))[:40], "material": str(z.get("material", "?"))[:60],
+                      "center": _vector(z["center"], f"zones[{i}].center"),
+                      "radius": _number(z.get("radius"), f"zones[{i}].radius", 0.01, positive=True),
+                      "color": _rgb(z.get("color", (0.6, 0.6, 0.6)))})
+    m2s = doc.get("master_to_slave") or {}
+    if not isinstance(m2s, dict):
+        raise TypeError("sim/scene 'master_to_slave' is not an object")
+    return {"point": point, "normal": n, "t1": t1, "t2": t2, "zones": clean,
+            "offset": _vector(m2s.get("offset"), "master_to_slave.offset", (0.0, 0.0, 0.0)),
+            "scale": _number(m2s.get("scale"), "master_to_slave.scale", 1.0, positive=True)}
+
+
+def _clean_zone(z) -> dict | None:
+    """A ``slave/zones`` entry reduced to what is drawn, or None when it has no usable position."""
+    if not isinstance(z, dict) or z.get("position") is None:
+        return None
+    try:
+        p = _vector(z["position"], "position")
+    except ValueError:
+        return None
+    probs = z.get("probabilities") if isinstance(z.get("probabilities"), dict) else {}
+    probs = {str(k): float(v) for k, v in probs.items()
+             if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+    cls = z.get("class")
+    differs = z.get("differs_from_previous")
+    differs = (str(differs.get("previous", "previous"))[:40]
+               if isinstance(differs, dict) and differs.get("differs") is True else None)
+    label = z.get("label") or z.get("id")
+    return {"position": p, "class": None if cls is None else str(cls)[:60], "probabilities": probs,
+            "label": None if label is None else str(label)[:40], "differs_from": differs}
+
+
 class _ArmGeometry:
     """The URDF's visual primitives (cylinders, spheres) placed by Pinocchio's forward kinematics."""
 
@@ -324,8 +409,10 @@ class _State:
     above: int = 0                 # consecutive samples above the contact threshold
     first_above_x: float | None = None
     x0: float | None = None
-    scene: dict | None = None
-    zones: list = field(default_factory=list)
+    scene: dict | None = None      # the cleaned sim/scene (_clean_scene)
+    zones: list = field(default_factory=list)   # cleaned slave/zones entries (_clean_zone)
+    normal_from_slave: bool = False   # the slave's own normal (its config event) outranks the scene's
+    armed: bool = False            # saw this palpation start: its contact point can be found
     tissue_sent: int | None = None
 
 
@@ -340,9 +427,11 @@ class SessionDecoder:
     scene_rate : Hz
         Most messages per second on ``/tf`` and ``/scene/arms``.
 
-    Every method returns a list of :class:`Decoded` (possibly empty) and
-    never raises on what a session sends: a sample that fails the
-    protocol's validation is counted in :attr:`rejected` and skipped.
+    Every public method returns a list of :class:`Decoded` (possibly
+    empty) and never raises on what a session sends: a sample or reply that
+    fails validation (the protocol's for binary samples; shapes, types and
+    ranges for JSON documents, checked before anything is remembered) is
+    skipped and counted in :attr:`reasons` under its stream and reason.
     """
 
     def __init__(self, rate: float | None = DEFAULT_RATE, scene_rate: float = DEFAULT_SCENE_RATE) -> None:
@@ -351,7 +440,8 @@ class SessionDecoder:
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and (value > 0 or (zero and value == 0))):
                 raise ValueError(f"{name} must be a {'non-negative' if zero else 'positive'} number of Hz, got {value!r}")
-        self.channels = channels()
+        channels()   # foxglove-sdk's schemas, once
+        self.rate, self.scene_rate = float(rate or 0), float(scene_rate)
         period = int(1e9 / rate) if rate else 0
         self._period = {t: period for t in (*STREAM_TOPICS, "/slave/palpation", "/master/joint_states",
                                             "/slave/joint_states")}
@@ -359,7 +449,6 @@ class SessionDecoder:
             self._period[t] = int(1e9 / scene_rate)
         self._last: dict[str, int] = {}
         self.s = _State()
-        self.rejected = 0
         self.reasons: dict[str, int] = {}
         self._arms: _ArmGeometry | None = None
         self._fm = None
@@ -401,24 +490,49 @@ class SessionDecoder:
         return self.fm.Timestamp(sec=log_time // 1_000_000_000, nsec=log_time % 1_000_000_000)
 
     # ------------------------------------------------------------ entry points
+    @property
+    def rejected(self) -> int:
+        """Samples and replies refused so far (all reasons)."""
+        return sum(self.reasons.values())
+
+    def _guard(self, stream: str, fn, *args) -> list[Decoded]:
+        try:
+            return fn(*args)
+        except (ProtocolError, ValueError, TypeError, KeyError, AttributeError, IndexError, OverflowError) as exc:
+            reason = f"{stream}: {str(exc)[:60] or type(exc).__name__}"
+            if reason not in self.reasons and len(self.reasons) >= 32:
+                reason = f"{stream}: other"      # bounded: hostile input varies its text
+            self.reasons[reason] = self.reasons.get(reason, 0) + 1
+            return []
+
     def decode(self, stream: str, data: bytes, log_time: int) -> list[Decoded]:
         """Decode one sample of ``stream`` (relative name, e.g. ``slave/estimate``) received at ``log_time`` ns."""
         mtype = STREAM_TYPES.get(stream)
-        try:
-            if mtype is not None:
-                return self._binary(stream, P.decode(data, mtype), log_time)
-            if stream == "slave/events":
-                return self.event(json.loads(data), log_time)
-            if stream == ZONES_STREAM:
-                return self.zones(json.loads(data), log_time)
-            if stream == ALIVE_STREAM:
-                return self.alive(json.loads(data), log_time)
-        except (ProtocolError, ValueError, TypeError, KeyError, AttributeError) as exc:
-            self.rejected += 1
-            reason = f"{stream}: {str(exc)[:60]}"
-            if len(self.reasons) < 32 or reason in self.reasons:
-                self.reasons[reason] = self.reasons.get(reason, 0) + 1
+        if mtype is not None:
+            return self._guard(stream, lambda: self._binary(stream, P.decode(data, mtype), log_time))
+        if stream == "slave/events":
+            return self._guard(stream, lambda: self._event(json.loads(data), log_time))
+        if stream == ZONES_STREAM:
+            return self._guard(stream, lambda: self._zones(json.loads(data), log_time))
+        if stream == ALIVE_STREAM:
+            return self._guard(stream, lambda: self._alive(json.loads(data), log_time))
         return []
+
+    def scene(self, doc, log_time: int) -> list[Decoded]:
+        """A ``sim/scene`` reply: the phantom's geometry, the palpation normal and the master→slave map."""
+        return self._guard("sim/scene", self._scene, doc, log_time)
+
+    def zones(self, listing, log_time: int) -> list[Decoded]:
+        """A ``slave/zones`` listing: the classified zones drawn on the phantom."""
+        return self._guard(ZONES_STREAM, self._zones, listing, log_time)
+
+    def event(self, doc, log_time: int) -> list[Decoded]:
+        """A ``slave/events`` document: a Log line, and the zone entry of an identification."""
+        return self._guard("slave/events", self._event, doc, log_time)
+
+    def alive(self, doc, log_time: int) -> list[Decoded]:
+        """A liveliness change ``{"role": str, "alive": bool}`` (the recorder's ``alive`` pseudo-stream)."""
+        return self._guard(ALIVE_STREAM, self._alive, doc, log_time)
 
     def _binary(self, stream: str, msg: P.Message, log_time: int) -> list[Decoded]:
         out: list[Decoded] = []
@@ -446,6 +560,8 @@ class SessionDecoder:
     def _set_mode(self, mode: int) -> None:
         s = self.s
         if mode != s.mode:
+            # a contact point is searched for only in a palpation seen from its start (not one joined halfway)
+            s.armed = mode == P.Mode.PALPATING and s.mode is not None
             s.mode = mode
             s.above, s.first_above_x, s.x0 = 0, None, None
 
@@ -465,10 +581,11 @@ class SessionDecoder:
             return []
         n = s.normal
         f_n = float(n @ msg.values[0:3])
-        x = float(n @ self.arms.model.kinematics.fk(s.slave_q))
-        if s.x0 is None:   # the slave's rule: above the threshold on CONTACT_DEBOUNCE samples, x0 at the first
+        x = None   # nᵀp(q): computed only where it is needed (forward kinematics is most of this method's cost)
+        if s.armed and s.x0 is None:   # the slave's rule: above the threshold on CONTACT_DEBOUNCE samples, x0 at the first
             if f_n > CONTACT_THRESHOLD:
-                s.first_above_x = x if s.above == 0 else s.first_above_x
+                if s.above == 0:
+                    x = s.first_above_x = float(n @ self.arms.model.kinematics.fk(s.slave_q))
                 s.above += 1
                 if s.above >= CONTACT_DEBOUNCE:
                     s.x0 = s.first_above_x
@@ -476,6 +593,8 @@ class SessionDecoder:
                 s.above = 0
         if not self._due("/slave/palpation", log_time):
             return []
+        if x is None:
+            x = float(n @ self.arms.model.kinematics.fk(s.slave_q))
         truth = s.truth if s.truth is not None and log_time - s.truth[0] <= TRUTH_MAX_AGE * 1e9 else None
         doc = {"timestamp": _stamp(msg.t), "f_desired": s.f_desired, "f_normal": f_n,
                "f_normal_true": None if truth is None else float(n @ truth[1]),
@@ -551,28 +670,19 @@ class SessionDecoder:
                                  head_length=head, head_diameter=0.005, color=fm.Color(**_color(color, alpha)))
 
     # ------------------------------------------------------------ the phantom
-    def scene(self, doc: dict, log_time: int) -> list[Decoded]:
-        """A ``sim/scene`` reply: the phantom's geometry, the palpation normal and the master→slave map."""
-        if not isinstance(doc, dict) or doc.get("schema_version") != 1:
-            self.rejected += 1
-            return []
+    def _scene(self, doc, log_time: int) -> list[Decoded]:
+        scene = _clean_scene(doc)       # raises naming the problem; nothing is remembered before it passed
         s = self.s
-        surf = doc.get("surface") or {}
-        n = np.asarray(surf.get("normal", DEFAULT_NORMAL), dtype=float)
-        if n.shape == (3,) and np.all(np.isfinite(n)) and np.linalg.norm(n) > 0:
-            s.normal = n / np.linalg.norm(n)
-        m2s = doc.get("master_to_slave") or {}
-        s.offset = np.asarray(m2s.get("offset", (0.0, 0.0, 0.0)), dtype=float)
-        s.scale = float(m2s.get("scale", 1.0))
-        s.scene = doc
+        if not s.normal_from_slave:
+            s.normal = scene["normal"]
+        s.offset, s.scale, s.scene = scene["offset"], scene["scale"], scene
         return self._tissue(log_time)
 
-    def zones(self, listing, log_time: int) -> list[Decoded]:
-        """A ``slave/zones`` listing: the classified zones drawn on the phantom."""
+    def _zones(self, listing, log_time: int) -> list[Decoded]:
         zones = listing.get("zones", []) if isinstance(listing, dict) else listing
         if not isinstance(zones, list):
-            raise TypeError("zones listing is not a list")
-        self.s.zones = [z for z in zones if isinstance(z, dict) and z.get("position") is not None]
+            raise TypeError(f"a zones listing is a list or {{'zones': [...]}}, got {type(zones).__name__}")
+        self.s.zones = [z for z in (_clean_zone(z) for z in zones) if z is not None]
         return self._tissue(log_time)
 
     def _tissue_if_due(self, log_time: int) -> list[Decoded]:
@@ -582,61 +692,53 @@ class SessionDecoder:
         return self._tissue(log_time)
 
     def _tissue(self, log_time: int) -> list[Decoded]:
-        from device.tissue.laws import DEFAULT_SURFACE_POINT, tangent_basis
-
         fm, s = self.fm, self.s
         s.tissue_sent = log_time
         stamp = self._timestamp(log_time)
         n = s.normal
-        doc = s.scene or {}
-        point = np.asarray((doc.get("surface") or {}).get("point", DEFAULT_SURFACE_POINT), dtype=float)
-        tang = doc.get("tangents")
-        t1, t2 = (np.asarray(t, dtype=float) for t in tang) if tang and len(tang) == 2 else tangent_basis(n)
-        R = np.column_stack([t1, np.cross(-n, t1), -n])   # local z out of the tissue
-        zones = [z for z in doc.get("zones") or [] if "center" in z]
-        colors = {str(z.get("material")): z.get("color", (0.6, 0.6, 0.6)) for z in zones}
+        scene = s.scene
         entities = []
-        if s.scene is not None:
-            centers = np.array([z["center"] for z in zones], dtype=float) if zones else point[None, :]
-            uv = np.column_stack([(centers - point) @ t1, (centers - point) @ t2])
-            margin = 0.02 + max([float(z.get("radius", 0.01)) for z in zones] or [0.0])
-            lo, hi = uv.min(axis=0) - margin, uv.max(axis=0) + margin
-            mid = point + 0.5 * (lo[0] + hi[0]) * t1 + 0.5 * (lo[1] + hi[1]) * t2
+        colors = {}
+        if scene is not None:
+            t1 = scene["t1"]
+            R = np.column_stack([t1, np.cross(-n, t1), -n])   # local z out of the tissue
+            zones = scene["zones"]
+            colors = {z["material"]: z["color"] for z in zones}
+            mid, size_u, size_v = slab_extent(scene["point"], t1, scene["t2"], [z["center"] for z in zones],
+                                              [z["radius"] for z in zones])
             M = np.eye(4)
             M[:3, :3], M[:3, 3] = R, mid + n * (0.5 * SURFACE_THICKNESS)
-            cubes = [fm.CubePrimitive(pose=self._pose(M), size=fm.Vector3(x=max(hi[0] - lo[0], 0.1),
-                                      y=max(hi[1] - lo[1], 0.1), z=SURFACE_THICKNESS),
+            cubes = [fm.CubePrimitive(pose=self._pose(M), size=fm.Vector3(x=size_u, y=size_v, z=SURFACE_THICKNESS),
                                       color=fm.Color(**_color((0.93, 0.80, 0.74), 0.6)))]
             discs, texts = [], []
             for z in zones:
                 M = np.eye(4)
-                M[:3, :3], M[:3, 3] = R, np.asarray(z["center"], dtype=float) - n * 0.0005
-                r = float(z.get("radius", 0.01))
+                M[:3, :3], M[:3, 3] = R, z["center"] - n * 0.0005
+                r = z["radius"]
                 discs.append(fm.CylinderPrimitive(pose=self._pose(M), size=fm.Vector3(x=2 * r, y=2 * r, z=0.001),
-                                                  bottom_scale=1.0, top_scale=1.0,
-                                                  color=fm.Color(**_color(z.get("color", (0.6, 0.6, 0.6))))))
-                M[:3, 3] = np.asarray(z["center"], dtype=float) - n * 0.012
+                                                  bottom_scale=1.0, top_scale=1.0, color=fm.Color(**_color(z["color"]))))
+                M[:3, 3] = z["center"] - n * 0.012
                 texts.append(fm.TextPrimitive(pose=self._pose(M), billboard=True, font_size=14.0, scale_invariant=True,
                                               color=fm.Color(**_color((0.1, 0.1, 0.1))),
-                                              text=f"{z.get('name', '?')}: {z.get('material', '?')}"))
+                                              text=f"{z['name']}: {z['material']}"))
             entities.append(fm.SceneEntity(timestamp=stamp, frame_id="slave_base", id="tissue", cubes=cubes,
                                            cylinders=discs, texts=texts))
+        else:
+            t1, _ = tangent_basis(n)
+            R = np.column_stack([t1, np.cross(-n, t1), -n])
         rings, labels = [], []
         for i, z in enumerate(s.zones):
-            p = np.asarray(z["position"], dtype=float)
-            cls = z.get("class")
-            probs = z.get("probabilities") or {}
+            p, cls, probs = z["position"], z["class"], z["probabilities"]
             M = np.eye(4)
             M[:3, :3], M[:3, 3] = R, p - n * 0.0012
             rings.append(fm.CylinderPrimitive(pose=self._pose(M), size=fm.Vector3(x=0.022, y=0.022, z=0.0004),
                                               bottom_scale=1.0, top_scale=1.0,
-                                              color=fm.Color(**_color(colors.get(str(cls), (0.5, 0.5, 0.5)), 0.8))))
-            text = f"{z.get('label') or z.get('id') or i + 1}: {cls or '?'}"
+                                              color=fm.Color(**_color(colors.get(cls, (0.5, 0.5, 0.5)), 0.8))))
+            text = f"{z['label'] or i + 1}: {cls or '?'}"
             if cls in probs:
-                text += f" {100 * float(probs[cls]):.0f}%"
-            differs = z.get("differs_from_previous")
-            if isinstance(differs, dict) and differs.get("differs"):
-                text += f"  ≠ {differs.get('previous', 'previous')}"
+                text += f" {100 * probs[cls]:.0f}%"
+            if z["differs_from"] is not None:
+                text += f"  ≠ {z['differs_from']}"
             M[:3, 3] = p - n * (0.025 + 0.008 * (i % 3))
             labels.append(fm.TextPrimitive(pose=self._pose(M), billboard=True, font_size=16.0, scale_invariant=True,
                                            color=fm.Color(**_color((0.0, 0.0, 0.0))), text=text))
@@ -650,17 +752,28 @@ class SessionDecoder:
         msg = fm.Log(timestamp=self._timestamp(log_time), level=getattr(fm.LogLevel, level.capitalize()), message=text, name=name)
         return self._proto("/log", msg, log_time)
 
-    def event(self, doc: dict, log_time: int) -> list[Decoded]:
-        """A ``slave/events`` document: a Log line, and the zone entry of an identification."""
+    def _slave_normal(self, value) -> None:
+        """The palpation normal the slave announced (its config event; an identification's)."""
+        n = _vector(value, "normal")
+        if np.linalg.norm(n) < 1e-9:
+            raise ValueError("normal is zero")
+        self.s.normal, self.s.normal_from_slave = n / np.linalg.norm(n), True
+
+    def _event(self, doc, log_time: int) -> list[Decoded]:
+        if not isinstance(doc, dict) or not isinstance(doc.get("type"), str):
+            raise TypeError("an event is a JSON object with a string 'type'")
         kind = doc["type"]
         out = []
-        if kind == "identification":
+        if kind == "config" and doc.get("normal") is not None:
+            self._slave_normal(doc["normal"])
+            out.append(self._log(f"slave configured: model {doc.get('model')}, observer {doc.get('observer')}, "
+                                 f"dt {doc.get('dt')} s", "INFO", "config", log_time))
+        elif kind == "identification":
             zone = doc.get("zone") or {}
-            normal = doc.get("normal")
-            if isinstance(normal, list) and len(normal) == 3:
-                n = np.asarray(normal, dtype=float)
-                if np.all(np.isfinite(n)) and np.linalg.norm(n) > 0:
-                    self.s.normal = n / np.linalg.norm(n)
+            if not isinstance(zone, dict):
+                raise TypeError("identification 'zone' is not an object")
+            if doc.get("normal") is not None:
+                self._slave_normal(doc["normal"])
             cls = zone.get("class")
             p = (zone.get("probabilities") or {}).get(cls)
             text = f"zone {zone.get('label') or zone.get('id')}: {cls}" + (f" ({100 * float(p):.0f} %)" if p is not None else "")
@@ -683,10 +796,23 @@ class SessionDecoder:
             out.append(self._log(f"{kind}: {json.dumps(doc)[:200]}", "INFO", str(kind), log_time))
         return out
 
-    def alive(self, doc: dict, log_time: int) -> list[Decoded]:
-        """A liveliness change (the recorder's ``alive`` pseudo-stream)."""
-        role = doc["role"]
-        return [self._log(f"{role} {'joined' if doc['alive'] else 'left'} the session", "INFO", "alive", log_time)]
+    def _alive(self, doc, log_time: int) -> list[Decoded]:
+        if not isinstance(doc, dict) or not isinstance(doc.get("role"), str):
+            raise TypeError("a liveliness change is a JSON object with a string 'role'")
+        role = doc["role"][:40]
+        return [self._log(f"{role} {'joined' if doc.get('alive') else 'left'} the session", "INFO", "alive", log_time)]
+
+
+def raw_channel_metadata(meta: dict, encoding: str, stream: str, decoded: bool = True) -> dict:
+    """A recorded channel's metadata, marked for Foxglove: ``raw: true`` on what Foxglove cannot decode (the
+    binary and octet-stream channels), with ``decoded_topic`` naming the decoded channel that shows it when the
+    file has the decoded channels (``decoded``)."""
+    meta = dict(meta)
+    if encoding != JSON_ENCODING:
+        meta["raw"] = "true"
+        if decoded and encoding == BINARY_ENCODING and f"/{stream}" in STREAM_TOPICS:
+            meta["decoded_topic"] = f"/{stream}"
+    return meta
 
 
 class McapSink:

@@ -16,10 +16,10 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from device.errors import ConfigError, DataFormatError
-from teleop.record.decoded import DEFAULT_RATE, McapSink, SessionDecoder
-from teleop.record.reader import _BadRecord, _iter_records, _open_mcap
-from teleop.record.schema import BINARY_ENCODING, JSON_ENCODING, SCENE_ATTACHMENT, relative_name
+from device.errors import DataFormatError
+from teleop.record.decoded import DEFAULT_RATE, DEFAULT_SCENE_RATE, McapSink, SessionDecoder, raw_channel_metadata
+from teleop.record.reader import _BadRecord, _iter_records, _open_mcap, check_output
+from teleop.record.schema import SCENE_ATTACHMENT, relative_name
 
 
 @dataclass
@@ -38,8 +38,29 @@ class ExportSummary:
         return sum(self.decoded.values())
 
 
+def _recorded_rates(source: Path) -> tuple[float | None, float | None]:
+    """The decoder rates a recording was written with (its ``palpate`` metadata record), or None."""
+    from mcap.records import Chunk, Metadata, Message
+
+    with _open_mcap(source) as fh:
+        try:
+            for rec, _, in_chunk in _iter_records(fh):
+                if isinstance(rec, Metadata) and rec.name == "palpate":
+                    md = rec.metadata
+                    try:
+                        return (float(md["decoded_rate"]) if "decoded_rate" in md else None,
+                                float(md["decoded_scene_rate"]) if "decoded_scene_rate" in md else None)
+                    except ValueError:
+                        return None, None
+                if in_chunk or isinstance(rec, (Chunk, Message)):
+                    break
+        except _BadRecord:
+            pass
+    return None, None
+
+
 def export_recording(source, output, *, overwrite: bool = False, compression: str = "zstd",
-                     rate: float | None = DEFAULT_RATE) -> ExportSummary:
+                     rate: float | None = None, scene_rate: float | None = None) -> ExportSummary:
     """Write ``source`` (a complete recording) to ``output`` with its decoded channels.
 
     Parameters
@@ -48,9 +69,10 @@ def export_recording(source, output, *, overwrite: bool = False, compression: st
     overwrite : bool
         Replace an existing ``output``.
     compression : "zstd" | "lz4" | "none"
-    rate : Hz, optional
-        Most messages per second on each decoded stream channel (0: every sample); the default is the
-        live view's and ``palpate record``'s.
+    rate, scene_rate : Hz, optional
+        Most messages per second on each decoded stream channel (0: every sample) and on the 3-D channels;
+        by default the rates the recording's decoded channels were written with, else the live view's
+        (:data:`~teleop.record.decoded.DEFAULT_RATE`, :data:`~teleop.record.decoded.DEFAULT_SCENE_RATE`).
 
     Raises
     ------
@@ -66,15 +88,11 @@ def export_recording(source, output, *, overwrite: bool = False, compression: st
 
     source, output = Path(source), Path(output)
     comp = compression_type(compression)
-    if output.exists() and source.exists() and output.resolve() == source.resolve():
-        raise ConfigError(f"the output {output} is the recording to export: give another name")
-    if output.is_dir():
-        raise ConfigError(f"{output} is a directory; give a file name such as session-foxglove.mcap")
-    if output.exists() and not overwrite:
-        raise ConfigError(f"{output} exists: choose another output or allow overwriting (--force)")
-    if not output.parent.exists():
-        raise ConfigError(f"{output.parent} does not exist: create the folder or choose another output")
-    decoder = SessionDecoder(rate=rate)
+    check_output(source, output, overwrite, f"the output {output} is the recording to export: give another name")
+    recorded = _recorded_rates(source) if rate is None or scene_rate is None else (None, None)
+    rate = rate if rate is not None else recorded[0] if recorded[0] is not None else DEFAULT_RATE
+    scene_rate = scene_rate if scene_rate is not None else recorded[1] if recorded[1] else DEFAULT_SCENE_RATE
+    decoder = SessionDecoder(rate=rate, scene_rate=scene_rate)
     tmp = output.with_name(output.name + ".exporting")
     schemas: dict[int, Schema] = {}
     schema_ids: dict[int, int] = {}
@@ -113,11 +131,7 @@ def export_recording(source, output, *, overwrite: bool = False, compression: st
                                     schema_ids[rec.schema_id] = w.register_schema(s.name, s.encoding, s.data)
                                 sid = schema_ids[rec.schema_id]
                             rel = relative_name(rec.topic, session)
-                            meta = dict(rec.metadata)
-                            if rec.message_encoding != JSON_ENCODING:
-                                meta["raw"] = "true"
-                                if rec.message_encoding == BINARY_ENCODING and f"/{rel}" in sink.specs:
-                                    meta["decoded_topic"] = f"/{rel}"
+                            meta = raw_channel_metadata(dict(rec.metadata), rec.message_encoding, rel)
                             channel_ids[rec.id] = (w.register_channel(rec.topic, rec.message_encoding, sid, meta), rel)
                         elif isinstance(rec, Message):
                             if rec.channel_id in dropped:
@@ -134,10 +148,11 @@ def export_recording(source, output, *, overwrite: bool = False, compression: st
                             w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
                             if rec.name == SCENE_ATTACHMENT:
                                 try:
-                                    sink.write(decoder.scene(json.loads(rec.data), rec.log_time))
+                                    doc = json.loads(rec.data)
                                 except (UnicodeDecodeError, ValueError):
                                     raise DataFormatError(f"{source}: attachment {SCENE_ATTACHMENT} is not valid "
                                                           f"JSON") from None
+                                sink.write(decoder.scene(doc, rec.log_time))   # a bad scene: counted, not drawn
                         elif isinstance(rec, Metadata):
                             w.add_metadata(rec.name, dict(rec.metadata))
                             if rec.name == "palpate":

@@ -548,6 +548,19 @@ class RecoverSummary:
     orphans: int = 0
 
 
+def check_output(source: Path, output: Path, overwrite: bool, same_file: str) -> None:
+    """Refuse an output that is the source (``same_file``: the message), a folder, an existing file (without
+    ``overwrite``) or in a folder that does not exist; ConfigError naming the problem."""
+    if output.exists() and source.exists() and output.resolve() == source.resolve():
+        raise ConfigError(same_file)
+    if output.is_dir():
+        raise ConfigError(f"{output} is a directory; give a file name such as session.mcap")
+    if output.exists() and not overwrite:
+        raise ConfigError(f"{output} exists: choose another output or allow overwriting (--force)")
+    if not output.parent.exists():
+        raise ConfigError(f"{output.parent} does not exist: create the folder or choose another output")
+
+
 def recover_recording(source, output, *, overwrite: bool = False, compression: str = "zstd") -> RecoverSummary:
     """Write every intact record of a damaged or unfinished MCAP file (e.g. a ``.part``) to a complete one.
 
@@ -583,15 +596,8 @@ def recover_recording(source, output, *, overwrite: bool = False, compression: s
 
     source, output = Path(source), Path(output)
     comp = compression_type(compression)
-    if output.exists() and source.exists() and output.resolve() == source.resolve():
-        raise ConfigError(f"the output {output} is the file to recover: give another name, e.g. "
-                          f"{source.name.removesuffix('.part')}")
-    if output.is_dir():
-        raise ConfigError(f"{output} is a directory; give a file name such as session.mcap")
-    if output.exists() and not overwrite:
-        raise ConfigError(f"{output} exists: choose another output or allow overwriting (--force)")
-    if not output.parent.exists():
-        raise ConfigError(f"{output.parent} does not exist: create the folder or choose another output")
+    check_output(source, output, overwrite, f"the output {output} is the file to recover: give another name, e.g. "
+                                            f"{source.name.removesuffix('.part')}")
     tmp = output.with_name(output.name + ".recovering")
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}

@@ -13,8 +13,6 @@ and :mod:`estimation` (the observer flags): no process, session or Zenoh code.
 
 from __future__ import annotations
 
-import math
-
 from teleop.transport import protocol as P
 
 BINARY_ENCODING = "palpate-binary-v1"
@@ -208,7 +206,8 @@ def peek_header(data: bytes):
     if len(data) < P.HEADER_SIZE:
         return None
     magic, version, mtype, seq, t, n, _flags = P.HEADER.unpack_from(data)
-    if magic != P.MAGIC or version != P.VERSION or mtype not in P.COUNTS.keys() or not math.isfinite(t):
+    if (magic != P.MAGIC or version != P.VERSION or mtype not in P.COUNTS.keys()
+            or not -P.MAX_TIMESTAMP <= t <= P.MAX_TIMESTAMP):
         return None
     return P.MsgType(mtype), seq, t
 

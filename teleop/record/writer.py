@@ -35,6 +35,7 @@ from pathlib import Path
 from device.errors import ConfigError
 
 from teleop.transport import protocol as P
+from teleop.record.decoded import McapSink, raw_channel_metadata
 from teleop.record.schema import (
     ALIVE_STREAM,
     BINARY_ENCODING,
@@ -177,8 +178,6 @@ class RecordingWriter:
         self.decoder = decoder
         self._decoded = None
         if decoder is not None:
-            from teleop.record.decoded import McapSink
-
             self._decoded = McapSink(self._writer)
         self._schemas: dict[object, int] = {}
         self._channels: dict[str, tuple[int, str, str]] = {}
@@ -198,6 +197,8 @@ class RecordingWriter:
             "started_unix_ns": str(self.started_unix_ns),
             "chunk_seconds": repr(self.chunk_seconds),
         }
+        if decoder is not None:   # what 'palpate export' needs to decode this file again the same way
+            meta.update(decoded_rate=repr(decoder.rate), decoded_scene_rate=repr(decoder.scene_rate))
         meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
         self._writer.add_metadata("palpate", meta)
         self.flush()  # header and metadata are in the file before the first sample
@@ -232,10 +233,7 @@ class RecordingWriter:
             encoding, sid, meta = RAW_ENCODING, 0, {"stream": rel}
         if rel in (ZONES_STREAM, ALIVE_STREAM):
             meta["origin"] = "recorder"
-        if encoding != JSON_ENCODING:   # Foxglove cannot decode these: say so, and where the decoded form is
-            meta["raw"] = "true"
-            if self.decoder is not None and f"/{rel}" in self._decoded.specs:
-                meta["decoded_topic"] = f"/{rel}"
+        meta = raw_channel_metadata(meta, encoding, rel, decoded=self.decoder is not None)
         cid = self._writer.register_channel(topic, encoding, sid, meta)
         self._channels[topic] = (cid, encoding, rel)
         self.stats[topic] = ChannelStats(topic, encoding)

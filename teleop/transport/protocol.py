@@ -45,6 +45,8 @@ HEADER_SIZE = HEADER.size  # 20
 MAX_VALUES = 64
 #: a sequence number that goes backwards after this much silence (s) is a restarted sender, not a stale sample
 RESTART_SILENCE = 0.5
+#: s: the largest sender timestamp accepted (570 years of CLOCK_MONOTONIC; t·1e9 ns still fits an MCAP uint64)
+MAX_TIMESTAMP = 1.8e10
 
 log = logging.getLogger("palpate.protocol")
 
@@ -245,8 +247,8 @@ def decode(data: bytes | bytearray | memoryview, expect: MsgType | None = None) 
         raise ProtocolError(f"{mt.name} must carry {COUNTS[mt]} values, header says {n}")
     if len(data) != HEADER_SIZE + 8 * n:
         raise ProtocolError(f"{mt.name} with {n} values must be {HEADER_SIZE + 8 * n} bytes, got {len(data)}")
-    if not math.isfinite(t):
-        raise ProtocolError(f"sender timestamp {t} is not finite")
+    if not -MAX_TIMESTAMP <= t <= MAX_TIMESTAMP:   # false for NaN and ±inf as well
+        raise ProtocolError(f"sender timestamp {t} is not finite or beyond ±{MAX_TIMESTAMP:g} s")
     vals = _PACKERS[mt].unpack_from(data, HEADER_SIZE)
     for v, limit in zip(vals, _LIMITS[mt]):
         if not -limit <= v <= limit:      # false for NaN and ±inf as well

@@ -6,24 +6,26 @@ channels, the same as the recorder writes, so a live view and a recording
 opened in Foxglove show the same thing.
 
 Live (:func:`main`): a Zenoh peer that only listens.  Every sample of
-``palpate/<session>/**`` waits in a Zenoh FIFO channel (Rust, no Python on
-Zenoh's threads) and one thread of this process drains it into the decoder,
-which decimates to ``rate`` Hz per channel before anything reaches the
-browser; ``sim/scene`` and ``slave/zones`` are asked by the viewer's poller
+``palpate/<session>/**`` waits in a Zenoh ring channel (Rust, no Python on
+Zenoh's threads; when this process falls behind, the ring drops its oldest
+samples instead of blocking Zenoh, so the senders never wait for it) and
+one thread of this process drains it into the decoder, which decimates to
+``rate`` Hz per channel before anything reaches the browser; ``sim/scene``
+and ``slave/zones`` are asked by the viewer's poller
 (:class:`teleop.viewer.state.QueryPoller`), liveliness changes arrive on a
-second channel.  Nothing is ever sent to the session, so the control loops
-cannot be slowed by a browser; a browser that cannot keep up loses the
-oldest messages in the SDK's per-client buffer.
+second ring.  Nothing is sent to the session but those queries and this
+process's liveliness token; a browser that cannot keep up loses the oldest
+messages in the SDK's per-client buffer.
 
 Replay (:func:`replay`): a recording's raw channels, in the order they were
-received and at the pace they were received (``speed``), through the same
+received (the file's order, which is the order the recorder decoded them
+in) and at the pace they were received (``speed``), through the same
 decoder to the same server.
 """
 
 from __future__ import annotations
 
 import json
-import logging
 import threading
 import time
 from dataclasses import dataclass, field
@@ -34,8 +36,6 @@ from teleop.record.decoded import DEFAULT_RATE, DEFAULT_SCENE_RATE, Decoded, Ses
 from teleop.record.reader import _open_mcap
 from teleop.record.schema import SCENE_ATTACHMENT, relative_name
 from teleop.transport import protocol as P
-
-log = logging.getLogger("palpate.foxglove")
 
 DEFAULT_PORT = 8765
 #: samples waiting between Zenoh and the decoder (about 1 s of a session's streams)
@@ -51,10 +51,6 @@ class FoxgloveSummary:
     published: dict[str, int] = field(default_factory=dict)   # decoded messages per channel
     rejected: dict[str, int] = field(default_factory=dict)    # samples the decoder refused, by reason
     duration: float = 0.0
-
-    def to_dict(self) -> dict:
-        return {"url": self.url, "received": self.received, "published": self.published,
-                "rejected": self.rejected, "duration_s": self.duration}
 
 
 class _Server:
@@ -156,8 +152,8 @@ def main(conf, session: str, *, host: str = "127.0.0.1", port: int = DEFAULT_POR
         if on_url is not None:
             on_url(server.url, server.app_url())
         with zenoh.open(conf) as z:
-            samples = z.declare_subscriber(keys.all, zenoh.handlers.FifoChannel(QUEUE_CAPACITY))
-            alive = z.liveliness().declare_subscriber(keys.alive_all, zenoh.handlers.FifoChannel(64), history=True)
+            samples = z.declare_subscriber(keys.all, zenoh.handlers.RingChannel(QUEUE_CAPACITY))
+            alive = z.liveliness().declare_subscriber(keys.alive_all, zenoh.handlers.RingChannel(64), history=True)
             token = z.liveliness().declare_token(keys.alive("foxglove"))
             poller = QueryPoller(z, session, zones_period, scene_retry)
             poller.start()
@@ -257,7 +253,7 @@ def replay(path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: flo
                 stop.wait(0.2)   # the client's other subscriptions of the same moment
             start_wall = time.monotonic()
             start_log = None
-            for _schema, channel, message in reader.iter_messages(log_time_order=True):
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
                 if stop.is_set():
                     break
                 if channel.id not in raw:
@@ -267,13 +263,15 @@ def replay(path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: flo
                 if scene is not None and message.log_time >= scene[1]:
                     server.publish(decoder.scene(*scene))
                     scene = None
-                if speed != float("inf"):
+                if speed != float("inf"):   # (file order: a sample a few µs older than the previous one waits 0)
                     delay = start_wall + (message.log_time - start_log) * 1e-9 / speed - time.monotonic()
                     if delay > 0 and stop.wait(delay):
                         break
                 summary.received += 1
                 server.publish(decoder.decode(relative_name(channel.topic, session), message.data, message.log_time))
             else:   # played to the end
+                if scene is not None:   # the scene came after the last sample
+                    server.publish(decoder.scene(*scene))
                 summary.published, summary.rejected = dict(server.published), dict(decoder.reasons)
                 if on_done is not None:
                     on_done(summary)

@@ -22,6 +22,7 @@ import numpy as np
 
 from device.errors import ConfigError
 from device.tissue.laws import DEFAULT_SURFACE_POINT, tangent_basis
+from device.tissue.phantoms import slab_extent
 from teleop.viewer.arms import Arms
 from teleop.viewer.geometry import arrow_transforms, mapping_matrix, segment_transform
 from teleop.viewer.marks import annulus, label_plate
@@ -131,13 +132,8 @@ class Scene:
         R = np.column_stack([t1, -t2, -n])   # local x, y in the surface, z out of the tissue
         self.material_colors = {str(z.get("material")): hex_color(z["color"]) for z in zones if "color" in z}
         # the slab covers every zone with a 2 cm margin, at least 10 cm × 10 cm, its top face on the surface
-        centers = [np.asarray(z["center"], dtype=float) for z in zones if "center" in z]
-        uv = np.array([[float((c - point) @ t1), float((c - point) @ t2)] for c in centers]) if centers else np.zeros((1, 2))
-        radii = [float(z.get("radius", 0.01)) for z in zones] or [0.0]
-        margin = 0.02 + max(radii)
-        lo, hi = uv.min(axis=0) - margin, uv.max(axis=0) + margin
-        size_u, size_v = max(hi[0] - lo[0], 0.1), max(hi[1] - lo[1], 0.1)
-        mid = point + 0.5 * (lo[0] + hi[0]) * t1 + 0.5 * (lo[1] + hi[1]) * t2
+        mid, size_u, size_v = slab_extent(point, t1, t2, [z["center"] for z in zones if "center" in z],
+                                          [float(z.get("radius", 0.01)) for z in zones])
         self._v("tissue").delete()
         T = np.eye(4)
         T[:3, :3] = R
