@@ -118,6 +118,36 @@ def test_rate_is_decimated_on_log_times_and_keeps_its_average_through_bursts():
     assert n == 300
 
 
+def test_samples_no_channel_needs_wait_undecoded_and_are_caught_up_when_one_does():
+    """At 100 Hz most master samples are never decoded; the 3-D frames still show the newest master pose."""
+    kin = OmniKinematics()
+    dec = SessionDecoder(rate=100.0, scene_rate=30.0)
+    calls = Counter()
+    real = P.decode
+
+    def counting(data, expect=None):
+        calls[expect] += 1
+        return real(data, expect)
+
+    tips = []
+    P.decode, saved = counting, P.decode
+    try:
+        for k in range(1000):
+            qm = np.array([0.0, 0.3 + 1e-4 * k, -1.2])
+            dec.decode("master/state", _msg(P.MsgType.MASTER_STATE, k, 1.0, np.r_[qm, 0, 0, 0, 0, 0, 0]), k * MS)
+            for d in dec.decode("slave/state", _msg(P.MsgType.SLAVE_STATE, k, 1.0, [0.0, 0.3, -1.2, 0, 0, 0, 0]),
+                                k * MS + 1000):
+                if d.topic == "/tf":
+                    tf = {t["child_frame_id"]: t for t in _proto_decoder(channels()["/tf"])(d.data)["transforms"]}
+                    tips.append((k, [tf["master_tip"]["translation"].get(c, 0.0) for c in "xyz"]))
+    finally:
+        P.decode = saved
+    assert calls[P.MsgType.MASTER_STATE] <= 150 + 35   # 100 Hz of its own channel, 30 Hz caught up for the 3-D
+    assert len(tips) >= 29
+    for k, tip in tips:   # the master tip of each 3-D frame is the one of the newest master sample
+        assert np.allclose(tip, kin.fk(np.array([0.0, 0.3 + 1e-4 * k, -1.2])), atol=1e-15)
+
+
 def test_palpation_channel_mirrors_the_slaves_contact_rule():
     from teleop.control.palpation import PalpationConfig
 

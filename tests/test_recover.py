@@ -42,11 +42,12 @@ def _state(k: int) -> bytes:
 
 
 def _std_reader_count(path: Path) -> int:
-    """Messages mcap's standard reader returns (the seeking reader, via the summary)."""
+    """Messages mcap's standard reader returns (the seeking reader, via the summary), on the raw channels
+    (the decoded channels for Foxglove are derived from them and skipped by read_recording)."""
     from mcap.reader import make_reader
 
     with open(path, "rb") as fh:
-        return sum(1 for _ in make_reader(fh).iter_messages())
+        return sum(1 for _, ch, _ in make_reader(fh).iter_messages() if "decoded_from" not in ch.metadata)
 
 
 def _written_part(tmp_path: Path, n: int = 3000, every: int = 250) -> tuple[bytes, list[tuple[int, int]]]:

@@ -440,7 +440,6 @@ class SessionDecoder:
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and (value > 0 or (zero and value == 0))):
                 raise ValueError(f"{name} must be a {'non-negative' if zero else 'positive'} number of Hz, got {value!r}")
-        channels()   # foxglove-sdk's schemas, once
         self.rate, self.scene_rate = float(rate or 0), float(scene_rate)
         period = int(1e9 / rate) if rate else 0
         self._period = {t: period for t in (*STREAM_TOPICS, "/slave/palpation", "/master/joint_states",
@@ -452,6 +451,7 @@ class SessionDecoder:
         self.reasons: dict[str, int] = {}
         self._arms: _ArmGeometry | None = None
         self._fm = None
+        self._pending: dict[str, tuple[bytes, int]] = {}   # stream -> its newest sample not decoded yet
 
     # ------------------------------------------------------------ plumbing
     @property
@@ -467,6 +467,32 @@ class SessionDecoder:
         if self._arms is None:
             self._arms = _ArmGeometry()
         return self._arms
+
+    def _would_send(self, topic: str, log_time: int) -> bool:
+        last = self._last.get(topic)
+        return last is None or log_time - last >= self._period.get(topic, 0)
+
+    def _wanted(self, mtype: P.MsgType, stream: str, log_time: int) -> bool:
+        """Whether a sample of ``stream`` at ``log_time`` sends something now (else it waits undecoded)."""
+        if mtype in (P.MsgType.STATUS, P.MsgType.TRUTH) or self._would_send(f"/{stream}", log_time):
+            return True   # (status and truth: 20 and 100 Hz, and the mode must never be missed)
+        s = self.s
+        if mtype == P.MsgType.SLAVE_STATE:
+            return (self._would_send("/slave/joint_states", log_time) or self._would_send("/scene/arms", log_time)
+                    or (s.scene is not None and (s.tissue_sent is None or log_time - s.tissue_sent >= TISSUE_REFRESH * 1e9)))
+        if mtype == P.MsgType.MASTER_STATE:
+            return self._would_send("/master/joint_states", log_time)
+        if mtype == P.MsgType.ESTIMATE:   # during a palpation: every sample until the contact is found
+            return s.mode == P.Mode.PALPATING and ((s.armed and s.x0 is None)
+                                                   or self._would_send("/slave/palpation", log_time))
+        return False
+
+    def _catch_up(self, *streams: str) -> None:
+        """Decode the newest waiting sample of each of ``streams`` into the state (no output of its own)."""
+        for stream in streams:
+            item = self._pending.pop(stream, None)
+            if item is not None:
+                self._guard(stream, lambda: self._absorb(P.decode(item[0], STREAM_TYPES[stream]), item[1]))
 
     def _due(self, topic: str, log_time: int) -> bool:
         """Whether ``topic`` may send at ``log_time``: at most one message per period, on average one per
@@ -506,9 +532,18 @@ class SessionDecoder:
             return []
 
     def decode(self, stream: str, data: bytes, log_time: int) -> list[Decoded]:
-        """Decode one sample of ``stream`` (relative name, e.g. ``slave/estimate``) received at ``log_time`` ns."""
+        """Decode one sample of ``stream`` (relative name, e.g. ``slave/estimate``) received at ``log_time`` ns.
+
+        A binary sample that no channel needs now is only kept, undecoded, as its stream's newest: it is
+        decoded (and validated) if another channel needs the state it carries before a newer one comes, and
+        otherwise never (most of a 1 kHz stream, at a 100 Hz output rate).
+        """
         mtype = STREAM_TYPES.get(stream)
         if mtype is not None:
+            if not self._wanted(mtype, stream, log_time):
+                self._pending[stream] = (data, log_time)
+                return []
+            self._pending.pop(stream, None)
             return self._guard(stream, lambda: self._binary(stream, P.decode(data, mtype), log_time))
         if stream == "slave/events":
             return self._guard(stream, lambda: self._event(json.loads(data), log_time))
@@ -534,27 +569,38 @@ class SessionDecoder:
         """A liveliness change ``{"role": str, "alive": bool}`` (the recorder's ``alive`` pseudo-stream)."""
         return self._guard(ALIVE_STREAM, self._alive, doc, log_time)
 
-    def _binary(self, stream: str, msg: P.Message, log_time: int) -> list[Decoded]:
-        out: list[Decoded] = []
+    def _absorb(self, msg: P.Message, log_time: int) -> list[Decoded]:
+        """Remember what later messages of other channels need of ``msg``."""
         s = self.s
-        topic = f"/{stream}"
-        if self._due(topic, log_time):
-            out.append(self._json(topic, decode_values(msg), log_time, max(0, round(msg.t * 1e9))))
         if msg.type == P.MsgType.SLAVE_STATE:
             s.slave_q = msg.values[0:3].copy()
             s.f_desired = float(msg.values[6])
-            out += self._joints("/slave/joint_states", s.slave_q, None, msg.values[3:6], log_time)
-            out += self._scene_frame(log_time)
         elif msg.type == P.MsgType.MASTER_STATE:
             s.master_q = msg.values[0:3].copy()
-            out += self._joints("/master/joint_states", s.master_q, msg.values[3:6], None, log_time)
         elif msg.type == P.MsgType.ESTIMATE:
             s.f_est = msg.values[0:3].copy()
-            out += self._palpation(msg, log_time)
         elif msg.type == P.MsgType.TRUTH:
             s.truth = (log_time, msg.values[0:3].copy(), msg.values[3:6].copy())
         elif msg.type == P.MsgType.STATUS:
             self._set_mode(int(msg.values[0]))
+        return []
+
+    def _binary(self, stream: str, msg: P.Message, log_time: int) -> list[Decoded]:
+        out: list[Decoded] = []
+        topic = f"/{stream}"
+        if self._due(topic, log_time):
+            out.append(self._json(topic, decode_values(msg), log_time, max(0, round(msg.t * 1e9))))
+        self._absorb(msg, log_time)
+        s = self.s
+        if msg.type == P.MsgType.SLAVE_STATE:
+            out += self._joints("/slave/joint_states", s.slave_q, None, msg.values[3:6], log_time)
+            self._catch_up("master/state", "slave/estimate", "sim/truth")
+            out += self._scene_frame(log_time)
+        elif msg.type == P.MsgType.MASTER_STATE:
+            out += self._joints("/master/joint_states", s.master_q, msg.values[3:6], None, log_time)
+        elif msg.type == P.MsgType.ESTIMATE:
+            self._catch_up("slave/state", "sim/truth")
+            out += self._palpation(msg, log_time)
         return out
 
     def _set_mode(self, mode: int) -> None:
@@ -823,14 +869,13 @@ class McapSink:
 
     def __init__(self, writer) -> None:
         self.writer = writer
-        self.specs = channels()
         self._ids: dict[str, int] = {}
         self.messages: dict[str, int] = {}
 
     def channel_id(self, topic: str) -> int:
         cid = self._ids.get(topic)
         if cid is None:
-            spec = self.specs[topic]
+            spec = channels()[topic]   # (built on first use: a recorder subscribes before it pays for them)
             sid = self.writer.register_schema(spec.schema_name, spec.schema_encoding, spec.schema_data)
             cid = self._ids[topic] = self.writer.register_channel(topic, spec.message_encoding, sid, spec.metadata())
             self.messages[topic] = 0
