@@ -194,70 +194,69 @@ def _endpoint_of(match: str, timeout: float = 60.0) -> tuple[str, str] | None:
 
 
 def live() -> None:
+    """Three loopback sessions: alone; with a bare zenoh peer draining every key (the baseline: what any
+    listener of the whole session costs, it and the senders); with --foxglove and a client on every channel."""
     sys.path.insert(0, str(ROOT / "tests"))
     from foxglove_client import FoxgloveClient
 
     from teleop.nodes.loopback import loopback
 
-    for with_fox in (False, True):
+    for mode in ("alone", "bare zenoh peer", "--foxglove + client"):
         with tempfile.TemporaryDirectory() as tmp:
             log = _Log(Path(tmp) / "log.txt")
-            got: dict = {}
+            got, cpu = {}, {}
             stop = threading.Event()
-            cpu: dict = {}
+
+            def client() -> None:
+                if not log.got.wait(120):
+                    return
+                with FoxgloveClient(log.url, timeout=30) as c:
+                    c.wait_for_channels(["/slave/estimate"], 30)
+                    c.subscribe(sorted(c.channels))
+                    t0 = time.monotonic()
+                    msgs = []
+                    while not stop.is_set():
+                        try:
+                            msgs += c.receive(1.0)
+                        except RuntimeError:   # the server went at the end of the session
+                            break
+                    got["rate"] = len(msgs) / (time.monotonic() - t0)
+                    got["estimates"] = sum(m.topic == "/slave/estimate" for m in msgs) / (time.monotonic() - t0)
+
+            def bare() -> None:   # a plain zenoh peer draining every key of the session, for 30 s
+                found = _endpoint_of("teleop.cli operator")
+                if found is None:
+                    return
+                time.sleep(3)
+                r = subprocess.run([sys.executable, "-c", BARE_PEER, found[0], f"palpate/{found[1]}/**", "30"],
+                                   capture_output=True, text=True, timeout=90, check=False)
+                got["samples"] = int(r.stdout.strip() or 0) / 30
+
             threads = []
-            if with_fox:
-                def client() -> None:
-                    if not log.got.wait(120):
-                        return
-                    with FoxgloveClient(log.url, timeout=30) as c:
-                        c.wait_for_channels(["/slave/estimate"], 30)
-                        c.subscribe(sorted(c.channels))
-                        t0 = time.monotonic()
-                        msgs = []
-                        while not stop.is_set():
-                            try:
-                                msgs += c.receive(1.0)
-                            except RuntimeError:   # the server went at the end of the session
-                                break
-                        got["seconds"] = time.monotonic() - t0
-                        got["messages"] = len(msgs)
-                        got["estimates"] = sum(m.topic == "/slave/estimate" for m in msgs)
-
-                bare: dict = {}
-
-                def baseline() -> None:   # a plain zenoh peer draining every key of the session, for 30 s
-                    found = _endpoint_of("teleop.cli foxglove")
-                    if found is None:
-                        return
-                    time.sleep(5)
-                    r = subprocess.run([sys.executable, "-c", BARE_PEER, found[0], f"palpate/{found[1]}/**", "30"],
-                                       capture_output=True, text=True, timeout=90)
-                    bare["samples"] = int(r.stdout.strip() or 0)
-
-                threads = [threading.Thread(target=client, daemon=True), threading.Thread(target=baseline, daemon=True),
-                           threading.Thread(target=_cpu_of, args=("teleop.cli foxglove", stop, cpu), daemon=True),
-                           threading.Thread(target=_cpu_of, args=("import sys, time, zenoh", stop, bare),
-                                            daemon=True)]
-                for th in threads:
-                    th.start()
-            rep = loopback(seed=0, stream=log, foxglove=0 if with_fox else None)
+            if mode == "bare zenoh peer":
+                threads = [threading.Thread(target=bare, daemon=True),
+                           threading.Thread(target=_cpu_of, args=("import sys, time, zenoh", stop, cpu), daemon=True)]
+            elif mode != "alone":
+                threads = [threading.Thread(target=client, daemon=True),
+                           threading.Thread(target=_cpu_of, args=("teleop.cli foxglove", stop, cpu), daemon=True)]
+            for th in threads:
+                th.start()
+            rep = loopback(seed=0, stream=log, foxglove=0 if mode.startswith("--foxglove") else None)
             stop.set()
             for th in threads:
                 th.join(10)
         tel = rep["teleop"]
         cyc, over = tel["loop_cycles"], tel["loop_overruns"]
         cores = tel["cpu_cores"]
-        line = (f"  {'with' if with_fox else 'without'} --foxglove: zones {sum(z['correct'] for z in rep['zones'])}/"
-                f"{len(rep['zones'])}, watchdog trips {tel['watchdog_trips']}, overruns master "
-                f"{100 * over['master'] / cyc['master']:.2f} % / slave {100 * over['slave'] / cyc['slave']:.2f} %, "
-                f"CPU master + slave {cores['master']['total'] + cores['slave']['total']:.2f} cores")
-        if with_fox:
-            line += (f"; Foxglove process {cpu.get('cores', float('nan')):.2f} cores (baseline in the same run: a bare "
-                     f"zenoh peer draining the session's {bare.get('samples', 0) / 30:.0f} samples/s, "
-                     f"{bare.get('cores', float('nan')):.2f} cores); client received "
-                     f"{got.get('messages', 0) / max(got.get('seconds', 1), 1e-9):.0f} messages/s "
-                     f"({got.get('estimates', 0) / max(got.get('seconds', 1), 1e-9):.0f}/s of /slave/estimate)")
+        line = (f"  {mode:<20} zones {sum(z['correct'] for z in rep['zones'])}/{len(rep['zones'])}, watchdog trips "
+                f"{tel['watchdog_trips']}, overruns master {100 * over['master'] / cyc['master']:.2f} % / slave "
+                f"{100 * over['slave'] / cyc['slave']:.2f} %, CPU master + slave "
+                f"{cores['master']['total'] + cores['slave']['total']:.2f} cores")
+        if mode == "bare zenoh peer":
+            line += f"; the peer {cpu.get('cores', float('nan')):.2f} cores for {got.get('samples', 0):.0f} samples/s"
+        elif mode != "alone":
+            line += (f"; the Foxglove process {cpu.get('cores', float('nan')):.2f} cores; the client received "
+                     f"{got.get('rate', 0):.0f} messages/s ({got.get('estimates', 0):.0f}/s of /slave/estimate)")
         print(line, flush=True)
 
 
