@@ -297,6 +297,30 @@ def test_a_finite_but_huge_timestamp_is_refused_by_the_protocol():
     assert dec.decode("slave/estimate", huge, 0) == [] and "beyond" in next(iter(dec.reasons))
 
 
+def test_palpation_takes_the_slaves_contact_point_from_its_event_and_ignores_older_status():
+    """With the slave's 'palpation' events the indentation is x − (the slave's x0), whatever samples were taken;
+    a STATUS sent before the mode event but decoded after it does not undo the mode."""
+    kin = OmniKinematics()
+    dec = SessionDecoder(rate=100.0)
+    ev = lambda **kw: dec.decode("slave/events", json.dumps({"schema_version": 1, **kw}).encode(), 0)   # noqa: E731
+    status = lambda mode, t: dec.decode("slave/status", _msg(P.MsgType.STATUS, 0, t, [float(mode), 0, 0, 0, 0, 0]), 0)  # noqa: E731
+    status(P.Mode.TELEOP, 9.0)
+    ev(type="mode", t=10.0, mode="PALPATING")
+    status(P.Mode.TELEOP, 9.99)   # older than the mode event: ignored
+    log = [d for d in ev(type="palpation", t=10.5, phase="press", x0=-0.0287, t_contact=3.2) if d.topic == "/log"]
+    assert "contact at x0 = -28.70 mm" in _proto_decoder(channels()["/log"])(log[0].data)["message"]
+    q = np.array([0.0, 0.3, -1.2])
+    dec.decode("slave/state", _msg(P.MsgType.SLAVE_STATE, 0, 10.6, np.r_[q, 0, 0, 0, 0.4]), 0)
+    est = np.zeros(20)
+    est[2] = -0.02    # below the threshold: the mirror alone would not have found a contact
+    out = [json.loads(d.data) for d in dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, 0, 10.6, est), 0)
+           if d.topic == "/slave/palpation"]
+    x = float(np.array(D.DEFAULT_NORMAL) @ kin.fk(q))
+    assert out[0]["indentation"] == pytest.approx(x + 0.0287, abs=1e-15)
+    ev(type="palpation", t=11.0, phase="retract", aborted="indentation 8.5 mm exceeded the 8.0 mm limit")
+    assert dec.s.armed is False and not dec.reasons
+
+
 def test_palpation_uses_the_slaves_normal_and_no_contact_point_when_joined_halfway():
     kin = OmniKinematics()
     q = np.array([0.0, 0.3, -1.2])

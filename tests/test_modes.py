@@ -53,11 +53,13 @@ class Rig:
         self.modes: list[tuple[Mode, Mode, str, dict]] = []
         self.finished: list[tuple] = []
         self.aborted: list[tuple] = []
+        self.phases: list[tuple[str, dict, float]] = []   # (phase, details, rig time)
         self.machine = RecordingMachine(
             self.model, self.config,
             on_mode=lambda old, new, why, details: self.modes.append((old, new, why, details)),
             on_palpation=lambda *a: self.finished.append(a),
-            on_palpation_aborted=lambda *a: self.aborted.append(a))
+            on_palpation_aborted=lambda *a: self.aborted.append(a),
+            on_phase=lambda phase, details: self.phases.append((phase, details, self.now)))
         self.observer = make_observer("fto", self.model, DT)
         self.set_master_target(self.p_start + np.asarray(master_shift))
         self.publishing = True
@@ -244,6 +246,9 @@ def test_identify_palpates_in_teleop_only_then_resyncs(over_zone):
     assert token == "q1" and label == "A" and result.ok, result.abort_reason
     assert np.linalg.norm(np.asarray(position) - result.contact_point) == 0.0
     assert 0.3 < max(f_d) <= rig.config.force_limit          # N: F_d of eq 22 was published while pressing
+    # the phases were announced once each, the contact point exactly the routine's (a live view's x0)
+    assert [p for p, _, _ in rig.phases] == ["press", "retract"]
+    assert rig.phases[0][1] == {"x0": result.x0, "t_contact": result.t_contact} and rig.phases[1][1] == {"aborted": None}
     rig.teleop()
     assert rig.transitions()[-3:] == [("TELEOP", "PALPATING"), ("PALPATING", "RESYNC"), ("RESYNC", "TELEOP")]
     assert "an identification is running" in m.identify(rig.now, rig.q, "q3", "B")   # not answered yet

@@ -526,6 +526,12 @@ def test_record_in_process_stops_on_event(tmp_path):
     assert res["s"].scene and res["s"].lost == 0
 
 
+#: every decoded channel a loopback session's Foxglove view carries
+FOXGLOVE_TOPICS = {"/slave/estimate", "/sim/truth", "/master/state", "/slave/state", "/slave/status", "/operator/hand",
+                   "/slave/palpation", "/slave/identification", "/master/joint_states", "/slave/joint_states", "/tf",
+                   "/scene/arms", "/scene/tissue", "/log"}
+
+
 class _WatchedLog:
     """The supervisor's output, to a file, with the first ``ws://`` URL a process prints (``palpate foxglove``)."""
 
@@ -575,8 +581,15 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
                 seen["channels"] = client.wait_for_channels(["/slave/estimate", "/master/state", "/sim/truth", "/tf",
                                                              "/scene/arms", "/scene/tissue", "/slave/palpation"], 30)
                 client.subscribe(sorted(client.channels))
-                seen["msgs"] = client.receive(90, until=lambda ms: {"/slave/palpation", "/slave/identification"}
-                                              <= {m.topic for m in ms})
+                # until every channel has come, and a palpation has been identified (the operator visits zone B
+                # again and again for 40 s; the phantom is sent again every 2 s)
+                msgs, t_end = [], time.monotonic() + 90
+                seen["msgs"] = msgs
+                while not FOXGLOVE_TOPICS <= {m.topic for m in msgs} and time.monotonic() < t_end:
+                    try:
+                        msgs += client.receive(1.0)
+                    except RuntimeError:   # the session ended and its server with it: the check below says what is missing
+                        break
         except Exception as exc:   # reported below
             seen["error"] = repr(exc)
 
@@ -613,9 +626,7 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
     assert seen["channels"]["/tf"].schema_name == "foxglove.FrameTransforms"
     assert seen["channels"]["/slave/estimate"].schema_encoding == "jsonschema"
     got = {m.topic for m in seen["msgs"]}
-    assert got >= {"/slave/estimate", "/sim/truth", "/master/state", "/slave/state", "/slave/status", "/operator/hand",
-                   "/slave/palpation", "/slave/identification", "/master/joint_states", "/slave/joint_states", "/tf",
-                   "/scene/arms", "/scene/tissue", "/log"}, got
+    assert got >= FOXGLOVE_TOPICS, f"never received {sorted(FOXGLOVE_TOPICS - got)}"
     for topic, stream, key, field in (("/slave/estimate", est, "f", "f"), ("/sim/truth", rec.stream("sim/truth"),
                                       "f_true", "f_true"), ("/master/state", rec.stream("master/state"), "f_reflected",
                                                             "f_reflected")):
@@ -629,5 +640,21 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
     served = [m.data for m in seen["msgs"] if m.topic == "/slave/status" and m.data["seq"] in modes]
     assert served and all(d["mode_name"] == modes[d["seq"]] for d in served)
     assert "PALPATING" in {d["mode_name"] for d in served}
-    palpation = [m.data for m in seen["msgs"] if m.topic == "/slave/palpation"]
-    assert max(d["f_normal"] for d in palpation) > 0.3 and max(d["indentation"] or 0.0 for d in palpation) > 1e-3
+    # the palpation channel: nᵀF̂_e of the estimate it was made from, and x − x0 with the slave's own x0 (its event)
+    presses = sorted((e["t"], e["x0"]) for e in rec.events("palpation") if e.get("phase") == "press")
+    assert presses, "the slave announced no contact point"
+    est_f = {round(float(t), 6): f for t, f in zip(est.t, est.field("f"))}
+    n = np.array(next(e["normal"] for e in rec.events("config"))) if rec.events("config") else np.array([0.0, 0.0, -1.0])
+    checked = 0
+    for m in seen["msgs"]:
+        if m.topic != "/slave/palpation":
+            continue
+        d = m.data
+        t = d["timestamp"]["sec"] + 1e-9 * d["timestamp"]["nsec"]
+        if round(t, 6) in est_f:
+            assert abs(d["f_normal"] - float(n @ est_f[round(t, 6)])) <= 1e-9
+            checked += 1
+        earlier = [x0 for t_press, x0 in presses if t_press <= t]
+        if d["indentation"] is not None and earlier:
+            assert d["indentation"] == pytest.approx(d["x"] - earlier[-1], abs=1e-9)
+    assert checked > 0

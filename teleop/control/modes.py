@@ -125,6 +125,10 @@ class ModeMachine:
         A palpation finished (completed or aborted by its own safety checks): identify it.
     on_palpation_aborted : callable(token, error: str), optional
         Safe-hold stopped a palpation: answer its request with ``error``.
+    on_phase : callable(phase: str, details: dict), optional
+        The running palpation entered ``phase``: "press" (details ``x0``, the contact point along n, m, and
+        ``t_contact``, s, device time) or "retract" (``aborted``: the abort reason, None after a full press).
+        The slave publishes them as ``palpation`` events (a live view's indentation is x − x0).
 
     Attributes
     ----------
@@ -137,9 +141,11 @@ class ModeMachine:
     """
 
     def __init__(self, model: RobotModel, config: SlaveConfig, *, on_mode: Callable = no_op,
-                 on_palpation: Callable = no_op, on_palpation_aborted: Callable = no_op) -> None:
+                 on_palpation: Callable = no_op, on_palpation_aborted: Callable = no_op,
+                 on_phase: Callable = no_op) -> None:
         self.model, self.config = model, config
         self.on_mode, self.on_palpation, self.on_palpation_aborted = on_mode, on_palpation, on_palpation_aborted
+        self.on_phase = on_phase
         n = np.asarray(config.normal, dtype=float)
         self.n = n / np.linalg.norm(n)
         self.law = CartesianPD(model, config.stiffness, config.damping, OMNI_FORCE_LIMIT,
@@ -188,7 +194,11 @@ class ModeMachine:
             return self.track(q, est, self.hold_point)
         if mode is Mode.PALPATING:
             routine = self.routine
+            before = routine.phase
             tau = routine.step(t, q, est)
+            if routine.phase is not before and routine.phase.value in ("press", "retract"):
+                self.on_phase(routine.phase.value, {"x0": routine.x0, "t_contact": routine.t_contact}
+                              if routine.phase.value == "press" else {"aborted": routine.abort_reason})
             if routine.phase.value == "press" and routine.record.f_desired:
                 self.f_desired = routine.record.f_desired[-1]
             if routine.finished:

@@ -91,7 +91,8 @@ class Slave:
         self.observer = make_observer(config.observer, self.model, config.dt)
         self.machine = ModeMachine(self.model, config, on_mode=self._on_mode, on_palpation=self._identify_in_worker,
                                    on_palpation_aborted=lambda query, error: self.results.put(
-                                       (query, error_doc(error, stopped_by="safe-hold"))))
+                                       (query, error_doc(error, stopped_by="safe-hold"))),
+                                   on_phase=lambda phase, details: self.event("palpation", phase=phase, **details))
         self.n = self.machine.n
         self.zones = ZoneWorker(config.library)   # identification and classification, in a child process
         #: the registry's entries as compact JSON (a parsed entry took ~5× the memory: ~24 kB a zone)

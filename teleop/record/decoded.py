@@ -413,6 +413,7 @@ class _State:
     zones: list = field(default_factory=list)   # cleaned slave/zones entries (_clean_zone)
     normal_from_slave: bool = False   # the slave's own normal (its config event) outranks the scene's
     armed: bool = False            # saw this palpation start: its contact point can be found
+    mode_t: float = -math.inf      # sender time of the newest mode report applied, s
     tissue_sent: int | None = None
 
 
@@ -582,7 +583,7 @@ class SessionDecoder:
         elif msg.type == P.MsgType.TRUTH:
             s.truth = (log_time, msg.values[0:3].copy(), msg.values[3:6].copy())
         elif msg.type == P.MsgType.STATUS:
-            self._set_mode(int(msg.values[0]))
+            self._set_mode(int(msg.values[0]), msg.t)
         return []
 
     def _binary(self, stream: str, msg: P.Message, log_time: int) -> list[Decoded]:
@@ -603,8 +604,14 @@ class SessionDecoder:
             out += self._palpation(msg, log_time)
         return out
 
-    def _set_mode(self, mode: int) -> None:
+    def _set_mode(self, mode: int, t: float | None = None) -> None:
+        """The slave's mode at sender time ``t`` (s; a mode event's or a STATUS message's): an older report
+        than the newest applied one (a STATUS sent before a mode event and taken after it) changes nothing."""
         s = self.s
+        if t is not None:
+            if t < s.mode_t:
+                return
+            s.mode_t = t
         if mode != s.mode:
             # a contact point is searched for only in a palpation seen from its start (not one joined halfway)
             s.armed = mode == P.Mode.PALPATING and s.mode is not None
@@ -831,13 +838,27 @@ class SessionDecoder:
             out.append(self._json("/slave/identification", zone, log_time))
         elif kind == "mode":
             mode = doc.get("mode")
-            if mode in P.Mode.__members__:
-                self._set_mode(int(P.Mode[mode]))
+            if isinstance(mode, str) and mode in P.Mode.__members__:
+                t = doc.get("t")
+                self._set_mode(int(P.Mode[mode]), t if isinstance(t, (int, float)) and math.isfinite(t) else None)
             why = doc.get("why")
             level = "WARNING" if mode == "SAFE_HOLD" else "INFO"
             out.append(self._log(f"mode {mode}" + (f" ({why})" if why else ""), level, "mode", log_time))
         elif kind == "fault":
             out.append(self._log(f"fault: {doc.get('error')}", "ERROR", "fault", log_time))
+        elif kind == "palpation":   # the slave's own contact point: the indentation is x − x0 with it
+            s = self.s
+            phase = doc.get("phase")
+            if phase == "press" and doc.get("x0") is not None:
+                s.x0 = _number(doc["x0"], "x0", 0.0)
+                s.armed = False   # found: no mirror needed
+                out.append(self._log(f"palpation: contact at x0 = {1e3 * s.x0:.2f} mm along n", "INFO", "palpation",
+                                     log_time))
+            elif phase == "retract":
+                s.armed = False   # the press is over (or never began): nothing more to find
+                why = doc.get("aborted")
+                out.append(self._log("palpation: retracting" + (f" (aborted: {why})" if why else ""),
+                                     "WARNING" if why else "INFO", "palpation", log_time))
         else:
             out.append(self._log(f"{kind}: {json.dumps(doc)[:200]}", "INFO", str(kind), log_time))
         return out

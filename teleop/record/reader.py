@@ -20,14 +20,13 @@ import json
 import math
 import os
 import struct
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from device.errors import ConfigError, DataFormatError, ProtocolError
-
-from teleop.transport import protocol as P
 from teleop.record.schema import (
     BINARY_ENCODING,
     JSON_ENCODING,
@@ -38,6 +37,7 @@ from teleop.record.schema import (
     ZONES_STREAM,
     relative_name,
 )
+from teleop.transport import protocol as P
 
 
 @dataclass
@@ -548,6 +548,22 @@ class RecoverSummary:
     orphans: int = 0
 
 
+@contextmanager
+def atomic_output(output: Path, suffix: str):
+    """Write ``output`` through ``output + suffix``: fsynced and renamed to ``output`` when the block ends
+    normally, removed when it raises (so ``output`` is never a half-written file)."""
+    tmp = output.with_name(output.name + suffix)
+    try:
+        with open(tmp, "wb") as out:
+            yield out
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, output)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def check_output(source: Path, output: Path, overwrite: bool, same_file: str) -> None:
     """Refuse an output that is the source (``same_file``: the message), a folder, an existing file (without
     ``overwrite``) or in a folder that does not exist; ConfigError naming the problem."""
@@ -598,7 +614,6 @@ def recover_recording(source, output, *, overwrite: bool = False, compression: s
     comp = compression_type(compression)
     check_output(source, output, overwrite, f"the output {output} is the file to recover: give another name, e.g. "
                                             f"{source.name.removesuffix('.part')}")
-    tmp = output.with_name(output.name + ".recovering")
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
     per_topic: dict[int, int] = {}
@@ -608,59 +623,52 @@ def recover_recording(source, output, *, overwrite: bool = False, compression: s
     stopped, complete = None, False
     with _open_mcap(source) as fh:
         size = os.fstat(fh.fileno()).st_size
-        try:
-            with open(tmp, "wb") as out:
-                w = None
-                try:
-                    for rec, end, in_chunk in _iter_records(fh):
-                        if isinstance(rec, (DataEnd, Footer)):
-                            complete, used = True, end
-                            break
-                        if isinstance(rec, Header):
-                            if w is None:
-                                w = Writer(out, compression=comp)
-                                w.start(profile=rec.profile, library=rec.library)
-                        elif w is None:
-                            raise _BadRecord("corrupt", f"the first record is a {type(rec).__name__}, not a header", 8)
-                        elif isinstance(rec, Schema):
-                            if rec.id not in schema_ids:
-                                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-                        elif isinstance(rec, Channel):
-                            if rec.id not in channel_ids:
-                                cid = w.register_channel(rec.topic, rec.message_encoding,
-                                                         schema_ids.get(rec.schema_id, 0), dict(rec.metadata))
-                                channel_ids[rec.id], topics[cid], per_topic[cid] = cid, rec.topic, 0
-                        elif isinstance(rec, Message):
-                            cid = channel_ids.get(rec.channel_id)
-                            if cid is None:
-                                orphans += 1
-                            else:
-                                w.add_message(cid, log_time=rec.log_time, data=rec.data,
-                                              publish_time=rec.publish_time, sequence=rec.sequence)
-                                per_topic[cid] += 1
-                                n += 1
-                        elif isinstance(rec, Attachment):
-                            w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
-                            atts += 1
-                        elif isinstance(rec, Metadata):
-                            w.add_metadata(rec.name, dict(rec.metadata))
-                            metas += 1
-                        if in_chunk:
-                            chunk_ends.add(end)
-                        used = end
-                except _BadRecord as bad:
-                    stopped = f"{bad.kind} at byte {bad.offset}: {bad.detail}"
-                if w is None:
-                    raise DataFormatError(f"{source}: nothing to recover: {stopped or 'no header record'}")
-                w.add_metadata("palpate.recovered", {"source": str(source), "source_bytes": str(size),
-                                                     "bytes_used": str(used), "messages": str(n),
-                                                     "complete": str(complete).lower(), "stopped": stopped or ""})
-                w.finish()
-                out.flush()
-                os.fsync(out.fileno())
-            os.replace(tmp, output)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        with atomic_output(output, ".recovering") as out:
+            w = None
+            try:
+                for rec, end, in_chunk in _iter_records(fh):
+                    if isinstance(rec, (DataEnd, Footer)):
+                        complete, used = True, end
+                        break
+                    if isinstance(rec, Header):
+                        if w is None:
+                            w = Writer(out, compression=comp)
+                            w.start(profile=rec.profile, library=rec.library)
+                    elif w is None:
+                        raise _BadRecord("corrupt", f"the first record is a {type(rec).__name__}, not a header", 8)
+                    elif isinstance(rec, Schema):
+                        if rec.id not in schema_ids:
+                            schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel):
+                        if rec.id not in channel_ids:
+                            cid = w.register_channel(rec.topic, rec.message_encoding,
+                                                     schema_ids.get(rec.schema_id, 0), dict(rec.metadata))
+                            channel_ids[rec.id], topics[cid], per_topic[cid] = cid, rec.topic, 0
+                    elif isinstance(rec, Message):
+                        cid = channel_ids.get(rec.channel_id)
+                        if cid is None:
+                            orphans += 1
+                        else:
+                            w.add_message(cid, log_time=rec.log_time, data=rec.data,
+                                          publish_time=rec.publish_time, sequence=rec.sequence)
+                            per_topic[cid] += 1
+                            n += 1
+                    elif isinstance(rec, Attachment):
+                        w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+                        atts += 1
+                    elif isinstance(rec, Metadata):
+                        w.add_metadata(rec.name, dict(rec.metadata))
+                        metas += 1
+                    if in_chunk:
+                        chunk_ends.add(end)
+                    used = end
+            except _BadRecord as bad:
+                stopped = f"{bad.kind} at byte {bad.offset}: {bad.detail}"
+            if w is None:
+                raise DataFormatError(f"{source}: nothing to recover: {stopped or 'no header record'}")
+            w.add_metadata("palpate.recovered", {"source": str(source), "source_bytes": str(size),
+                                                 "bytes_used": str(used), "messages": str(n),
+                                                 "complete": str(complete).lower(), "stopped": stopped or ""})
+            w.finish()
     return RecoverSummary(source, output, n, len(chunk_ends), {topics[c]: k for c, k in per_topic.items()}, atts,
                           metas, used, size, complete, stopped, orphans)

@@ -157,7 +157,8 @@ EVENT_SCHEMA = {
     "required": ["schema_version", "type", "t"],
     "properties": {
         "schema_version": {"const": 1},
-        "type": {"enum": ["identification", "mode", "fault"], "description": "kind of event (others may follow)"},
+        "type": {"enum": ["config", "identification", "mode", "fault", "palpation"],
+                 "description": "kind of event (others may follow; docs/protocol.md)"},
         "t": {"type": "number", "x-unit": "s", "description": "sender timestamp, CLOCK_MONOTONIC"},
         "mode": {"type": "string", "description": "mode events: the new mode (teleop.transport.protocol.Mode name)"},
         "why": {"type": "string"},

@@ -5,17 +5,20 @@ what it serves is :class:`teleop.record.decoded.SessionDecoder`'s decoded
 channels, the same as the recorder writes, so a live view and a recording
 opened in Foxglove show the same thing.
 
-Live (:func:`main`): a Zenoh peer that only listens.  Every sample of
-``palpate/<session>/**`` waits in a Zenoh ring channel (Rust, no Python on
-Zenoh's threads; when this process falls behind, the ring drops its oldest
-samples instead of blocking Zenoh, so the senders never wait for it) and
-one thread of this process drains it into the decoder, which decimates to
-``rate`` Hz per channel before anything reaches the browser; ``sim/scene``
-and ``slave/zones`` are asked by the viewer's poller
-(:class:`teleop.viewer.state.QueryPoller`), liveliness changes arrive on a
-second ring.  Nothing is sent to the session but those queries and this
-process's liveliness token; a browser that cannot keep up loses the oldest
-messages in the SDK's per-client buffer.
+Live (:func:`main`): a Zenoh peer that only listens.  Each stream of the
+session waits in a Zenoh ring channel of its own (Rust, no Python on Zenoh's
+threads; a ring drops its oldest samples instead of blocking Zenoh, so the
+senders never wait for this process).  At a decimated ``rate`` a ring holds
+one sample, and one thread of this process takes the newest of each stream
+once per period (``1 / rate``): the Python work is bounded by the output
+rate, not by the session's 1 kHz, so the view keeps up on a machine whose
+real-time loops leave it little CPU.  With ``rate`` 0 the rings hold 1 s and
+every sample is decoded.  Events come on a ring of their own, large enough
+that none is lost.  ``sim/scene`` and ``slave/zones`` are asked by the
+viewer's poller (:class:`teleop.viewer.state.QueryPoller`), liveliness
+changes arrive on a third ring.  Nothing is sent to the session but those
+queries and this process's liveliness token; a browser that cannot keep up
+loses the oldest messages in the SDK's per-client buffer.
 
 Replay (:func:`replay`): a recording's raw channels, in the order they were
 received (the file's order, which is the order the recorder decoded them
@@ -36,10 +39,16 @@ from teleop.record.decoded import DEFAULT_RATE, DEFAULT_SCENE_RATE, Decoded, Ses
 from teleop.record.reader import _open_mcap
 from teleop.record.schema import SCENE_ATTACHMENT, relative_name
 from teleop.transport import protocol as P
+from teleop.transport.session import undeclare_all
 
 DEFAULT_PORT = 8765
-#: samples waiting between Zenoh and the decoder (about 1 s of a session's streams)
-QUEUE_CAPACITY = 4096
+#: samples of one stream waiting between Zenoh and the decoder when every sample is served (--rate 0): 1 s
+QUEUE_CAPACITY = 1024
+#: events waiting (they are rare and all of them are shown)
+EVENT_CAPACITY = 1024
+#: the order the newest samples of a period are decoded in: the status (the mode) first, then a cycle's
+#: slave state before its estimate (the palpation channel pairs them)
+FEED_ORDER = ("slave/status", "sim/truth", "master/state", "slave/state", "slave/estimate", "operator/hand")
 
 
 @dataclass
@@ -152,21 +161,27 @@ def main(conf, session: str, *, host: str = "127.0.0.1", port: int = DEFAULT_POR
         if on_url is not None:
             on_url(server.url, server.app_url())
         with zenoh.open(conf) as z:
-            samples = z.declare_subscriber(keys.all, zenoh.handlers.RingChannel(QUEUE_CAPACITY))
+            # one ring per stream; at a decimated rate it holds only the newest sample, taken once per period
+            capacity = 1 if rate else QUEUE_CAPACITY
+            streams = [(name, z.declare_subscriber(P.key(session, *name.split("/")),
+                                                   zenoh.handlers.RingChannel(capacity))) for name in FEED_ORDER]
+            events = z.declare_subscriber(keys.events, zenoh.handlers.RingChannel(EVENT_CAPACITY))
             alive = z.liveliness().declare_subscriber(keys.alive_all, zenoh.handlers.RingChannel(64), history=True)
             token = z.liveliness().declare_token(keys.alive("foxglove"))
             poller = QueryPoller(z, session, zones_period, scene_retry)
             poller.start()
+            period = 1.0 / rate if rate else 0.002
             t_end = None if duration is None else t0 + duration
+            next_tick = time.monotonic()
             try:
                 while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
-                    busy = False
-                    while (s := samples.try_recv()) is not None:
-                        busy = True
+                    while (e := events.try_recv()) is not None:   # events first: a mode change precedes its samples
                         summary.received += 1
-                        if s.kind == zenoh.SampleKind.PUT:
-                            rel = relative_name(str(s.key_expr), session)
-                            server.publish(decoder.decode(rel, s.payload.to_bytes(), time.monotonic_ns()))
+                        server.publish(decoder.decode("slave/events", e.payload.to_bytes(), time.monotonic_ns()))
+                    for name, sub in streams:
+                        while (s := sub.try_recv()) is not None:
+                            summary.received += 1
+                            server.publish(decoder.decode(name, s.payload.to_bytes(), time.monotonic_ns()))
                     while (a := alive.try_recv()) is not None:
                         role = str(a.key_expr).rsplit("/", 1)[-1]
                         server.publish(decoder.alive({"role": role, "alive": a.kind == zenoh.SampleKind.PUT},
@@ -177,13 +192,11 @@ def main(conf, session: str, *, host: str = "127.0.0.1", port: int = DEFAULT_POR
                             poller.have_scene.set()
                         else:
                             server.publish(decoder.zones(doc, time.monotonic_ns()))
-                    if not busy:
-                        stop.wait(0.005)
+                    next_tick = max(next_tick + period, time.monotonic())
+                    stop.wait(max(0.0, next_tick - time.monotonic()))
             finally:
                 poller.close()
-                token.undeclare()
-                alive.undeclare()
-                samples.undeclare()
+                undeclare_all(token, alive, events, *(sub for _, sub in streams))
     finally:
         server.stop()
     summary.published, summary.rejected = dict(server.published), dict(decoder.reasons)
