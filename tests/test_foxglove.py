@@ -597,7 +597,7 @@ def test_the_shipped_layout_plots_fields_the_channels_have(tmp_path):
 
 @pytest.mark.parametrize("args,message", [
     (["foxglove", "--port", "70000", "--duration", "1"], "port must be"),
-    (["foxglove", "--rate", "-5", "--duration", "1"], "--rate must be"),
+    (["foxglove", "--rate", "-5", "--duration", "1"], "rate must be a non-negative number of Hz"),
     (["foxglove", "--replay", "/nonexistent.mcap"], "no such file"),
     (["record", "-o", "/tmp/x.mcap", "--decoded-rate", "nan"], "--decoded-rate"),
 ])

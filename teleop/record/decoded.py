@@ -267,11 +267,8 @@ def _rotation_x_to(d: np.ndarray) -> np.ndarray:
 
 
 def _color(c, alpha: float = 1.0) -> dict:
-    """Foxglove colour of an (r, g, b[, a]) in [0, 1] or 0xRRGGBB."""
-    if isinstance(c, (int, np.integer)):
-        c = (((c >> 16) & 255) / 255, ((c >> 8) & 255) / 255, (c & 255) / 255)
-    r, g, b = (min(1.0, max(0.0, float(v))) for v in list(c)[:3])
-    return {"r": r, "g": g, "b": b, "a": float(alpha)}
+    """Foxglove colour fields of an (r, g, b) in [0, 1] (a scene's colours are clipped by :func:`_rgb`)."""
+    return {"r": float(c[0]), "g": float(c[1]), "b": float(c[2]), "a": float(alpha)}
 
 
 def _vector(value, what: str, default=None) -> np.ndarray:
@@ -493,7 +490,11 @@ class SessionDecoder:
         for stream in streams:
             item = self._pending.pop(stream, None)
             if item is not None:
-                self._guard(stream, lambda: self._absorb(P.decode(item[0], STREAM_TYPES[stream]), item[1]))
+                data, log_time = item
+                self._guard(stream, self._absorb_bytes, data, STREAM_TYPES[stream], log_time)
+
+    def _absorb_bytes(self, data: bytes, mtype: P.MsgType, log_time: int) -> list[Decoded]:
+        return self._absorb(P.decode(data, mtype), log_time)
 
     def _due(self, topic: str, log_time: int) -> bool:
         """Whether ``topic`` may send at ``log_time``: at most one message per period, on average one per

@@ -65,7 +65,7 @@ class FoxgloveSummary:
 class _Server:
     """A foxglove-sdk WebSocket server with one channel per decoded channel (in its own Context).
 
-    ``subscribed`` is set once a client has subscribed to a channel.
+    ``subscribed`` is set once a client has subscribed to a channel; ``summary`` counts what it served.
     """
 
     def __init__(self, name: str, host: str, port: int) -> None:
@@ -94,7 +94,8 @@ class _Server:
             schema = foxglove.Schema(name=spec.schema_name, encoding=spec.schema_encoding, data=spec.schema_data)
             self.channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding=spec.message_encoding,
                                                     context=self.context, metadata=spec.metadata())
-        self.published: dict[str, int] = {}
+        self.t0 = time.monotonic()
+        self.summary = FoxgloveSummary(self.url)
 
     @property
     def url(self) -> str:
@@ -109,17 +110,16 @@ class _Server:
     def publish(self, items: list[Decoded]) -> None:
         for d in items:
             self.channels[d.topic].log(d.data, log_time=d.log_time)
-            self.published[d.topic] = self.published.get(d.topic, 0) + 1
+            self.summary.published[d.topic] = self.summary.published.get(d.topic, 0) + 1
+
+    def finished(self, decoder: SessionDecoder) -> FoxgloveSummary:
+        """The summary so far, with the decoder's refusals and the time served."""
+        self.summary.rejected = dict(decoder.reasons)
+        self.summary.duration = time.monotonic() - self.t0
+        return self.summary
 
     def stop(self) -> None:
         self.server.stop()
-
-
-def _check_rates(rate, scene_rate) -> None:
-    if rate is not None and not (isinstance(rate, (int, float)) and 0 <= rate < float("inf")):
-        raise ConfigError(f"--rate must be a non-negative number of Hz (0: every sample), got {rate!r}")
-    if not (isinstance(scene_rate, (int, float)) and 0 < scene_rate < float("inf")):
-        raise ConfigError(f"--scene-rate must be a positive number of Hz, got {scene_rate!r}")
 
 
 def main(conf, session: str, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: float = DEFAULT_RATE,
@@ -150,13 +150,11 @@ def main(conf, session: str, *, host: str = "127.0.0.1", port: int = DEFAULT_POR
 
     from teleop.viewer.state import QueryPoller
 
-    _check_rates(rate, scene_rate)
     keys = P.Keys(session)
     stop = stop or threading.Event()
     decoder = SessionDecoder(rate=rate, scene_rate=scene_rate)
     server = _Server(f"palpate {session}", host, port)
-    summary = FoxgloveSummary(server.url)
-    t0 = time.monotonic()
+    summary = server.summary
     try:
         if on_url is not None:
             on_url(server.url, server.app_url())
@@ -171,7 +169,7 @@ def main(conf, session: str, *, host: str = "127.0.0.1", port: int = DEFAULT_POR
             poller = QueryPoller(z, session, zones_period, scene_retry)
             poller.start()
             period = 1.0 / rate if rate else 0.002
-            t_end = None if duration is None else t0 + duration
+            t_end = None if duration is None else server.t0 + duration
             next_tick = time.monotonic()
             try:
                 while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
@@ -199,9 +197,7 @@ def main(conf, session: str, *, host: str = "127.0.0.1", port: int = DEFAULT_POR
                 undeclare_all(token, alive, events, *(sub for _, sub in streams))
     finally:
         server.stop()
-    summary.published, summary.rejected = dict(server.published), dict(decoder.reasons)
-    summary.duration = time.monotonic() - t0
-    return summary
+    return server.finished(decoder)
 
 
 def replay(path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: float = DEFAULT_RATE,
@@ -231,7 +227,6 @@ def replay(path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: flo
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
-    _check_rates(rate, scene_rate)
     if not (isinstance(speed, (int, float)) and speed > 0):
         raise ConfigError(f"--speed must be positive (inf: as fast as possible), got {speed!r}")
     path = Path(path)
@@ -254,8 +249,7 @@ def replay(path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: flo
                                   f"{path} -o FIXED.mcap'") from None
         raw = {cid for cid, ch in (summ.channels if summ else {}).items() if "decoded_from" not in ch.metadata}
         server = _Server(f"palpate replay {path.name}", host, port)
-        summary = FoxgloveSummary(server.url)
-        t0 = time.monotonic()
+        summary = server.summary
         try:
             if on_url is not None:
                 on_url(server.url, server.app_url())
@@ -285,9 +279,8 @@ def replay(path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: flo
             else:   # played to the end
                 if scene is not None:   # the scene came after the last sample
                     server.publish(decoder.scene(*scene))
-                summary.published, summary.rejected = dict(server.published), dict(decoder.reasons)
                 if on_done is not None:
-                    on_done(summary)
+                    on_done(server.finished(decoder))
                 if linger > 0:
                     stop.wait(None if linger == float("inf") else linger)
         except (McapError, ValueError, EOFError) as exc:
@@ -295,6 +288,4 @@ def replay(path, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT, rate: flo
                                   f"keeps every intact chunk") from None
         finally:
             server.stop()
-    summary.published, summary.rejected = dict(server.published), dict(decoder.reasons)
-    summary.duration = time.monotonic() - t0
-    return summary
+    return server.finished(decoder)
