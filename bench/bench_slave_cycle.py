@@ -150,6 +150,7 @@ def control_part(reps: int = 7, calls: int = 5000) -> tuple[list[float], list[fl
     slave = Slave(None, P.Keys("bench"), sim, SlaveConfig(normal=tuple(surface.n)), sim=sim)
     slave.watchdog.arm_after = 0.0
     slave.watchdog.timeout = slave.watchdog.confirm = 1e9
+    slave.pub_events = NullPublisher()   # the mode events of STARTING -> RESYNC -> TELEOP
     master_out = P.Outbox(NullPublisher(), P.MsgType.MASTER_STATE)
     slave.master_source = ring = Ring()
     master = [*q0.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
