@@ -140,26 +140,6 @@ def _cpu_of(match: str, stop: threading.Event, box: dict) -> None:
         box["cores"] = (c1 - c0) / hz / max(t1 - t0, 1e-9)
 
 
-class _Log:
-    """The supervisor's output to a file; catches the Foxglove URL."""
-
-    def __init__(self, path) -> None:
-        self.fh = open(path, "w")   # noqa: SIM115 (closed by the caller's process end)
-        self.url = None
-        self.got = threading.Event()
-
-    def write(self, text: str) -> None:
-        self.fh.write(text)
-        if self.url is None and "ws://" in text:
-            import re
-
-            self.url = re.search(r"ws://[0-9.]+:[0-9]+", text).group(0)
-            self.got.set()
-
-    def flush(self) -> None:
-        self.fh.flush()
-
-
 BARE_PEER = """
 import sys, time, zenoh
 conf = zenoh.Config()
@@ -197,18 +177,18 @@ def live() -> None:
     """Three loopback sessions: alone; with a bare zenoh peer draining every key (the baseline: what any
     listener of the whole session costs, it and the senders); with --foxglove and a client on every channel."""
     sys.path.insert(0, str(ROOT / "tests"))
-    from foxglove_client import FoxgloveClient
+    from foxglove_client import FoxgloveClient, UrlWatcher
 
     from teleop.nodes.loopback import loopback
 
     for mode in ("alone", "bare zenoh peer", "--foxglove + client"):
         with tempfile.TemporaryDirectory() as tmp:
-            log = _Log(Path(tmp) / "log.txt")
+            log = UrlWatcher(Path(tmp) / "log.txt")
             got, cpu = {}, {}
             stop = threading.Event()
 
             def client() -> None:
-                if not log.got.wait(120):
+                if not log.got_url.wait(120):
                     return
                 with FoxgloveClient(log.url, timeout=30) as c:
                     c.wait_for_channels(["/slave/estimate"], 30)

@@ -23,7 +23,9 @@ from __future__ import annotations
 import base64
 import itertools
 import json
+import re
 import struct
+import threading
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -214,3 +216,22 @@ class FoxgloveClient:
             counts = {t: sum(m.topic == t for m in out) for t in dict.fromkeys(m.topic for m in out)}
             raise AssertionError(f"{e}; received {len(out)} messages {counts}") from None
         return out
+
+
+class UrlWatcher:
+    """A stream for a supervisor's output (``teleop.nodes.loopback.loopback(stream=...)``): writes it to ``path``
+    and keeps the first ``ws://`` URL a process prints (``palpate foxglove``) in ``url``, setting ``got_url``."""
+
+    def __init__(self, path) -> None:
+        self.fh = open(path, "w")   # noqa: SIM115 (a stream for the whole session; closed with the process)
+        self.url: str | None = None
+        self.got_url = threading.Event()
+
+    def write(self, text: str) -> None:
+        self.fh.write(text)
+        if self.url is None and (m := re.search(r"ws://[0-9.]+:[0-9]+", text)):
+            self.url = m.group(0)
+            self.got_url.set()
+
+    def flush(self) -> None:
+        self.fh.flush()

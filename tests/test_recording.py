@@ -532,26 +532,6 @@ FOXGLOVE_TOPICS = {"/slave/estimate", "/sim/truth", "/master/state", "/slave/sta
                    "/scene/arms", "/scene/tissue", "/log"}
 
 
-class _WatchedLog:
-    """The supervisor's output, to a file, with the first ``ws://`` URL a process prints (``palpate foxglove``)."""
-
-    def __init__(self, path: Path) -> None:
-        self.fh = open(path, "w")
-        self.url: str | None = None
-        self.got_url = threading.Event()
-
-    def write(self, text: str) -> None:
-        self.fh.write(text)
-        if self.url is None and "ws://" in text:
-            import re
-
-            self.url = re.search(r"ws://[0-9.]+:[0-9]+", text).group(0)
-            self.got_url.set()
-
-    def flush(self) -> None:
-        self.fh.flush()
-
-
 def test_a_recorded_loopback_session_round_trips(tmp_path):
     """Record a short loopback session with a Foxglove client watching it (``--foxglove``); read the recording back,
     re-run the FTO offline: the online estimates, to float tolerance; and the force the client was served is the
@@ -562,14 +542,14 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
     """
     from device.models.by_name import make_model
     from estimation.observers.fto import FiniteTimeObserver
-    from foxglove_client import FoxgloveClient
+    from foxglove_client import FoxgloveClient, UrlWatcher
     from teleop.nodes.loopback import loopback
 
     lf = tmp_path / "one.toml"
     lf.write_text((ROOT / "launch" / "loopback.toml").read_text().replace(
         'command = ["operator", "--report"', 'command = ["operator", "--visits", "B", "--report"'))
     rec_path = tmp_path / "loopback.mcap"
-    log = _WatchedLog(tmp_path / "log.txt")
+    log = UrlWatcher(tmp_path / "log.txt")
     seen: dict = {}
 
     def watch() -> None:   # a Foxglove client, as a user's app would connect to the printed URL
