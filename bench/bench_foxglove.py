@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import machine
+from common import machine, process_cpu
 
 from teleop.record.decoded import SessionDecoder
 from teleop.record.writer import RecordingWriter
@@ -116,30 +116,6 @@ def offline(seconds: float) -> None:
                   f"core, file {path.stat().st_size / 1e6:5.1f} MB ({path.stat().st_size / seconds / 1e3:.0f} kB/s)")
 
 
-def _cpu_of(match: str, stop: threading.Event, box: dict) -> None:
-    """Poll /proc for a process whose command line contains ``match``; keep its first and last CPU ticks."""
-    hz = os.sysconf("SC_CLK_TCK")
-    while not stop.is_set():
-        for pid in os.listdir("/proc"):
-            if not pid.isdigit():
-                continue
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-                if match not in cmd:
-                    continue
-                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            ticks = int(fields[11]) + int(fields[12])
-            now = time.monotonic()
-            box.setdefault("first", (now, ticks))
-            box["last"] = (now, ticks)
-        stop.wait(0.5)
-    if "first" in box:
-        (t0, c0), (t1, c1) = box["first"], box["last"]
-        box["cores"] = (c1 - c0) / hz / max(t1 - t0, 1e-9)
-
-
 BARE_PEER = """
 import sys, time, zenoh
 conf = zenoh.Config()
@@ -215,10 +191,10 @@ def live() -> None:
             threads = []
             if mode == "bare zenoh peer":
                 threads = [threading.Thread(target=bare, daemon=True),
-                           threading.Thread(target=_cpu_of, args=("import sys, time, zenoh", stop, cpu), daemon=True)]
+                           threading.Thread(target=process_cpu, args=("import sys, time, zenoh", stop, cpu), daemon=True)]
             elif mode != "alone":
                 threads = [threading.Thread(target=client, daemon=True),
-                           threading.Thread(target=_cpu_of, args=("teleop.cli foxglove", stop, cpu), daemon=True)]
+                           threading.Thread(target=process_cpu, args=("teleop.cli foxglove", stop, cpu), daemon=True)]
             for th in threads:
                 th.start()
             rep = loopback(seed=0, stream=log, foxglove=0 if mode.startswith("--foxglove") else None)

@@ -1,4 +1,4 @@
-"""Helpers shared by the benchmark scripts: machine description and percentiles."""
+"""Helpers shared by the benchmark scripts: machine description, percentiles, a process's CPU."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import os
 import platform
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -55,3 +56,28 @@ def bare_loop_floor(seconds: float = 10.0) -> dict:
     late = loop.lateness.summary()
     return {"scheduling": got, "cycles": loop.k, "overrun_pct": 100.0 * loop.overruns / max(loop.k, 1),
             "late_p99_us": late.get("p99", float("nan")), "late_max_us": late.get("max", float("nan"))}
+
+
+def process_cpu(match: str, stop, box: dict) -> None:
+    """Poll /proc for a process whose command line contains ``match`` until ``stop`` (a threading.Event) is set;
+    ``box["cores"]``: its CPU time over that span, in cores (run it in a thread beside the session)."""
+    hz = os.sysconf("SC_CLK_TCK")
+    while not stop.is_set():
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+                if match not in cmd:
+                    continue
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            ticks = int(fields[11]) + int(fields[12])
+            now = time.monotonic()
+            box.setdefault("first", (now, ticks))
+            box["last"] = (now, ticks)
+        stop.wait(0.5)
+    if "first" in box:
+        (t0, c0), (t1, c1) = box["first"], box["last"]
+        box["cores"] = (c1 - c0) / hz / max(t1 - t0, 1e-9)

@@ -220,16 +220,18 @@ class FoxgloveClient:
 
 class UrlWatcher:
     """A stream for a supervisor's output (``teleop.nodes.loopback.loopback(stream=...)``): writes it to ``path``
-    and keeps the first ``ws://`` URL a process prints (``palpate foxglove``) in ``url``, setting ``got_url``."""
+    and keeps the first match of ``pattern`` a process prints (by default a ``ws://`` URL, as ``palpate foxglove``
+    prints it) in ``url``, setting ``got_url``."""
 
-    def __init__(self, path) -> None:
+    def __init__(self, path, pattern: str = r"ws://[0-9.]+:[0-9]+") -> None:
         self.fh = open(path, "w")   # noqa: SIM115 (a stream for the whole session; closed with the process)
+        self.pattern = re.compile(pattern)
         self.url: str | None = None
         self.got_url = threading.Event()
 
     def write(self, text: str) -> None:
         self.fh.write(text)
-        if self.url is None and (m := re.search(r"ws://[0-9.]+:[0-9]+", text)):
+        if self.url is None and (m := self.pattern.search(text)):
             self.url = m.group(0)
             self.got_url.set()
 

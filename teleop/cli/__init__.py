@@ -39,6 +39,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "phantoms": ("teleop.cli.classification", "phantoms", "identify and classify the 190 measured phantom curves"),
     "view": ("teleop.cli.view", "view", "live 3-D meshcat view of a session"),
     "foxglove": ("teleop.cli.foxglove", "foxglove", "serve a live session or a recording to Foxglove (WebSocket)"),
+    "ros2-bridge": ("teleop.cli.ros2", "ros2_bridge", "a live session as ROS 2 topics and an identify service (rmw_zenoh)"),
     "record": ("teleop.cli.record", "record", "record every session topic to an MCAP file"),
     "replay": ("teleop.cli.record", "replay", "republish an MCAP recording over Zenoh"),
     "export": ("teleop.cli.record", "export", "add the decoded channels Foxglove plots to an existing recording"),

@@ -59,6 +59,27 @@ def add_foxglove_option(p: argparse.ArgumentParser) -> None:
                         "free port); the process prints the ws:// URL to open")
 
 
+def _ros_router(text: str) -> str:
+    from teleop.transport.session import check_endpoint
+
+    if text == "none":
+        return text
+    try:
+        return check_endpoint(text, "--ros2")
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(f"{exc}; or 'none'") from None
+
+
+def add_ros2_option(p: argparse.ArgumentParser) -> None:
+    """``--ros2 [ROUTER]``: also bridge the session to ROS 2 (``palpate ros2-bridge``, docs/ros2.md)."""
+    from teleop.ros2.bridge import ROS_ROUTER
+
+    p.add_argument("--ros2", type=_ros_router, nargs="?", const=ROS_ROUTER, metavar="ROUTER",
+                   help=f"also publish the session as ROS 2 topics (rmw_zenoh), joining the ROS router at ROUTER "
+                        f"(default {ROS_ROUTER}; 'none': no router); ROS peers may also connect to the endpoint "
+                        "the bridge prints")
+
+
 def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="launch file (path, or the name of a shipped one: loopback, master, slave, router)")
     p.add_argument("--seed", type=int, default=0)
@@ -68,13 +89,15 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--view", action="store_true", help="also start the meshcat viewer")
     p.add_argument("--record", metavar="FILE.mcap", help="also record every session topic to this MCAP file")
     add_foxglove_option(p)
+    add_ros2_option(p)
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
 
 
 def run_launch(args: argparse.Namespace) -> int:
     if args.timeout is not None and not args.timeout > 0:
         raise ConfigError(f"--timeout must be a positive number of seconds, got {args.timeout:g}")
-    lf = with_observers(check_commands(load_launch_file(args.file)), args.view, args.record, args.foxglove)
+    lf = with_observers(check_commands(load_launch_file(args.file)), args.view, args.record, args.foxglove,
+                        args.ros2)
     sup = Supervisor(lf, seed=args.seed, run_dir=args.run_dir, session=args.session)
     if args.dry_run:
         for role, cmd in sup.commands().items():

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from teleop.cli.launch import add_foxglove_option, check_commands
+from teleop.cli.launch import add_foxglove_option, add_ros2_option, check_commands
 from teleop.nodes.launcher import load_launch_file
 from teleop.nodes.loopback import loopback, print_summary
 
@@ -21,6 +21,7 @@ def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--view", action="store_true", help="also start the meshcat viewer (prints its URL)")
     p.add_argument("--record", metavar="FILE.mcap", help="also record the session to an MCAP file")
     add_foxglove_option(p)
+    add_ros2_option(p)
     p.add_argument("--launch-file", default="loopback", help="launch file to run (default: the shipped loopback.toml)")
 
 
@@ -28,7 +29,7 @@ def run_loopback(args: argparse.Namespace) -> int:
     # --duration is checked by loopback(), before any process starts
     check_commands(load_launch_file(args.launch_file))
     report = loopback(args.duration, args.report, args.seed, args.view, args.record, args.launch_file,
-                      foxglove=args.foxglove)
+                      foxglove=args.foxglove, ros2=args.ros2)
     print_summary(report)
     if args.report:
         print(f"report written to {args.report}")

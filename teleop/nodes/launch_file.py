@@ -8,7 +8,7 @@ A launch file names a session and lists processes::
     host = "127.0.0.1"            # endpoints tcp/<host>:<port>
     multicast_scouting = false
     [[process]]
-    role = "master"               # master, slave, operator, router, recorder, viewer, foxglove, replay
+    role = "master"               # master, slave, operator, router, recorder, viewer, foxglove, ros2, replay
     command = ["master", "--device", "sim", "--seed", "{seed}"]
     listen = "auto"               # a free port; or an endpoint "tcp/0.0.0.0:7447"; or "" (none)
     connect = []                  # extra endpoints; peers of this file are connected automatically
@@ -53,6 +53,7 @@ ROLE_COMMANDS = {
     "recorder": "record",
     "viewer": "view",
     "foxglove": "foxglove",
+    "ros2": "ros2-bridge",
     "replay": "replay",
 }
 #: the placeholders a command may use
@@ -248,8 +249,11 @@ def load_launch_file(path: str | Path) -> LaunchFile:
     return LaunchFile(str(path), checked.session.name, checked.zenoh.host, checked.zenoh.multicast_scouting, procs)
 
 
-def with_observers(lf: LaunchFile, view: bool, record: str | None, foxglove: int | None = None) -> LaunchFile:
-    """Add the optional viewer, recorder and Foxglove server (on port ``foxglove``; 0: a free one) processes."""
+def with_observers(lf: LaunchFile, view: bool, record: str | None, foxglove: int | None = None,
+                   ros2: str | None = None) -> LaunchFile:
+    """Add the optional viewer, recorder, Foxglove server (on port ``foxglove``; 0: a free one) and ROS 2 bridge
+    (joining the ROS router at endpoint ``ros2``, or none if "none"; ROS peers may also connect to it directly on a
+    free loopback port, printed) processes."""
     procs = list(lf.processes)
     if record:
         procs.append(ProcessSpec("recorder", ["record", "-o", record], listen="auto", optional=True))
@@ -257,4 +261,7 @@ def with_observers(lf: LaunchFile, view: bool, record: str | None, foxglove: int
         procs.append(ProcessSpec("viewer", ["view"], listen="auto", optional=True))
     if foxglove is not None:
         procs.append(ProcessSpec("foxglove", ["foxglove", "--port", str(int(foxglove))], listen="auto", optional=True))
+    if ros2 is not None:
+        procs.append(ProcessSpec("ros2", ["ros2-bridge", "--ros-connect", ros2, "--ros-listen", "tcp/127.0.0.1:0"],
+                                 listen="auto", optional=True))
     return LaunchFile(lf.path, lf.session, lf.host, lf.multicast_scouting, procs)

@@ -177,7 +177,7 @@ STARTUP_AND_STOP = 60.0
 
 def loopback(duration: float | None = None, report_path: str | None = None, seed: int = 0, view: bool = False,
              record: str | None = None, launch_file: str = "loopback", stream=sys.stdout,
-             foxglove: int | None = None) -> dict:
+             foxglove: int | None = None, ros2: str | None = None) -> dict:
     """Run the main job; returns its report (see :func:`build_report`).
 
     Parameters
@@ -189,7 +189,7 @@ def loopback(duration: float | None = None, report_path: str | None = None, seed
     """
     if duration is not None and not (duration > 0 and math.isfinite(duration)):
         raise ConfigError(f"--duration must be a positive number of seconds, got {duration:g}")
-    lf = with_observers(load_launch_file(launch_file), view, record, foxglove)
+    lf = with_observers(load_launch_file(launch_file), view, record, foxglove, ros2)
     with tempfile.TemporaryDirectory(prefix="palpate-loopback-") as tmp:
         run_dir = Path(tmp)
         extra = {"operator": [] if duration is None else ["--duration", f"{duration:g}", "--repeat"]}
