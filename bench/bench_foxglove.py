@@ -28,8 +28,6 @@ Run: python bench/bench_foxglove.py [--seconds 10] [--live] [--figure OUT.png --
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
 import sys
 import tempfile
 import threading
@@ -37,7 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import machine, process_cpu
+from common import drain_session, machine, process_cpu, session_line
 
 from teleop.record.decoded import SessionDecoder
 from teleop.record.writer import RecordingWriter
@@ -116,39 +114,6 @@ def offline(seconds: float) -> None:
                   f"core, file {path.stat().st_size / 1e6:5.1f} MB ({path.stat().st_size / seconds / 1e3:.0f} kB/s)")
 
 
-BARE_PEER = """
-import sys, time, zenoh
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("scouting/multicast/enabled", "false")
-conf.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
-n = 0
-with zenoh.open(conf) as z:
-    sub = z.declare_subscriber(sys.argv[2], zenoh.handlers.FifoChannel(4096))
-    t_end = time.monotonic() + float(sys.argv[3])
-    while time.monotonic() < t_end:
-        while sub.try_recv() is not None:
-            n += 1
-        time.sleep(0.005)
-print(n)
-"""
-
-
-def _endpoint_of(match: str, timeout: float = 60.0) -> tuple[str, str] | None:
-    """(listen endpoint, session) of the process whose command line contains ``match``."""
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        for pid in os.listdir("/proc"):
-            try:
-                words = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0") if pid.isdigit() else []
-            except OSError:
-                continue
-            if match in " ".join(words) and "--listen" in words and "--session" in words:
-                return words[words.index("--listen") + 1], words[words.index("--session") + 1]
-        time.sleep(0.2)
-    return None
-
-
 def live() -> None:
     """Three loopback sessions: alone; with a bare zenoh peer draining every key (the baseline: what any
     listener of the whole session costs, it and the senders); with --foxglove and a client on every channel."""
@@ -179,18 +144,9 @@ def live() -> None:
                     got["rate"] = len(msgs) / (time.monotonic() - t0)
                     got["estimates"] = sum(m.topic == "/slave/estimate" for m in msgs) / (time.monotonic() - t0)
 
-            def bare() -> None:   # a plain zenoh peer draining every key of the session, for 30 s
-                found = _endpoint_of("teleop.cli operator")
-                if found is None:
-                    return
-                time.sleep(3)
-                r = subprocess.run([sys.executable, "-c", BARE_PEER, found[0], f"palpate/{found[1]}/**", "30"],
-                                   capture_output=True, text=True, timeout=90, check=False)
-                got["samples"] = int(r.stdout.strip() or 0) / 30
-
             threads = []
             if mode == "bare zenoh peer":
-                threads = [threading.Thread(target=bare, daemon=True),
+                threads = [threading.Thread(target=drain_session, args=(got,), daemon=True),
                            threading.Thread(target=process_cpu, args=("import sys, time, zenoh", stop, cpu), daemon=True)]
             elif mode != "alone":
                 threads = [threading.Thread(target=client, daemon=True),
@@ -201,16 +157,8 @@ def live() -> None:
             stop.set()
             for th in threads:
                 th.join(10)
-        tel = rep["teleop"]
-        cyc, over = tel["loop_cycles"], tel["loop_overruns"]
-        cores = tel["cpu_cores"]
-        line = (f"  {mode:<20} zones {sum(z['correct'] for z in rep['zones'])}/{len(rep['zones'])}, watchdog trips "
-                f"{tel['watchdog_trips']}, overruns master {100 * over['master'] / cyc['master']:.2f} % / slave "
-                f"{100 * over['slave'] / cyc['slave']:.2f} %, CPU master + slave "
-                f"{cores['master']['total'] + cores['slave']['total']:.2f} cores")
-        if mode == "bare zenoh peer":
-            line += f"; the peer {cpu.get('cores', float('nan')):.2f} cores for {got.get('samples', 0):.0f} samples/s"
-        elif mode != "alone":
+        line = session_line(mode, rep, cpu, got)
+        if mode not in ("alone", "bare zenoh peer"):
             line += (f"; the Foxglove process {cpu.get('cores', float('nan')):.2f} cores; the client received "
                      f"{got.get('rate', 0):.0f} messages/s ({got.get('estimates', 0):.0f}/s of /slave/estimate)")
         print(line, flush=True)

@@ -22,15 +22,14 @@ Run: python bench/bench_ros2.py [--seconds 10] [--live]
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-from bench_foxglove import BARE_PEER, _endpoint_of, synthetic_session
-from common import machine, process_cpu
+from bench_foxglove import synthetic_session
+from common import drain_session, machine, process_cpu, session_line
 
 from teleop.ros2 import messages as M
 from teleop.ros2.bridge import DEFAULT_RATE, STREAMS, TOPICS, _Translator
@@ -48,12 +47,11 @@ def offline(seconds: float) -> None:
     base = (time.perf_counter() - t) / n
     i = M.Interfaces()
     tr = _Translator(i, "bench")
-    types = {**TOPICS, **{f"/palpate/{k}": v for k, v in TOPICS.items()}}
     msgs = 0
     t = time.perf_counter()
     for name, data in samples:
         for topic, msg in tr.sample(name, data, 0):
-            i.encode(msg, types[topic])
+            i.encode(msg, TOPICS[topic])
             msgs += 1
     per = (time.perf_counter() - t) / n
     per_sample = {name: sum(1 for s, _ in samples if s == name) / seconds for name in STREAMS}
@@ -104,18 +102,9 @@ def live() -> None:
                 got["rate"] = sum(counts.values()) / dt
                 got["joint_states"] = counts["slave/joint_states"] / dt
 
-            def bare() -> None:
-                found = _endpoint_of("teleop.cli operator")
-                if found is None:
-                    return
-                time.sleep(3)
-                r = subprocess.run([sys.executable, "-c", BARE_PEER, found[0], f"palpate/{found[1]}/**", "30"],
-                                   capture_output=True, text=True, timeout=90, check=False)
-                got["samples"] = int(r.stdout.strip() or 0) / 30
-
             threads = []
             if mode == "bare zenoh peer":
-                threads = [threading.Thread(target=bare, daemon=True),
+                threads = [threading.Thread(target=drain_session, args=(got,), daemon=True),
                            threading.Thread(target=process_cpu, args=("import sys, time, zenoh", stop, cpu),
                                             daemon=True)]
             elif mode != "alone":
@@ -128,16 +117,8 @@ def live() -> None:
             stop.set()
             for th in threads:
                 th.join(10)
-        tel = rep["teleop"]
-        cyc, over = tel["loop_cycles"], tel["loop_overruns"]
-        cores = tel["cpu_cores"]
-        line = (f"  {mode:<21} zones {sum(z['correct'] for z in rep['zones'])}/{len(rep['zones'])}, watchdog trips "
-                f"{tel['watchdog_trips']}, overruns master {100 * over['master'] / cyc['master']:.2f} % / slave "
-                f"{100 * over['slave'] / cyc['slave']:.2f} %, CPU master + slave "
-                f"{cores['master']['total'] + cores['slave']['total']:.2f} cores")
-        if mode == "bare zenoh peer":
-            line += f"; the peer {cpu.get('cores', float('nan')):.2f} cores for {got.get('samples', 0):.0f} samples/s"
-        elif mode != "alone":
+        line = session_line(mode, rep, cpu, got)
+        if mode not in ("alone", "bare zenoh peer"):
             line += (f"; the bridge {cpu.get('cores', float('nan')):.2f} cores; the ROS subscribers received "
                      f"{got.get('rate', 0):.0f} messages/s ({got.get('joint_states', 0):.0f}/s of slave/joint_states)")
         print(line, flush=True)

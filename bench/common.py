@@ -81,3 +81,64 @@ def process_cpu(match: str, stop, box: dict) -> None:
     if "first" in box:
         (t0, c0), (t1, c1) = box["first"], box["last"]
         box["cores"] = (c1 - c0) / hz / max(t1 - t0, 1e-9)
+
+
+BARE_PEER = """
+import sys, time, zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
+n = 0
+with zenoh.open(conf) as z:
+    sub = z.declare_subscriber(sys.argv[2], zenoh.handlers.FifoChannel(4096))
+    t_end = time.monotonic() + float(sys.argv[3])
+    while time.monotonic() < t_end:
+        while sub.try_recv() is not None:
+            n += 1
+        time.sleep(0.005)
+print(n)
+"""
+
+
+def endpoint_of(match: str, timeout: float = 60.0) -> tuple[str, str] | None:
+    """(listen endpoint, session) of the process whose command line contains ``match``."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        for pid in os.listdir("/proc"):
+            try:
+                words = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0") if pid.isdigit() else []
+            except OSError:
+                continue
+            if match in " ".join(words) and "--listen" in words and "--session" in words:
+                return words[words.index("--listen") + 1], words[words.index("--session") + 1]
+        time.sleep(0.2)
+    return None
+
+
+def drain_session(got: dict, seconds: float = 30.0) -> None:
+    """The baseline listener of the live benches: a plain zenoh-python peer (a process of its own) that drains
+    every key of the running loopback session for ``seconds``; ``got["samples"]``: the samples per second."""
+    import subprocess
+
+    found = endpoint_of("teleop.cli operator")
+    if found is None:
+        return
+    time.sleep(3)
+    r = subprocess.run([sys.executable, "-c", BARE_PEER, found[0], f"palpate/{found[1]}/**", f"{seconds:g}"],
+                       capture_output=True, text=True, timeout=seconds + 60, check=False)
+    got["samples"] = int(r.stdout.strip() or 0) / seconds
+
+
+def session_line(mode: str, rep: dict, cpu: dict, got: dict) -> str:
+    """One live bench row: a loopback report's zones, watchdog trips, overruns and CPU, and for the baseline
+    (``mode`` "bare zenoh peer") the peer's CPU (``cpu``) and samples (``got``)."""
+    tel = rep["teleop"]
+    cyc, over, cores = tel["loop_cycles"], tel["loop_overruns"], tel["cpu_cores"]
+    line = (f"  {mode:<21} zones {sum(z['correct'] for z in rep['zones'])}/{len(rep['zones'])}, watchdog trips "
+            f"{tel['watchdog_trips']}, overruns master {100 * over['master'] / cyc['master']:.2f} % / slave "
+            f"{100 * over['slave'] / cyc['slave']:.2f} %, CPU master + slave "
+            f"{cores['master']['total'] + cores['slave']['total']:.2f} cores")
+    if mode == "bare zenoh peer":
+        line += f"; the peer {cpu.get('cores', float('nan')):.2f} cores for {got.get('samples', 0):.0f} samples/s"
+    return line

@@ -453,8 +453,12 @@ def test_export_of_a_recording_reproduces_its_decoded_channels(decoded_recording
     r = subprocess.run([sys.executable, "-m", "teleop.cli", "export", str(path), "-o", str(raw_only), "--decoded-rate",
                         "100"], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr
-    counts = Counter(m[0] for m in _messages(raw_only)[1])
-    assert 140 <= counts["/slave/estimate"] <= 160   # 1.5 s at 100 Hz
+    msgs = _messages(raw_only)[1]
+    counts = Counter(m[0] for m in msgs)
+    # 100 Hz over the span the recorder heard the estimates (about 1.5 s; less if it joined late): ±2 at the ends
+    t = [m[1] for m in msgs if m[0].endswith("/slave/estimate") and not m[0].startswith("/")]
+    want = 100 * (max(t) - min(t)) * 1e-9
+    assert len(t) > 500 and want - 2 <= counts["/slave/estimate"] <= want + 2, (counts["/slave/estimate"], want)
     r = subprocess.run([sys.executable, "-m", "teleop.cli", "export", str(path), "-o", str(raw_only)], capture_output=True,
                        text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 2 and "exists" in r.stderr

@@ -18,7 +18,7 @@ import pytest
 
 from device.errors import ConfigError
 from teleop.ros2 import messages as M
-from teleop.ros2.bridge import TOPICS, Ros2Config, _Translator, main
+from teleop.ros2.bridge import DEFAULT_RATE, SERVICE, TOPICS, Ros2Config, _Translator, main
 from teleop.ros2.rmw import (
     DEFAULT_QOS,
     NO_TYPE_HASH,
@@ -28,9 +28,9 @@ from teleop.ros2.rmw import (
     check_name,
     data_key,
     dds_type_name,
+    join_name,
     mangle,
     parse_attachment,
-    ros_type_name,
 )
 from teleop.transport import protocol as P
 from teleop.transport.session import ZenohOptions, free_port
@@ -46,6 +46,7 @@ PUBLISHED = {
     "example_interfaces/srv/AddTwoInts": "RIHS01_e118de6bf5eeb66a2491b5bda11202e7b68f198d6f67922cf30364858239c81a",
 }
 NS = "/palpate"
+IDENTIFY = "/palpate/bridge/identify"   # the service ~/identify of the node /palpate/bridge
 
 
 def _msg_text(ros_type: str) -> str:
@@ -147,8 +148,13 @@ def test_keys_and_tokens_are_rmw_zenohs():
         parsed = _parse_liveliness_keyexpr(node.endpoint_token(4, Kind.PUBLISHER, full, ros_type, th))
         assert parsed["kind"] == "MP" and parsed["qualified_name"] == full and parsed["namespace"] == NS
         assert parsed["node_name"] == "bridge" and parsed["type_hash"] == th and parsed["domain_id"] == 3
-        assert ros_type_name(parsed["dds_type"]) == ros_type and parsed["qos"] == DEFAULT_QOS
+        assert parsed["dds_type"] == dds_type_name(ros_type) and parsed["qos"] == DEFAULT_QOS
     assert mangle("/") == "%" and mangle("/a/b") == "%a%b"
+    assert [Ros2Config().name(n) for n in ("slave/mode", "/diagnostics", SERVICE)] == [
+        "/palpate/slave/mode", "/diagnostics", IDENTIFY]
+    assert join_name("/", "x") == "/x" and join_name("/", "~/x", "n") == "/n/x"
+    with pytest.raises(ValueError, match="needs a node name"):
+        join_name("/a", "~/x")
 
 
 def test_attachments_read_both_ways():
@@ -228,8 +234,13 @@ def test_mode_faults_and_identifications_become_topics():
     assert d.level == M.STALE and d.message.startswith("no status from the slave for 3 s (last: SAFE_HOLD)")
     [(topic, msg)] = t.event(json.dumps({"type": "fault", "t": 1, "error": "master silent for 0.1 s"}).encode(), 7)
     assert topic == "/diagnostics" and msg.status[0].message == "master silent for 0.1 s"
-    [(topic, msg)] = t.event(json.dumps({"type": "mode", "t": 1, "mode": "RESYNC"}).encode(), 8)
+    [(topic, msg)] = t.event(json.dumps({"type": "mode", "t": 5.0, "mode": "RESYNC"}).encode(), 8)
     assert (topic, msg.data) == ("slave/mode", "RESYNC")
+    # a STATUS sent before that mode change, taken after it (same tick): its old mode is not shown again
+    older = P.encode(P.MsgType.STATUS, 2, 4.99, [int(P.Mode.SAFE_HOLD), 0, 1, 0, 0, 2], flags=int(P.Mode.SAFE_HOLD))
+    assert t.sample("slave/status", older, 8) == []
+    newer = P.encode(P.MsgType.STATUS, 3, 5.01, [int(P.Mode.RESYNC), 0, 1, 0, 0, 2], flags=int(P.Mode.RESYNC))
+    assert dict(t.sample("slave/status", newer, 8))["slave/mode"].data == "RESYNC"
     zone = {"id": "zone-1", "label": "A", "class": "gel"}
     [(topic, msg)] = t.event(json.dumps({"type": "identification", "t": 1, "zone": zone,
                                          "record": {"t": [0.0] * 1000}}).encode(), 9)
@@ -238,7 +249,8 @@ def test_mode_faults_and_identifications_become_topics():
 
 # ---------------------------------------------------------------- a live bridge
 class _Session:
-    """A stand-in for a palpate session: publishers of its streams and a slave/identify that answers at once."""
+    """A stand-in for a palpate session: publishers of its streams, and a slave/identify that answers when
+    ``release`` is set (at once by default)."""
 
     def __init__(self, port: int, name: str) -> None:
         import zenoh
@@ -247,10 +259,18 @@ class _Session:
         keys = P.Keys(name)
         self.pub = {k: self.z.declare_publisher(getattr(keys, k)) for k in ("master_state", "slave_state", "estimate")}
         self.asked = 0
+        self.release = threading.Event()
+        self.release.set()
 
         def identify(query) -> None:
             self.asked += 1
-            query.reply(query.key_expr, json.dumps({"schema_version": 1, "ok": True, "zone": {"id": "zone-1"}}))
+
+            def answer() -> None:   # off Zenoh's thread: the query is kept until the test releases it
+                self.release.wait(30)
+                query.reply(query.key_expr, json.dumps({"schema_version": 1, "ok": True, "zone": {"id": "zone-1"}}))
+                query.drop()
+
+            threading.Thread(target=answer, daemon=True).start()
 
         self.qa = self.z.declare_queryable(keys.identify, identify)
 
@@ -280,7 +300,8 @@ def _start_bridge(session: str, rate: float):
 
 
 def test_a_live_bridge_is_seen_and_decoded_by_the_sdk(sdk):
-    """Topics with the right types and values, at most ``rate`` per second; discovery; the identify service."""
+    """Topics with the right types and values, at most ``rate`` per second; discovery; the identify service, one
+    request at a time; malformed samples and requests refused."""
     import zenoh
     from zenoh_ros2_sdk import ROS2ServiceClient, ROS2Subscriber
     from zenoh_ros2_sdk.discovery import get_service_names_and_types, get_topic_names_and_types
@@ -292,11 +313,28 @@ def test_a_live_bridge_is_seen_and_decoded_by_the_sdk(sdk):
     subs = [ROS2Subscriber(f"{NS}/master/joint_states", M.JOINT_STATE, got["master"].append, router_port=pb),
             ROS2Subscriber(f"{NS}/slave/joint_states", M.JOINT_STATE, got["slave"].append, router_port=pb),
             ROS2Subscriber(f"{NS}/slave/estimated_wrench", M.WRENCH_STAMPED, got["wrench"].append, router_port=pb)]
+    i = M.Interfaces()
+    key = data_key(0, IDENTIFY, M.TRIGGER, i.type(M.TRIGGER).hash)
+    request = i.encode(i.store.types[f"{M.TRIGGER}_Request"](structure_needs_at_least_one_member=0),
+                       f"{M.TRIGGER}_Request")
+    gid = bytes(range(100, 116))
+    z = zenoh.open(ZenohOptions(connect=(f"tcp/127.0.0.1:{pb}",)).config())
+
+    def call(seq: int, payload=request, with_attachment: bool = True):
+        """A raw request, to see the reply's attachment: (response, (sequence number, GID) or None)."""
+        [r] = list(z.get(key, payload=payload, timeout=20.0,
+                         attachment=attachment(seq, time.time_ns(), gid) if with_attachment else None))
+        att = r.ok.attachment
+        got_back = None if att is None else parse_attachment(att.to_bytes())
+        return i.decode(r.ok.payload.to_bytes(), f"{M.TRIGGER}_Response"), got_back and got_back[::2]
+
     try:
         sent = {"master": set(), "slave": set(), "wrench": set()}
         rng = np.random.default_rng(11)
-        t_end, seq = time.monotonic() + 3.0, 0
-        while time.monotonic() < t_end:   # ~1 kHz, every sample different
+        deadline, seq = time.monotonic() + 60.0, 0
+        # ~1 kHz, every sample different, until each subscriber has had 100 messages (and at least 2 s)
+        t_min = time.monotonic() + 2.0
+        while (time.monotonic() < t_min or min(map(len, got.values())) < 100) and time.monotonic() < deadline:
             seq += 1
             q, qd, tau, f = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3), rng.uniform(-0.1, 0.1, 3), rng.normal(size=3)
             fake.pub["master_state"].put(P.encode(P.MsgType.MASTER_STATE, seq, P.now(), [*q, *qd, 0, 0, 0]))
@@ -307,37 +345,34 @@ def test_a_live_bridge_is_seen_and_decoded_by_the_sdk(sdk):
             sent["master"].add((*q, *qd))
             sent["slave"].add((*q, *tau))
             sent["wrench"].add(tuple(f))
-            if seq == 1000:   # malformed samples in the middle: refused, counted, the bridge goes on
-                fake.pub["slave_state"].put(b"junk")
-                time.sleep(0.2)
-                fake.pub["slave_state"].put(P.encode(P.MsgType.SLAVE_STATE, seq, P.now(), [np.inf] + [0.0] * 6))
-                time.sleep(0.2)
             time.sleep(0.001)
+        # malformed samples last, one per stream: each ring keeps it until the bridge takes it
+        fake.pub["slave_state"].put(b"junk")
+        fake.pub["master_state"].put(P.encode(P.MsgType.MASTER_STATE, seq + 1, P.now(), [np.inf] + [0.0] * 8))
         topics = dict(get_topic_names_and_types(router_port=pb))
         services = dict(get_service_names_and_types(router_port=pb))
         # the SDK cannot read an empty request from a .srv file: give it the request as rosidl has it, one uint8
         response = (INTERFACES / "std_srvs" / "srv" / "Trigger.srv").read_text().split("---")[1]
-        client = ROS2ServiceClient(f"{NS}/identify", M.TRIGGER, router_port=pb, timeout=20.0,
+        client = ROS2ServiceClient(IDENTIFY, M.TRIGGER, router_port=pb, timeout=20.0,
                                    request_definition="uint8 structure_needs_at_least_one_member\n",
                                    response_definition=response)
         reply = client.call()
-        # a raw request, to see the reply's attachment: the client's sequence number and GID come back
-        z = zenoh.open(ZenohOptions(connect=(f"tcp/127.0.0.1:{pb}",)).config())
-        try:
-            i = M.Interfaces()
-            key = data_key(0, f"{NS}/identify", M.TRIGGER, i.type(M.TRIGGER).hash)
-            gid = bytes(range(100, 116))
-            request = i.encode(i.store.types[f"{M.TRIGGER}_Request"](structure_needs_at_least_one_member=0),
-                               f"{M.TRIGGER}_Request")
-            [r] = list(z.get(key, payload=request, attachment=attachment(7, time.time_ns(), gid), timeout=20.0))
-            raw_seq, _, raw_gid = parse_attachment(r.ok.attachment.to_bytes())
-            [bad] = list(z.get(key, payload=b"\x00\x01", attachment=attachment(8, time.time_ns(), gid), timeout=20.0))
-            bad_reply = i.decode(bad.ok.payload.to_bytes(), f"{M.TRIGGER}_Response")
-            [none] = list(z.get(key, payload=request, timeout=20.0))
-            none_reply = i.decode(none.ok.payload.to_bytes(), f"{M.TRIGGER}_Response")
-        finally:
-            z.close()
+        raw = call(7)
+        # one at a time: while a request waits for the slave, another is refused at once, without asking it
+        fake.release.clear()
+        pending: dict = {}
+        first = threading.Thread(target=lambda: pending.setdefault("reply", call(9)), daemon=True)
+        first.start()
+        while fake.asked < 3 and first.is_alive():
+            time.sleep(0.01)
+        busy = call(10)
+        fake.release.set()
+        first.join(20)
+        bad = call(8, payload=b"\x00\x01")
+        none = call(11, with_attachment=False)
     finally:
+        fake.release.set()
+        z.close()
         for s in subs:
             s.close()
         stop.set()
@@ -346,29 +381,34 @@ def test_a_live_bridge_is_seen_and_decoded_by_the_sdk(sdk):
     summary = out["summary"]
     # types and discovery
     for name, ros_type in TOPICS.items():
-        full = name if name.startswith("/") else f"{NS}/{name}"
+        full = Ros2Config().name(name)
         assert topics.get(full) == [ros_type], (full, topics)
-    assert services.get(f"{NS}/identify") == [M.TRIGGER], services
+    assert services.get(IDENTIFY) == [M.TRIGGER], services
     # values: every message is one sample's, exactly
-    for what, key in (("master", lambda m: (*m.position, *m.velocity)), ("slave", lambda m: (*m.position, *m.effort)),
-                      ("wrench", lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z))):
-        assert len(got[what]) >= 20, what
-        assert all(key(m) in sent[what] for m in got[what]), what
+    for what, key_of in (("master", lambda m: (*m.position, *m.velocity)),
+                         ("slave", lambda m: (*m.position, *m.effort)),
+                         ("wrench", lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z))):
+        assert len(got[what]) >= 100, (what, len(got[what]))
+        assert all(key_of(m) in sent[what] for m in got[what]), what
     assert got["master"][0].name == ["master_waist", "master_shoulder", "master_elbow"]
     assert got["wrench"][0].header.frame_id == "slave_base"
     # the rate: at most one message per period on each topic (header stamps: the bridge's clock when it took it)
     for what, msgs in got.items():
         stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in msgs]
         assert len(stamps) <= rate * (stamps[-1] - stamps[0]) + 2, (what, len(stamps), stamps[-1] - stamps[0])
-    # refusals
+    # refusals: counted, and the bridge went on (it answered the service after them)
     assert any(k.startswith("slave/state: message of 4 bytes") for k in summary.rejected), summary.rejected
-    assert any(k.startswith("slave/state: SLAVE_STATE has non-finite") for k in summary.rejected), summary.rejected
-    # the service: the slave's answer, forwarded; malformed requests refused without asking the slave
+    assert any(k.startswith("master/state: MASTER_STATE has non-finite") for k in summary.rejected), summary.rejected
+    # the service: the slave's answer, forwarded, with the request's sequence number and GID
     assert reply is not None and reply.success is True and json.loads(reply.message)["zone"]["id"] == "zone-1"
-    assert (raw_seq, raw_gid) == (7, gid)
-    assert bad_reply.success is False and "not a std_srvs/srv/Trigger request" in bad_reply.message
-    assert none_reply.success is False and "refused" in none_reply.message
-    assert fake.asked == 2 and summary.calls == 4
+    assert raw[0].success is True and raw[1] == (7, gid)
+    ok9, busy10 = pending["reply"], busy
+    assert ok9[0].success is True and ok9[1] == (9, gid)
+    assert busy10[0].success is False and "already running" in busy10[0].message and busy10[1] == (10, gid)
+    # malformed requests: refused without asking the slave
+    assert bad[0].success is False and "not a std_srvs/srv/Trigger request" in bad[0].message and bad[1] == (8, gid)
+    assert none[0].success is False and "refused" in none[0].message and none[1] is None
+    assert fake.asked == 3 and summary.calls == 6
 
 
 def test_loopback_with_ros2_publishes_the_sessions_streams(tmp_path, sdk):
@@ -385,18 +425,20 @@ def test_loopback_with_ros2_publishes_the_sessions_streams(tmp_path, sdk):
     log = UrlWatcher(tmp_path / "log.txt", pattern=r"(?<=ROS peers: connect to )tcp/127\.0\.0\.1:[0-9]+")
     got: dict[str, list] = {"master": [], "slave": [], "wrench": []}
     seen: dict = {}
+    ended = threading.Event()
 
     def watch() -> None:   # a ROS 2 peer, as a ROS user's node would connect to the printed endpoint
-        if not log.got_url.wait(120):
-            seen["error"] = "no ROS endpoint printed"
+        while not (log.got_url.wait(0.2) or ended.is_set()):
+            pass
+        if log.url is None:
+            seen["error"] = "the bridge printed no ROS endpoint"
             return
         port = int(log.url.rsplit(":", 1)[1])
         subs = [ROS2Subscriber(f"{NS}/master/joint_states", M.JOINT_STATE, got["master"].append, router_port=port),
                 ROS2Subscriber(f"{NS}/slave/joint_states", M.JOINT_STATE, got["slave"].append, router_port=port),
                 ROS2Subscriber(f"{NS}/slave/estimated_wrench", M.WRENCH_STAMPED, got["wrench"].append,
                                router_port=port)]
-        t_end = time.monotonic() + 60
-        while min(len(v) for v in got.values()) < 300 and time.monotonic() < t_end:
+        while min(len(v) for v in got.values()) < 1000 and not ended.is_set():   # until enough, or the end
             time.sleep(0.2)
         seen["topics"] = dict(get_topic_names_and_types(router_port=port))
         for s in subs:
@@ -404,9 +446,12 @@ def test_loopback_with_ros2_publishes_the_sessions_streams(tmp_path, sdk):
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
-    report = loopback(duration=15, seed=4, record=str(rec_path), stream=log, ros2="none")
+    try:
+        report = loopback(duration=20, seed=4, record=str(rec_path), stream=log, ros2="none")
+    finally:
+        ended.set()
     watcher.join(30)
-    assert "error" not in seen, seen
+    assert not watcher.is_alive() and "error" not in seen, seen
     assert report["status"] == 0, (tmp_path / "log.txt").read_text()[-2000:]
     for name, ros_type in TOPICS.items():
         full = name if name.startswith("/") else f"{NS}/{name}"
@@ -419,8 +464,13 @@ def test_loopback_with_ros2_publishes_the_sessions_streams(tmp_path, sdk):
     key = {"master": lambda m: (*m.position, *m.velocity), "slave": lambda m: (*m.position, *m.effort),
            "wrench": lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z)}
     for what, msgs in got.items():
-        assert len(msgs) >= 300, (what, len(msgs))
+        # (at least 1 s of the default 100 Hz: the session streams from the slave's start to the end of --duration)
+        assert len(msgs) >= 100, (what, len(msgs), (tmp_path / "log.txt").read_text()[-2000:])
         match = [key[what](m) in recorded[what] for m in msgs]
         # the recorder may join after the bridge: only a first few may be from before the recording began
         first = match.index(True)
         assert first < 100 and all(match[first:]), (what, first, match.count(False))
+        # never above the configured rate (the default)
+        span = msgs[-1].header.stamp.sec - msgs[0].header.stamp.sec + 1e-9 * (
+            msgs[-1].header.stamp.nanosec - msgs[0].header.stamp.nanosec)
+        assert len(msgs) <= DEFAULT_RATE * span + 2, (what, len(msgs), span)

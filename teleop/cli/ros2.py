@@ -3,7 +3,7 @@
 The bridge is :mod:`teleop.ros2.bridge`.  With ROS 2's Zenoh router running
 (``ros2 run rmw_zenoh_cpp rmw_zenohd``, and ``RMW_IMPLEMENTATION=rmw_zenoh_cpp``
 in the ROS shells), ``ros2 topic list`` shows the session's topics and
-``ros2 service call /palpate/identify std_srvs/srv/Trigger`` palpates.
+``ros2 service call /palpate/bridge/identify std_srvs/srv/Trigger`` palpates.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def ros_config(args: argparse.Namespace):
 
 def run_ros2_bridge(args: argparse.Namespace) -> int:
     from teleop.cli.record import _StopOnSignals
-    from teleop.ros2.bridge import TOPICS, main
+    from teleop.ros2.bridge import SERVICE, TOPICS, main
 
     ros = ros_config(args)
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
@@ -82,7 +82,7 @@ def run_ros2_bridge(args: argparse.Namespace) -> int:
             where.append(f"ROS peers: connect to {', '.join(s.ros_endpoints)}")
         print(f"ROS 2 bridge: session {args.session!r} as node {ros.namespace.rstrip('/')}/{ros.node} "
               f"(domain {ros.domain}, {ros.distro}), {len(TOPICS)} topics and the service "
-              f"{ros.namespace.rstrip('/')}/identify; {'; '.join(where)} (Ctrl-C to stop)", flush=True)
+              f"{ros.name(SERVICE)}; {'; '.join(where)} (Ctrl-C to stop)", flush=True)
 
     with _StopOnSignals(stop):
         s = main(options_from_args(args).config(), args.session, ros, stop=stop, duration=args.duration,

@@ -242,8 +242,8 @@ def decode_values(msg: P.Message) -> dict:
         doc["flag_names"] = [f.name for f in Flags if f and msg.flags & int(f)]
     elif msg.type == P.MsgType.STATUS:
         mode = doc["mode"]
-        doc["mode_name"] = P.Mode(mode).name if mode in P.Mode._value2member_map_ else f"MODE_{mode}"
-        doc["fault_names"] = [f.name for f in P.Fault if f and doc["faults"] & int(f)]
+        doc["mode_name"] = P.mode_name(mode)
+        doc["fault_names"] = P.fault_names(doc["faults"])
     return doc
 
 
@@ -527,10 +527,7 @@ class SessionDecoder:
         try:
             return fn(*args)
         except (ProtocolError, ValueError, TypeError, KeyError, AttributeError, IndexError, OverflowError) as exc:
-            reason = f"{stream}: {str(exc)[:60] or type(exc).__name__}"
-            if reason not in self.reasons and len(self.reasons) >= 32:
-                reason = f"{stream}: other"      # bounded: hostile input varies its text
-            self.reasons[reason] = self.reasons.get(reason, 0) + 1
+            P.count_reason(self.reasons, f"{stream}: {str(exc)[:60] or type(exc).__name__}", f"{stream}: other")
             return []
 
     def decode(self, stream: str, data: bytes, log_time: int) -> list[Decoded]:

@@ -42,7 +42,7 @@ topic                           type                             from
 ``/diagnostics``                diagnostic_msgs/DiagnosticArray  STATUS (mode, faults, counters), fault events
 ==============================  ===============================  ==============================================
 
-and the service ``identify`` (``std_srvs/srv/Trigger``): a palpation and
+and the service ``~/identify`` (``std_srvs/srv/Trigger``, ``/palpate/bridge/identify`` by default): a palpation and
 identification where the slave is, answered with ``success`` and the
 slave's JSON reply as ``message``.  Header stamps are the bridge's system
 clock when it took the sample (the session's timestamps are each sender's
@@ -62,7 +62,9 @@ from dataclasses import dataclass, field
 from device.errors import ConfigError
 from device.models.kinematics import OmniKinematics
 from teleop.ros2 import messages as M
-from teleop.ros2.rmw import DEFAULT_QOS, GID_SIZE, Kind, Node, attachment, check_name, data_key, join_name, parse_attachment
+from teleop.record.schema import STREAM_TYPES
+from teleop.ros2.rmw import (DEFAULT_QOS, GID_SIZE, Kind, Node, attachment, check_name, data_key, join_name,
+                             parse_attachment)
 from teleop.transport import protocol as P
 from teleop.transport.session import check_endpoint, free_port, undeclare_all
 
@@ -74,8 +76,6 @@ DEFAULT_RATE = 100.0
 DEFAULT_STATUS_RATE = 1.0
 #: events waiting between Zenoh and the bridge (rare; none is lost)
 EVENT_CAPACITY = 1024
-#: identify requests waiting for the one before them (the slave does one at a time)
-SERVICE_CAPACITY = 8
 #: the longest an identify request waits for the slave's answer, s (a palpation and identification take ~10 s)
 IDENTIFY_TIMEOUT = 60.0
 #: how long after the start the bridge says that no ROS router or peer has connected, s
@@ -99,14 +99,7 @@ TOPICS = {
     "identification": M.STRING,
     "/diagnostics": M.DIAGNOSTIC_ARRAY,
 }
-SERVICE = "identify"
-
-def _mode_name(value: int) -> str:
-    try:
-        return P.Mode(value).name
-    except ValueError:   # a newer slave's mode: shown by number
-        return str(value)
-
+SERVICE = "~/identify"   # the node's private name: /<namespace>/<node>/identify
 
 _STATUS_LEVEL = {P.Mode.TELEOP: M.OK, P.Mode.PALPATING: M.OK, P.Mode.STARTING: M.WARN, P.Mode.RESYNC: M.WARN,
                  P.Mode.SAFE_HOLD: M.ERROR, P.Mode.STOPPED: M.WARN}
@@ -153,6 +146,10 @@ class Ros2Config:
             check_endpoint(ep, "--ros-connect")
         for ep in self.listen:
             check_endpoint(ep, "--ros-listen")
+
+    def name(self, name: str) -> str:
+        """The fully qualified name of one of the bridge's topics or services (:data:`TOPICS`, :data:`SERVICE`)."""
+        return join_name(self.namespace, name, self.node)
 
     def endpoints(self) -> tuple[str, ...]:
         """The listen endpoints, a port 0 replaced by a port free now (so that it can be printed)."""
@@ -226,24 +223,19 @@ class _Translator:
         self.session = session
         self.kin = OmniKinematics()
         self.mode: int | None = None
+        self.mode_t = -math.inf      # sender time of the newest mode event, s (the slave's clock, as its STATUS)
         self.status: P.Message | None = None
         self.status_at = -math.inf   # when the newest STATUS was taken (time.monotonic), s
         self.rejected: dict[str, int] = {}
 
     def _refuse(self, stream: str, why: str) -> list:
-        reason = f"{stream}: {why.split(':')[0][:80]}"
-        if reason not in self.rejected and len(self.rejected) >= P.MAX_REASONS:
-            reason = "other"   # bounded: a reason may carry the offending value, and hostile traffic varies it
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        P.count_reason(self.rejected, f"{stream}: {why.split(':')[0][:80]}")
         return []
 
     def sample(self, stream: str, data: bytes, stamp_ns: int) -> list[tuple[str, object]]:
         """The (topic, message) pairs of one stream sample; a malformed sample is counted and gives none."""
-        expect = {"master/state": P.MsgType.MASTER_STATE, "slave/state": P.MsgType.SLAVE_STATE,
-                  "slave/estimate": P.MsgType.ESTIMATE, "slave/status": P.MsgType.STATUS,
-                  "sim/truth": P.MsgType.TRUTH}[stream]
         try:
-            m = P.decode(data, expect)
+            m = P.decode(data, STREAM_TYPES[stream])
         except P.ProtocolError as exc:
             return self._refuse(stream, str(exc))
         i = self.i
@@ -263,8 +255,10 @@ class _Translator:
         if stream == "sim/truth":
             return [("sim/true_wrench", i.wrench(stamp_ns, "slave_base", m.field("f_true")))]
         # slave/status
+        if m.t < self.mode_t:   # sent before the mode event already shown: its mode is the old one
+            return []
         self.status, self.status_at = m, time.monotonic()
-        out = [("slave/mode", i.string(_mode_name(m.flags)))]
+        out = [("slave/mode", i.string(P.mode_name(m.flags)))]
         if m.flags != self.mode:
             self.mode = m.flags
             out.append(("/diagnostics", self.diagnostics(stamp_ns)))
@@ -278,8 +272,7 @@ class _Translator:
             return self.i.diagnostics(stamp_ns, [(M.STALE, name, fault or "no status from the slave yet", "slave",
                                                   {})])
         mode, faults, trips, rejected, overruns, zones = (int(v) for v in s.values)
-        mode_name = _mode_name(mode)
-        fault_names = [f.name for f in P.Fault if faults & f]
+        mode_name, fault_names = P.mode_name(mode), P.fault_names(faults)
         age = time.monotonic() - self.status_at
         level = M.ERROR if fault else M.STALE if age > STALE_AFTER else _STATUS_LEVEL.get(mode, M.WARN)
         message = fault or (f"no status from the slave for {age:.0f} s (last: {mode_name})" if age > STALE_AFTER
@@ -296,6 +289,9 @@ class _Translator:
         except (ValueError, TypeError, KeyError):
             return self._refuse("slave/events", "not a JSON event with a type")
         if kind == "mode" and isinstance(e.get("mode"), str):
+            t = e.get("t")
+            if isinstance(t, (int, float)) and math.isfinite(t):
+                self.mode_t = max(self.mode_t, float(t))
             return [("slave/mode", self.i.string(e["mode"][:40]))]
         if kind == "fault":
             return [("/diagnostics", self.diagnostics(stamp_ns, fault=str(e.get("error", "fault"))[:200]))]
@@ -345,9 +341,8 @@ def main(conf, session: str, ros: Ros2Config = Ros2Config(), *, stop: threading.
         node_token = rz.liveliness().declare_token(node.token())
         pubs = {}
         for eid, (name, type_name) in enumerate(TOPICS.items(), start=1):
-            full = join_name(ros.namespace, name)
-            pubs[name] = _Publisher(rz, node, eid, full, interfaces.type(type_name), ros.domain)
-        service = _IdentifyService(rz, z, node, len(TOPICS) + 1, join_name(ros.namespace, SERVICE), interfaces,
+            pubs[name] = _Publisher(rz, node, eid, ros.name(name), interfaces.type(type_name), ros.domain)
+        service = _IdentifyService(rz, z, node, len(TOPICS) + 1, ros.name(SERVICE), interfaces,
                                    ros.domain, keys.identify, identify_timeout)
         streams = [(name, z.declare_subscriber(P.key(session, *name.split("/")), zenoh.handlers.RingChannel(1)))
                    for name in STREAMS]
@@ -401,16 +396,30 @@ def main(conf, session: str, ros: Ros2Config = Ros2Config(), *, stop: threading.
     return summary
 
 
-class _IdentifyService:
-    """``identify`` as a ROS 2 service (``std_srvs/srv/Trigger``) forwarded to the slave's ``slave/identify``.
+class _Stopping(RuntimeError):
+    """The bridge is stopping: a pending identify request is answered, not left waiting."""
 
-    rmw_zenoh's services are Zenoh queryables: a request is a query whose
-    payload is the request's CDR and whose attachment is the client's
-    (sequence number, time, GID); the reply carries the response's CDR and
-    an attachment with the same sequence number and GID, which is how the
-    client pairs it with its request.  Requests are answered one at a time,
-    by a thread of their own (a palpation takes seconds), never by Zenoh's.
+
+class _IdentifyService:
+    """``~/identify`` as a ROS 2 service (``std_srvs/srv/Trigger``) forwarded to the slave's ``slave/identify``.
+
+    rmw_zenoh's services are Zenoh queryables (declared complete): a request
+    is a query whose payload is the request's CDR and whose attachment is the
+    client's (sequence number, time, GID); the reply carries the response's
+    CDR and an attachment with the same sequence number and GID, which is how
+    the client pairs it with its request.
+
+    The slave palpates one zone at a time and refuses a second request while
+    one runs, so the bridge forwards one request at a time and answers any
+    request that comes meanwhile at once with ``success: false`` (a queue
+    would start palpations nobody waits for any more).  Requests wait in a
+    Zenoh ring (it never blocks Zenoh's threads) and are taken by a thread of
+    this service every ``POLL`` s, never on Zenoh's threads; a stop ends a
+    pending request with ``success: false`` within ``POLL``.
     """
+
+    POLL = 0.02
+    CAPACITY = 8
 
     def __init__(self, rz, z, node: Node, entity_id: int, name: str, interfaces: M.Interfaces, domain: int,
                  slave_key: str, timeout: float) -> None:
@@ -419,7 +428,7 @@ class _IdentifyService:
         self.z, self.interfaces, self.slave_key, self.timeout = z, interfaces, slave_key, timeout
         srv = interfaces.type(M.TRIGGER)
         self.queryable = rz.declare_queryable(data_key(domain, name, srv.name, srv.hash),
-                                              zenoh.handlers.FifoChannel(SERVICE_CAPACITY), complete=True)
+                                              zenoh.handlers.RingChannel(self.CAPACITY), complete=True)
         self.token = rz.liveliness().declare_token(
             node.endpoint_token(entity_id, Kind.SERVICE, name, srv.name, srv.hash, DEFAULT_QOS))
         self.calls = 0
@@ -429,20 +438,43 @@ class _IdentifyService:
     def start(self) -> None:
         self._thread.start()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                query = self.queryable.recv()
-            except Exception:   # undeclared: the bridge is stopping
-                return
-            try:
-                self.answer(query)
-                self.calls += 1
-            except Exception as exc:   # a client that went away; the next request is still served
-                log.warning("could not answer an identify request: %s", exc)
+    def _take(self):
+        try:
+            return self.queryable.try_recv()
+        except Exception:   # the session is closing
+            return None
 
-    def response(self, request: bytes | None, attached: bytes | None) -> tuple[bytes, bytes | None]:
-        """(response CDR, reply attachment) for one request; the slave is asked only for a well-formed one."""
+    def _run(self) -> None:
+        while not self._stop.wait(self.POLL):
+            while (query := self._take()) is not None:
+                self._answer(query, self.response)
+
+    def _answer(self, query, respond) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            attached = query.attachment.to_bytes() if query.attachment is not None else None
+            data, att = respond(payload, attached)
+            try:
+                query.reply(query.key_expr, data, attachment=att)
+            finally:
+                query.drop()   # the final reply: the client's query ends now, not at its timeout
+            self.calls += 1
+        except Exception as exc:   # a client that went away; the next request is still served
+            log.warning("could not answer an identify request: %s", exc)
+
+    def _refuse_meanwhile(self) -> None:
+        """While a request waits for the slave: answer newer ones at once, and end the wait on a stop."""
+        if self._stop.is_set():
+            raise _Stopping("the bridge is stopping")
+        while (query := self._take()) is not None:
+            self._answer(query, lambda payload, attached: self.response(
+                payload, attached, busy="refused: an identify request is already running (the slave palpates one "
+                                        "zone at a time); call again when it has been answered"))
+
+    def response(self, request: bytes | None, attached: bytes | None,
+                 busy: str | None = None) -> tuple[bytes, bytes | None]:
+        """(response CDR, reply attachment) for one request; the slave is asked only for a well-formed one, and
+        not when ``busy`` (the refusal's text) is given."""
         from teleop.transport.query import ask
 
         i = self.interfaces
@@ -456,23 +488,19 @@ class _IdentifyService:
         except Exception as exc:   # rosbags raises its own error types for a malformed CDR
             ok, text = False, f"refused: the request is not a std_srvs/srv/Trigger request ({exc})"
         else:
-            try:
-                reply = ask(self.z, self.slave_key, self.timeout)
-                ok, text = bool(reply.get("ok")), json.dumps(reply)
-            except (TimeoutError, ValueError) as exc:
-                ok, text = False, str(exc)
+            if busy is not None:
+                ok, text = False, busy
+            else:
+                try:
+                    reply = ask(self.z, self.slave_key, self.timeout, check=self._refuse_meanwhile)
+                    ok, text = bool(reply.get("ok")), json.dumps(reply)
+                except (TimeoutError, ValueError, _Stopping) as exc:
+                    ok, text = False, str(exc)
         return i.encode(i.trigger_response(ok, text), f"{M.TRIGGER}_Response"), reply_attachment
 
-    def answer(self, query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else None
-        attached = query.attachment.to_bytes() if query.attachment is not None else None
-        data, att = self.response(payload, attached)
-        try:
-            query.reply(query.key_expr, data, attachment=att)
-        finally:
-            query.drop()   # the final reply: the client's query ends now, not at its timeout
-
     def close(self) -> None:
+        """Stop the thread (a pending request is answered first), then undeclare."""
         self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
         undeclare_all(self.token, self.queryable)
-        self._thread.join(timeout=2.0)

@@ -68,10 +68,15 @@ def check_name(name: str, what: str = "name", absolute: bool = True) -> str:
     return name
 
 
-def join_name(namespace: str, name: str) -> str:
-    """The fully qualified name of ``name`` (relative, or absolute if it starts with '/') in ``namespace``."""
+def join_name(namespace: str, name: str, node: str = "") -> str:
+    """The fully qualified name of ``name`` for node ``node`` in ``namespace``: an absolute name as it is, a
+    private one (``~/x``) under the node's own name (``/ns/node/x``), a relative one in the namespace."""
     if name.startswith("/"):
         return name
+    if name.startswith("~/"):
+        if not node:
+            raise ValueError(f"the private name {name!r} needs a node name")
+        return f"{namespace.rstrip('/')}/{node}/{name[2:]}"
     return f"{namespace.rstrip('/')}/{name}"
 
 
@@ -79,14 +84,6 @@ def dds_type_name(ros_type: str) -> str:
     """``pkg/msg/Name`` (or ``pkg/srv/Name``) as DDS and rmw_zenoh spell it: ``pkg::msg::dds_::Name_``."""
     pkg, kind, name = _split_type(ros_type)
     return f"{pkg}::{kind}::dds_::{name}_"
-
-
-def ros_type_name(dds_type: str) -> str:
-    """The inverse of :func:`dds_type_name`."""
-    m = re.match(r"^([A-Za-z0-9_]+)::(msg|srv)::dds_::([A-Za-z0-9_]+)_$", dds_type)
-    if not m:
-        raise ValueError(f"{dds_type!r} is not a DDS type name such as sensor_msgs::msg::dds_::JointState_")
-    return f"{m.group(1)}/{m.group(2)}/{m.group(3)}"
 
 
 def _split_type(ros_type: str) -> tuple[str, str, str]:

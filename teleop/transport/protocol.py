@@ -95,6 +95,19 @@ class Fault(enum.IntFlag):
     BAD_COMMAND = 32        # a computed torque was not finite (zeroed)
 
 
+def mode_name(mode: int) -> str:
+    """The name of a STATUS mode (``MODE_<n>`` for one this build does not know, e.g. a newer slave's)."""
+    try:
+        return Mode(int(mode)).name
+    except ValueError:
+        return f"MODE_{int(mode)}"
+
+
+def fault_names(faults: int) -> list[str]:
+    """The names of the bits set in a STATUS faults bitmask."""
+    return [f.name for f in Fault if f and int(faults) & int(f)]
+
+
 # ---------------------------------------------------------------- key expressions
 def key(session: str, *parts: str) -> str:
     """``palpate/<session>/<parts...>``; the session name must be a plain key chunk."""
@@ -293,6 +306,16 @@ class Outbox:
 MAX_REASONS = 32
 
 
+def count_reason(reasons: dict[str, int], reason: str, other: str = "other") -> str:
+    """Count one refusal under ``reason`` in ``reasons``; once :data:`MAX_REASONS` distinct reasons are there, a
+    new one is counted under ``other`` (bounded: some messages carry the offending value, and hostile traffic
+    varies it).  Returns the key it was counted under."""
+    if reason not in reasons and len(reasons) >= MAX_REASONS:
+        reason = other
+    reasons[reason] = reasons.get(reason, 0) + 1
+    return reason
+
+
 @dataclass
 class InboxStats:
     received: int = 0
@@ -357,11 +380,7 @@ class Inbox:
                     self.decode_timer.add(time.perf_counter() - c)
             except ProtocolError as exc:
                 self.stats.rejected += 1
-                reason = str(exc).split(":")[0][:80]
-                reasons = self.stats.reasons
-                if reason not in reasons and len(reasons) >= MAX_REASONS:
-                    reason = "other"      # bounded: some messages carry the offending value, hostile traffic varies it
-                reasons[reason] = reasons.get(reason, 0) + 1
+                reason = count_reason(self.stats.reasons, str(exc).split(":")[0][:80])
                 if rx - self._last_log.get(reason, -math.inf) > 1.0:
                     self._last_log[reason] = rx
                     log.warning("%s: rejected a sample: %s", self.name, exc)
