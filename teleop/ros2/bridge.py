@@ -61,10 +61,9 @@ from dataclasses import dataclass, field
 
 from device.errors import ConfigError
 from device.models.kinematics import OmniKinematics
-from teleop.ros2 import messages as M
 from teleop.record.schema import STREAM_TYPES
-from teleop.ros2.rmw import (DEFAULT_QOS, GID_SIZE, Kind, Node, attachment, check_name, data_key, join_name,
-                             parse_attachment)
+from teleop.ros2 import messages as M
+from teleop.ros2.rmw import DEFAULT_QOS, GID_SIZE, Kind, Node, attachment, check_name, data_key, join_name, parse_attachment
 from teleop.transport import protocol as P
 from teleop.transport.session import check_endpoint, free_port, undeclare_all
 
