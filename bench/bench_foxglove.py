@@ -28,14 +28,12 @@ Run: python bench/bench_foxglove.py [--seconds 10] [--live] [--figure OUT.png --
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
-from common import drain_session, machine, process_cpu, session_line
+from common import live_series, machine
 
 from teleop.record.decoded import SessionDecoder
 from teleop.record.writer import RecordingWriter
@@ -114,54 +112,32 @@ def offline(seconds: float) -> None:
                   f"core, file {path.stat().st_size / 1e6:5.1f} MB ({path.stat().st_size / seconds / 1e3:.0f} kB/s)")
 
 
+def _client(log, stop, got) -> None:
+    """A Foxglove WebSocket client on every channel of the session, until ``stop``: what it received per second."""
+    from foxglove_client import FoxgloveClient
+
+    if not log.got_url.wait(120):
+        return
+    with FoxgloveClient(log.url, timeout=30) as c:
+        c.wait_for_channels(["/slave/estimate"], 30)
+        c.subscribe(sorted(c.channels))
+        t0 = time.monotonic()
+        msgs = []
+        while not stop.is_set():
+            try:
+                msgs += c.receive(1.0)
+            except RuntimeError:   # the server went at the end of the session
+                break
+        got["rate"] = len(msgs) / (time.monotonic() - t0)
+        got["estimates"] = sum(m.topic == "/slave/estimate" for m in msgs) / (time.monotonic() - t0)
+
+
 def live() -> None:
-    """Three loopback sessions: alone; with a bare zenoh peer draining every key (the baseline: what any
-    listener of the whole session costs, it and the senders); with --foxglove and a client on every channel."""
-    sys.path.insert(0, str(ROOT / "tests"))
-    from foxglove_client import FoxgloveClient, UrlWatcher
-
-    from teleop.nodes.loopback import loopback
-
-    for mode in ("alone", "bare zenoh peer", "--foxglove + client"):
-        with tempfile.TemporaryDirectory() as tmp:
-            log = UrlWatcher(Path(tmp) / "log.txt")
-            got, cpu = {}, {}
-            stop = threading.Event()
-
-            def client() -> None:
-                if not log.got_url.wait(120):
-                    return
-                with FoxgloveClient(log.url, timeout=30) as c:
-                    c.wait_for_channels(["/slave/estimate"], 30)
-                    c.subscribe(sorted(c.channels))
-                    t0 = time.monotonic()
-                    msgs = []
-                    while not stop.is_set():
-                        try:
-                            msgs += c.receive(1.0)
-                        except RuntimeError:   # the server went at the end of the session
-                            break
-                    got["rate"] = len(msgs) / (time.monotonic() - t0)
-                    got["estimates"] = sum(m.topic == "/slave/estimate" for m in msgs) / (time.monotonic() - t0)
-
-            threads = []
-            if mode == "bare zenoh peer":
-                threads = [threading.Thread(target=drain_session, args=(got,), daemon=True),
-                           threading.Thread(target=process_cpu, args=("import sys, time, zenoh", stop, cpu), daemon=True)]
-            elif mode != "alone":
-                threads = [threading.Thread(target=client, daemon=True),
-                           threading.Thread(target=process_cpu, args=("teleop.cli foxglove", stop, cpu), daemon=True)]
-            for th in threads:
-                th.start()
-            rep = loopback(seed=0, stream=log, foxglove=0 if mode.startswith("--foxglove") else None)
-            stop.set()
-            for th in threads:
-                th.join(10)
-        line = session_line(mode, rep, cpu, got)
-        if mode not in ("alone", "bare zenoh peer"):
-            line += (f"; the Foxglove process {cpu.get('cores', float('nan')):.2f} cores; the client received "
-                     f"{got.get('rate', 0):.0f} messages/s ({got.get('estimates', 0):.0f}/s of /slave/estimate)")
-        print(line, flush=True)
+    """Three loopback sessions: alone; with the bare-peer baseline; with --foxglove and a client on every channel."""
+    live_series("--foxglove + client", _client, "teleop.cli foxglove", {"foxglove": 0},
+                lambda cpu, got: (f"; the Foxglove process {cpu.get('cores', float('nan')):.2f} cores; the client "
+                                  f"received {got.get('rate', 0):.0f} messages/s ({got.get('estimates', 0):.0f}/s "
+                                  "of /slave/estimate)"))
 
 
 def figure(recording: str, out: str) -> None:

@@ -22,17 +22,14 @@ Run: python bench/bench_ros2.py [--seconds 10] [--live]
 from __future__ import annotations
 
 import argparse
-import sys
-import tempfile
-import threading
 import time
 from pathlib import Path
 
 from bench_foxglove import synthetic_session
-from common import drain_session, machine, process_cpu, session_line
+from common import live_series, machine
 
 from teleop.ros2 import messages as M
-from teleop.ros2.bridge import DEFAULT_RATE, STREAMS, TOPICS, _Translator
+from teleop.ros2.bridge import DEFAULT_RATE, STREAMS, TOPICS, Ros2Config, _Translator
 from teleop.transport import protocol as P
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,64 +61,42 @@ def offline(seconds: float) -> None:
           f"core (every sample at 1 kHz would be {100 * per * n / seconds:.0f} %)")
 
 
-def live() -> None:
-    sys.path.insert(0, str(ROOT / "tests"))
+def _subscribers(log, stop, got) -> None:
+    """A zenoh-ros2-sdk subscriber on each of the bridge's topics, until ``stop``: what they received per second."""
     import zenoh_ros2_sdk.message_registry as registry
-    from foxglove_client import UrlWatcher
     from zenoh_ros2_sdk import ROS2Subscriber
     from zenoh_ros2_sdk.session import ZenohSession
 
-    from teleop.nodes.loopback import loopback
-
     registry.get_registry(str(ROOT / "tests" / "ros2_interfaces"))
-    for mode in ("alone", "bare zenoh peer", "--ros2 + subscribers"):
-        with tempfile.TemporaryDirectory() as tmp:
-            log = UrlWatcher(Path(tmp) / "log.txt", pattern=r"(?<=ROS peers: connect to )tcp/127\.0\.0\.1:[0-9]+")
-            got, cpu = {}, {}
-            stop = threading.Event()
+    if not log.got_url.wait(120):
+        return
+    port = int(log.url.rsplit(":", 1)[1])
+    counts = dict.fromkeys(TOPICS, 0)
 
-            def subscribers() -> None:
-                if not log.got_url.wait(120):
-                    return
-                port = int(log.url.rsplit(":", 1)[1])
-                counts = {name: 0 for name in TOPICS}
+    def count(name):
+        def on(_msg) -> None:
+            counts[name] += 1
+        return on
 
-                def count(name):
-                    def on(_msg) -> None:
-                        counts[name] += 1
-                    return on
+    subs = [ROS2Subscriber(Ros2Config().name(name), ros_type, count(name), router_port=port)
+            for name, ros_type in TOPICS.items()]
+    t0 = time.monotonic()
+    stop.wait()
+    dt = time.monotonic() - t0
+    for s in subs:
+        s.close()
+    ZenohSession._instance.close()
+    got["rate"] = sum(counts.values()) / dt
+    got["joint_states"] = counts["slave/joint_states"] / dt
 
-                subs = [ROS2Subscriber(name if name.startswith("/") else f"/palpate/{name}", ros_type, count(name),
-                                       router_port=port) for name, ros_type in TOPICS.items()]
-                t0 = time.monotonic()
-                stop.wait()
-                dt = time.monotonic() - t0
-                for s in subs:
-                    s.close()
-                ZenohSession._instance.close()
-                got["rate"] = sum(counts.values()) / dt
-                got["joint_states"] = counts["slave/joint_states"] / dt
 
-            threads = []
-            if mode == "bare zenoh peer":
-                threads = [threading.Thread(target=drain_session, args=(got,), daemon=True),
-                           threading.Thread(target=process_cpu, args=("import sys, time, zenoh", stop, cpu),
-                                            daemon=True)]
-            elif mode != "alone":
-                threads = [threading.Thread(target=subscribers, daemon=True),
-                           threading.Thread(target=process_cpu, args=("teleop.cli ros2-bridge", stop, cpu),
-                                            daemon=True)]
-            for th in threads:
-                th.start()
-            rep = loopback(seed=0, stream=log, ros2="none" if mode.startswith("--ros2") else None)
-            stop.set()
-            for th in threads:
-                th.join(10)
-        line = session_line(mode, rep, cpu, got)
-        if mode not in ("alone", "bare zenoh peer"):
-            line += (f"; the bridge {cpu.get('cores', float('nan')):.2f} cores; the ROS subscribers received "
-                     f"{got.get('rate', 0):.0f} messages/s ({got.get('joint_states', 0):.0f}/s of slave/joint_states)")
-        print(line, flush=True)
+def live() -> None:
+    """Three loopback sessions: alone; with the bare-peer baseline; with --ros2 and a subscriber per topic."""
+    live_series("--ros2 + subscribers", _subscribers, "teleop.cli ros2-bridge", {"ros2": "none"},
+                lambda cpu, got: (f"; the bridge {cpu.get('cores', float('nan')):.2f} cores; the ROS subscribers "
+                                  f"received {got.get('rate', 0):.0f} messages/s ({got.get('joint_states', 0):.0f}/s "
+                                  "of slave/joint_states)"),
+                url_pattern=r"(?<=ROS peers: connect to )tcp/127\.0\.0\.1:[0-9]+")
 
 
 def main() -> None:

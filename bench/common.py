@@ -130,6 +130,42 @@ def drain_session(got: dict, seconds: float = 30.0) -> None:
     got["samples"] = int(r.stdout.strip() or 0) / seconds
 
 
+def live_series(name: str, listener, process_match: str, loopback_kwargs: dict, describe,
+                url_pattern: str | None = None) -> None:
+    """The live benches' three loopback sessions (seed 0, each zone once), one printed row each: the session
+    alone; with a bare zenoh peer draining every key (the baseline: what any listener of the whole session
+    costs, it and the senders); and as ``name``, with the observer under test (``loopback_kwargs``, e.g.
+    ``{"ros2": "none"}``) and ``listener(log, stop, got)`` beside it in a thread.
+
+    ``log`` is the session's output (tests/foxglove_client.UrlWatcher, catching ``url_pattern`` if given),
+    ``stop`` is set when the session has ended, ``got`` a dict the listener fills for ``describe(cpu, got)``,
+    which ends the row; ``cpu["cores"]`` is the CPU of the process whose command line has ``process_match``.
+    """
+    import tempfile
+    import threading
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from foxglove_client import UrlWatcher
+
+    from teleop.nodes.loopback import loopback
+
+    for mode in ("alone", "bare zenoh peer", name):
+        with tempfile.TemporaryDirectory() as tmp:
+            log = UrlWatcher(Path(tmp) / "log.txt", **({"pattern": url_pattern} if url_pattern else {}))
+            got, cpu, stop = {}, {}, threading.Event()
+            beside = {"alone": [], "bare zenoh peer": [(drain_session, (got,)),
+                                                       (process_cpu, ("import sys, time, zenoh", stop, cpu))],
+                      name: [(listener, (log, stop, got)), (process_cpu, (process_match, stop, cpu))]}[mode]
+            threads = [threading.Thread(target=f, args=args, daemon=True) for f, args in beside]
+            for th in threads:
+                th.start()
+            rep = loopback(seed=0, stream=log, **(loopback_kwargs if mode == name else {}))
+            stop.set()
+            for th in threads:
+                th.join(10)
+        print(session_line(mode, rep, cpu, got) + (describe(cpu, got) if mode == name else ""), flush=True)
+
+
 def session_line(mode: str, rep: dict, cpu: dict, got: dict) -> str:
     """One live bench row: a loopback report's zones, watchdog trips, overruns and CPU, and for the baseline
     (``mode`` "bare zenoh peer") the peer's CPU (``cpu``) and samples (``got``)."""
