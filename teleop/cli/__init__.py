@@ -46,6 +46,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "export": ("teleop.cli.record", "export", "add the decoded channels Foxglove plots to an existing recording"),
     "recover": ("teleop.cli.record", "recover", "complete the .part of a recorder that was killed (keeps every intact chunk)"),
     "plot": ("teleop.cli.plot", "plot", "PNG figures of a recording"),
+    "keys": ("teleop.cli.keys", "keys", "make a session's certificate authority and role certificates (mutual TLS)"),
 }
 
 
