@@ -51,8 +51,15 @@ class Payload:
 
 
 class Sample:
+    """A Zenoh sample as the slave's loop sees it: a payload and the master's source id as its attachment."""
+
     def __init__(self, data: bytes) -> None:
         self.payload = Payload(data)
+        self.attachment = SOURCE
+
+
+#: the bench master's source id (a live master's is its Zenoh session id)
+SOURCE = Payload(b"bench-master")
 
 
 class Ring:
@@ -89,6 +96,7 @@ def session(teleop_cycles: int, paced: bool) -> tuple[dict[str, list], Slave]:
     q0 = model.kinematics.ik(surface.point_at(0.0, 0.0, -0.002))   # 2 mm above zone A
     sim = SimulatedOmni(SimConfig(q0=tuple(q0)), environments=[surface])
     slave = Slave(None, P.Keys("bench"), sim, SlaveConfig(normal=tuple(surface.n)), sim=sim)
+    slave.master_in.single_source = True   # as live: one master, told by each sample's source id
     slave.watchdog.arm_after = 0.0   # lockstep runs faster than real time: arm at once
     slave.watchdog.timeout = slave.watchdog.confirm = 1e9   # no master clock here: the watchdog is not under test
     null = NullPublisher()
@@ -148,6 +156,7 @@ def control_part(reps: int = 7, calls: int = 5000) -> tuple[list[float], list[fl
     q0 = model.kinematics.ik(surface.point_at(0.0, 0.0, -0.002))
     sim = SimulatedOmni(SimConfig(q0=tuple(q0)), environments=[surface])
     slave = Slave(None, P.Keys("bench"), sim, SlaveConfig(normal=tuple(surface.n)), sim=sim)
+    slave.master_in.single_source = True   # as live: one master, told by each sample's source id
     slave.watchdog.arm_after = 0.0
     slave.watchdog.timeout = slave.watchdog.confirm = 1e9
     slave.pub_events = NullPublisher()   # the mode events of STARTING -> RESYNC -> TELEOP

@@ -8,7 +8,7 @@ Every control period (1 kHz, absolute deadlines)::
              and ``fade_end`` of age (default 5 → 15 ms), 0 beyond
     F_m    = clamp(−k_f F̂_e · fade, 3.3 N)                  force on the operator's hand
     τ_m    = g_m(q) + J_mᵀ F_m                               (τ_m = J_mᵀ(−k_f F̂_e), plus gravity)
-    publish MASTER_STATE (q, q̇̂, F_m)
+    publish MASTER_STATE (q, q̇̂, F_m), attachment: this master's source id (its Zenoh session id)
 
 F̂_e is the force the slave's tip exerts on the tissue, so −F̂_e pushes the
 operator's hand back the way the tissue pushes the slave (for the identity
@@ -116,6 +116,7 @@ class Master:
         self.refl_err = [0, 0.0]  # count and Σ |F_m − (−k_f F_true)|² (scoring, simulation): constant memory
         self.stats = {"cycles": 0, "fade_cycles": 0, "zero_force_cycles": 0, "clamped_cycles": 0, "max_reflected_N": 0.0}
         self._stop = threading.Event()
+        self.source_id: str | None = None   # this master's source id on master/state (its Zenoh session id), once declared
         self._last_est_seq = None
         self._sources = []
         self._max_f2 = 0.0   # largest ‖F_m‖² reflected so far
@@ -135,7 +136,11 @@ class Master:
             self.hand_in.subscribe(self._on_hand)
             self._sources.append((self.hand_in, s.declare_subscriber(k.hand, ring(4))))
         self._subs = [sub for _, sub in self._sources]
-        self.pub = P.Outbox(s.declare_publisher(k.master_state, congestion_control=zenoh.CongestionControl.DROP), P.MsgType.MASTER_STATE)
+        # every sample carries this master's source id, its Zenoh session id (ASCII), as the sample's attachment:
+        # the slave follows one master and refuses another's samples (docs/protocol.md, "Source id")
+        self.source_id = str(s.zid())
+        self.pub = P.Outbox(s.declare_publisher(k.master_state, congestion_control=zenoh.CongestionControl.DROP),
+                            P.MsgType.MASTER_STATE, attachment=zenoh.ZBytes(self.source_id.encode("ascii")))
         self._token = s.liveliness().declare_token(k.alive("master"))
 
     def poll(self, every: int = 10) -> None:
@@ -259,6 +264,7 @@ class Master:
         stages = self.stages.summary(sums=STAGE_SUMS)
         return {
             "role": "master",
+            "source_id": self.source_id,
             **self.stats,
             "sent": {"state": self.pub.sent},
             "estimate_inbox": asdict(self.est_in.stats),

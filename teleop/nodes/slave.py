@@ -17,6 +17,16 @@ of its own; this module declares the subscriber, publishers and queryables
 and its transitions into ``slave/events``, hands finished palpations to the
 zone worker process (a thread waits on it, off the loop), publishes STATUS
 and keeps the statistics.
+
+One master per session: the master-state inbox runs in single-source mode
+(teleop.transport.protocol.Inbox) on the source id each MASTER_STATE sample
+carries as its attachment.  The first master heard is followed; another
+publisher's samples are refused before they reach the law or the watchdog,
+counted, and raised as ``fault`` events (at most one a second per source;
+STATUS fault FOREIGN_MASTER while they keep coming).  Only a re-arm in
+SAFE_HOLD (or STARTING) while the followed master has been silent longer
+than the watchdog timeout switches to another one that is streaming; the
+reply and a ``master_source`` event say so.
 """
 
 from __future__ import annotations
@@ -54,6 +64,8 @@ MASTER_RING = 64
 MODE_HISTORY = 200
 #: the simulator's truth is published (and scored) every this many cycles (100 Hz at 1 kHz)
 TRUTH_DECIMATION = 10
+#: s: STATUS keeps fault FOREIGN_MASTER this long after the newest refused master sample
+FOREIGN_HOLD = 1.0
 #: the report's timings that are sums of the loop's stages (over the stage timer's newest cycles)
 STAGE_SUMS = {"cycle_compute_us": ("observer", "control", "encode"), "publish_us": ("publish",)}
 
@@ -97,7 +109,12 @@ class Slave:
         self.zones = ZoneWorker(config.library)   # identification and classification, in a child process
         #: the registry's entries as compact JSON (a parsed entry took ~5× the memory: ~24 kB a zone)
         self.zone_json: list[bytes] = []
-        self.master_in = P.Inbox(P.MsgType.MASTER_STATE, "master state")
+        # one master per session: samples carry their source id (the attachment); without a session (the bench,
+        # in-process tests feeding bare samples) the inbox takes every well-formed sample as before
+        self.master_in = P.Inbox(P.MsgType.MASTER_STATE, "master state", single_source=session is not None,
+                                 sender="master")
+        self.master_in.on_foreign(self._on_foreign_master)
+        self.master_in.on_source(self._on_master_source)
         self.master_source = None    # the master-state subscriber; polled (and decoded) by the loop each cycle
         self.requests: queue.Queue = queue.Queue()
         self.results: queue.Queue = queue.Queue()
@@ -207,6 +224,19 @@ class Slave:
             details = {**details, "last_master_sample_t": None if last is None else last.t}
         self.event("mode", mode=new.name, why=why, **details)
 
+    def _on_foreign_master(self, refused: str | None, followed: str | None, reason: str, count: int) -> None:
+        """The inbox refused master samples for their source (at most once a second per source): a fault event."""
+        self.machine.faults |= Fault.FOREIGN_MASTER
+        who = f"master {refused}" if refused is not None else "a publisher with no source id"
+        self.event("fault", fault=Fault.FOREIGN_MASTER.name, reason=reason, refused_source=refused,
+                   followed_source=followed, foreign_samples=count,
+                   error=f"refused master states from {who} ({reason}); following master {followed}")
+
+    def _on_master_source(self, old: str | None, new: str) -> None:
+        """The followed master changed (its first sample, or a switch at a re-arm): a ``master_source`` event."""
+        log.info("following master %s%s", new, "" if old is None else f" (was {old})")
+        self.event("master_source", old=old, new=new, why="first sample" if old is None else "re-arm")
+
     # ---------------------------------------------------------------- loop
     def handle_requests(self, t: float, q: np.ndarray) -> None:
         """Serve the queued identify and rearm queries (in the loop, between two cycles)."""
@@ -216,9 +246,21 @@ class Slave:
             except queue.Empty:
                 return
             if kind == "rearm":
+                now = time.monotonic()
+                switched = None
+                if self.machine.mode in (Mode.SAFE_HOLD, Mode.STARTING):
+                    # the followed master silent beyond the watchdog timeout and another one streaming: follow
+                    # that one from its newest sample (a restarted master has a new session id)
+                    switched = self.master_in.switch_source(now, self.config.watchdog_timeout)
                 _, rx = self.master_in.latest()
-                ok, message = self.machine.rearm(time.monotonic(), q, rx, self.master_in.stats.gaps)
-                answer(query, reply_doc(ok=True, message=message) if ok else error_doc(message, message=message))
+                ok, message = self.machine.rearm(now, q, rx, self.master_in.stats.gaps)
+                extra = {}
+                if switched is not None:
+                    self.machine.faults &= ~Fault.FOREIGN_MASTER
+                    message = f"{message}; master source changed from {switched[0]} to {switched[1]}"
+                    extra = {"master_source": {"old": switched[0], "new": switched[1]}}
+                answer(query, reply_doc(ok=True, message=message, **extra) if ok
+                       else error_doc(message, message=message, **extra))
             elif kind == "identify":
                 refusal = self.machine.identify(t, q, query, params.get("label"))
                 if refusal is not None:
@@ -356,6 +398,8 @@ class Slave:
             now = time.monotonic()
             if now >= next_status:
                 next_status = now + c.status_period
+                if machine.faults & Fault.FOREIGN_MASTER and now - self.master_in.last_foreign > FOREIGN_HOLD:
+                    machine.faults &= ~Fault.FOREIGN_MASTER
                 self.pub_status.send([float(machine.mode), float(machine.faults), machine.stats["watchdog_trips"],
                                       self.master_in.stats.rejected, loop.overruns, len(self.zone_json)],
                                      flags=int(machine.mode))

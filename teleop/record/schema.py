@@ -157,7 +157,7 @@ EVENT_SCHEMA = {
     "required": ["schema_version", "type", "t"],
     "properties": {
         "schema_version": {"const": 1},
-        "type": {"enum": ["config", "identification", "mode", "fault", "palpation"],
+        "type": {"enum": ["config", "identification", "mode", "fault", "palpation", "master_source"],
                  "description": "kind of event (others may follow; docs/protocol.md)"},
         "t": {"type": "number", "x-unit": "s", "description": "sender timestamp, CLOCK_MONOTONIC"},
         "mode": {"type": "string", "description": "mode events: the new mode (teleop.transport.protocol.Mode name)"},

@@ -17,7 +17,12 @@ the length, magic, version, type, the value count for the type, finiteness
 and ranges, and raises :class:`ProtocolError` naming the problem;
 :class:`Inbox` wraps decoding for subscriber callbacks so that a rejected
 sample is counted and logged with its reason and never raises, and drops
-stale or reordered samples (sequence not increasing).
+stale or reordered samples (sequence not increasing).  In single-source mode
+an inbox follows one publisher only, told apart by the Zenoh attachment of
+each sample (its source id: the master's Zenoh session id, ASCII): the
+first accepted sample's source locks the inbox, another source's samples are
+refused and counted (``foreign``) and only :meth:`Inbox.switch_source`
+(the slave's re-arm) or :meth:`Inbox.release` change the source.
 
 Queries (identify, zones, rearm, scene) and the events stream carry UTF-8
 JSON (schema_version 1).
@@ -93,6 +98,7 @@ class Fault(enum.IntFlag):
     ESTIMATE = 8            # the observer flagged its estimate unreliable
     FORCE_LIMIT = 16        # the force clamp was active
     BAD_COMMAND = 32        # a computed torque was not finite (zeroed)
+    FOREIGN_MASTER = 64     # master-state samples from a publisher other than the followed master were refused
 
 
 def mode_name(mode: int) -> str:
@@ -275,11 +281,16 @@ def now() -> float:
 
 
 class Outbox:
-    """Per-key sender: numbers messages and counts what was sent."""
+    """Per-key sender: numbers messages and counts what was sent.
 
-    def __init__(self, publisher, msg_type: MsgType) -> None:
+    ``attachment``: sent as the Zenoh attachment of every sample (the
+    master's source id, built once: a ``zenoh.ZBytes``, or bytes), or None.
+    """
+
+    def __init__(self, publisher, msg_type: MsgType, attachment=None) -> None:
         self.publisher = publisher
         self.type = msg_type
+        self.attachment = attachment
         self.seq = 0
         self.sent = 0
 
@@ -298,7 +309,10 @@ class Outbox:
         return data, seq, t
 
     def put(self, data: bytes) -> None:
-        self.publisher.put(data)
+        if self.attachment is None:
+            self.publisher.put(data)
+        else:
+            self.publisher.put(data, attachment=self.attachment)
         self.sent += 1
 
 
@@ -316,14 +330,32 @@ def count_reason(reasons: dict[str, int], reason: str, other: str = "other") -> 
     return reason
 
 
+#: the longest source id (sample attachment) a single-source inbox accepts, bytes (a Zenoh session id is 32)
+MAX_SOURCE_ID = 64
+#: the refusal reason of a sample with no usable source id (no attachment, an empty one or one too long)
+NO_SOURCE_ID = "no source id"
+#: s: a single-source inbox tells its foreign listeners about one source at most this often (and logs as often)
+FOREIGN_REPORT_PERIOD = 1.0
+
+
+def source_text(source: bytes | None) -> str | None:
+    """A source id as text for events and logs (ASCII; anything else escaped), or None."""
+    if source is None:
+        return None
+    return source.decode("ascii", "backslashreplace")
+
+
 @dataclass
 class InboxStats:
     received: int = 0
     accepted: int = 0
-    rejected: int = 0
+    rejected: int = 0        # malformed (failed decoding); counted by reason in ``reasons``
     stale: int = 0           # reordered or duplicated (sequence not increasing)
     gaps: int = 0            # messages missing between accepted ones
     restarts: int = 0        # sender restarted its numbering after a silence
+    foreign: int = 0         # single-source mode: well-formed samples refused for their source (also in ``reasons``)
+    source: str | None = None   # single-source mode: the source id followed
+    source_changes: int = 0  # single-source mode: times the followed source changed after the first lock
     reasons: dict = field(default_factory=dict)
 
 
@@ -342,35 +374,80 @@ class Inbox:
     its own timed cycle, so no Python callback thread competes with the
     loop for the GIL.  The receive time is then when the loop took the
     sample (at most one period after its arrival).
+
+    Parameters
+    ----------
+    msg_type : MsgType
+        The one type the stream carries.
+    name : str, optional
+        The stream's name in logs.
+    single_source : bool, optional
+        Follow one publisher only (module docstring).  A well-formed sample
+        is then checked for its source id, the sample's attachment (1 to
+        :data:`MAX_SOURCE_ID` bytes), before it can touch the newest value
+        or the sequence bookkeeping: the first one accepted locks the inbox
+        to its source; a sample from another source is refused under the
+        reason ``"another <sender>"``, one without a usable id under
+        :data:`NO_SOURCE_ID`.  Both count as ``foreign`` (not as
+        ``rejected``), are logged at most once a second per reason and are
+        reported to the :meth:`on_foreign` listeners at most once a second
+        per source.
+    sender : str, optional
+        What the publisher is, for the refusal reason (``"another master"``).
     """
 
-    def __init__(self, msg_type: MsgType, name: str = "") -> None:
+    def __init__(self, msg_type: MsgType, name: str = "", single_source: bool = False, sender: str = "source") -> None:
         self.type = msg_type
         self.name = name or msg_type.name
         self.stats = InboxStats()
+        self.single_source = single_source
+        self.foreign_reason = f"another {sender}"
         self._lock = threading.Lock()
         self._latest: Message | None = None
         self._rx_time = -math.inf
         self._last_log: dict[str, float] = {}
         self._listeners = []
+        self._source: bytes | None = None          # the followed source id (single-source mode)
+        self._previous: bytes | None = None        # the one followed before a release
+        self._candidate: tuple[bytes, Message, float] | None = None   # newest refused sample with a usable id
+        self._reported: dict[bytes | None, float] = {}   # source -> last time the foreign listeners heard of it
+        self._foreign_listeners = []
+        self._source_listeners = []
+        #: receive time of the newest refused (foreign) sample, s (−inf before any)
+        self.last_foreign = -math.inf
         self.decode_timer = None   # set to a teleop.transport.timing.Samples to time decode() (seconds per accepted sample)
 
-    def on_sample(self, sample) -> None:
-        self._process(sample.payload.to_bytes(), time.monotonic())
+    @property
+    def source(self) -> bytes | None:
+        """The source id followed (single-source mode; None before the first sample or after a release)."""
+        return self._source
 
-    def on_bytes(self, data: bytes) -> None:
-        self._process(data, time.monotonic())
+    def on_sample(self, sample) -> None:
+        att = sample.attachment if self.single_source else None
+        self._process(sample.payload.to_bytes(), time.monotonic(), None if att is None else att.to_bytes())
+
+    def on_bytes(self, data: bytes, source: bytes | None = None, rx: float | None = None) -> None:
+        """Take one encoded message; ``source``: its source id (single-source mode); ``rx``: its receive time
+        (s, monotonic; default now)."""
+        self._process(data, time.monotonic() if rx is None else rx, source)
 
     def poll(self, subscriber) -> int:
         """Take and decode every sample waiting in ``subscriber`` (anything with ``try_recv()``
         returning a sample or None, e.g. a Zenoh subscriber with a channel handler); returns how many."""
         n = 0
+        if self.single_source:
+            while (sample := subscriber.try_recv()) is not None:
+                att = sample.attachment
+                self._process(sample.payload.to_bytes(), time.monotonic(), None if att is None else att.to_bytes())
+                n += 1
+            return n
         while (sample := subscriber.try_recv()) is not None:
             self._process(sample.payload.to_bytes(), time.monotonic())
             n += 1
         return n
 
-    def _process(self, data: bytes, rx: float) -> None:
+    def _process(self, data: bytes, rx: float, source: bytes | None = None) -> None:
+        locked = None
         with self._lock:
             self.stats.received += 1
             c = time.perf_counter()
@@ -386,21 +463,126 @@ class Inbox:
                     log.warning("%s: rejected a sample: %s", self.name, exc)
                 return
             last = self._latest
-            if last is not None:
-                ahead = (msg.seq - last.seq) % 2**32
-                if ahead == 0 or ahead > 2**31:  # duplicate, or older (modulo wrap-around)
-                    if rx - self._rx_time < RESTART_SILENCE:
-                        self.stats.stale += 1
-                        return
-                    self.stats.restarts += 1  # the sender restarted its numbering after a silence
+            if self.single_source and (source is None or source != self._source):
+                if self._source is not None or source is None or not 0 < len(source) <= MAX_SOURCE_ID:
+                    # refused before it touches the newest value or the sequence bookkeeping
+                    report = self._refuse(msg, source, rx)
+                    foreign = list(self._foreign_listeners) if report is not None else ()
+                    refused = True
                 else:
-                    self.stats.gaps += ahead - 1
-            self.stats.accepted += 1
-            self._latest = msg
-            self._rx_time = rx
-            listeners = list(self._listeners)
+                    # the first sample with a source id (or the first after a release) locks the inbox: the
+                    # sequence bookkeeping starts over with it
+                    refused = False
+                    self._source, last = source, None
+                    locked = (source_text(self._previous), source_text(source))
+                    if self._previous is not None:
+                        self.stats.source_changes += 1
+                    self._previous = None
+                    self.stats.source = locked[1]
+            else:
+                refused = False
+            if not refused:
+                if last is not None:
+                    ahead = (msg.seq - last.seq) % 2**32
+                    if ahead == 0 or ahead > 2**31:  # duplicate, or older (modulo wrap-around)
+                        if rx - self._rx_time < RESTART_SILENCE:
+                            self.stats.stale += 1
+                            return
+                        self.stats.restarts += 1  # the sender restarted its numbering after a silence
+                    else:
+                        self.stats.gaps += ahead - 1
+                self.stats.accepted += 1
+                self._latest = msg
+                self._rx_time = rx
+                listeners = list(self._listeners)
+        if refused:
+            for fn in foreign:
+                fn(*report)
+            return
+        if locked is not None:
+            for fn in list(self._source_listeners):
+                fn(*locked)
         for fn in listeners:
             fn(msg)
+
+    def _refuse(self, msg: Message, source: bytes | None, rx: float):
+        """Count a well-formed sample refused for its source (lock held); returns the foreign listeners'
+        arguments when they are due to hear of this source, else None."""
+        usable = source is not None and 0 < len(source) <= MAX_SOURCE_ID
+        reason = self.foreign_reason if usable else NO_SOURCE_ID
+        self.stats.foreign += 1
+        count_reason(self.stats.reasons, reason)
+        self.last_foreign = rx
+        if usable:
+            self._candidate = (source, msg, rx)
+        key = source if usable else None
+        if rx - self._last_log.get(reason, -math.inf) > FOREIGN_REPORT_PERIOD:
+            self._last_log[reason] = rx
+            log.warning("%s: refused a sample from %s (%s): following %s", self.name,
+                        source_text(key) or "a publisher without a source id", reason, source_text(self._source))
+        reported = self._reported
+        if rx - reported.get(key, -math.inf) <= FOREIGN_REPORT_PERIOD:
+            return None
+        if key not in reported and len(reported) >= MAX_REASONS:   # bounded, whatever ids hostile traffic sends
+            for k in [k for k, t in reported.items() if rx - t > FOREIGN_REPORT_PERIOD]:
+                del reported[k]
+            if len(reported) >= MAX_REASONS:
+                return None
+        reported[key] = rx
+        return source_text(key), source_text(self._source), reason, self.stats.foreign
+
+    def switch_source(self, now: float, silence: float) -> tuple[str | None, str] | None:
+        """Follow another source if the followed one has gone silent (single-source mode).
+
+        When the followed source's newest sample is older than ``silence``
+        (s) and a refused source sent a well-formed sample within
+        ``silence`` of ``now`` (both on the receive clock), that source is
+        followed from its newest refused sample on: it becomes the newest
+        value (received when it was refused) and the sequence bookkeeping
+        starts over with it.  Returns (old id, new id) as text, or None
+        (nothing changed: the followed source still streams, or no other
+        one does).  The :meth:`on_source` listeners hear of a change.
+        """
+        with self._lock:
+            cand = self._candidate
+            if (self._source is None or cand is None or not now - self._rx_time > silence
+                    or not now - cand[2] <= silence):
+                return None
+            old, (new, msg, rx) = self._source, cand
+            self._source, self._candidate, self._previous = new, None, None
+            self._latest, self._rx_time = msg, rx
+            self.stats.accepted += 1
+            self.stats.source_changes += 1
+            self.stats.source = source_text(new)
+            change = (source_text(old), source_text(new))
+            listeners = list(self._listeners)
+        for fn in list(self._source_listeners):
+            fn(*change)
+        for fn in listeners:
+            fn(msg)
+        return change
+
+    def release(self) -> None:
+        """Forget the followed source (single-source mode): the next sample with a source id locks the inbox
+        again, and the sequence bookkeeping starts over with it.  The newest value stays until then."""
+        with self._lock:
+            if self._source is not None:
+                self._previous = self._source
+            self._source = None
+            self._candidate = None
+            self.stats.source = None
+
+    def on_foreign(self, fn) -> None:
+        """Call ``fn(refused, followed, reason, foreign_count)`` when a source's samples are refused, at most
+        once a second per source (:data:`FOREIGN_REPORT_PERIOD`; ids as text, ``refused`` None for samples
+        with no source id).  Called from the thread that feeds the inbox (the slave: its loop)."""
+        with self._lock:
+            self._foreign_listeners.append(fn)
+
+    def on_source(self, fn) -> None:
+        """Call ``fn(old, new)`` (ids as text; ``old`` None at the first lock) when the followed source changes."""
+        with self._lock:
+            self._source_listeners.append(fn)
 
     def latest(self) -> tuple[Message | None, float]:
         """(newest accepted message or None, its receive time in s)."""
