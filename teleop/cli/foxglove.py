@@ -48,7 +48,7 @@ def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
                    help="replay: wait up to S seconds for a client to subscribe before playing (default 0)")
     p.add_argument("--write-layout", metavar="FILE.json",
                    help="write the shipped Foxglove layout to FILE.json and exit (import it in Foxglove)")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="bridge")
 
 
 def run_foxglove(args: argparse.Namespace) -> int:

@@ -10,7 +10,7 @@ import importlib
 from pathlib import Path
 
 from device.errors import ConfigError
-from teleop.nodes.launch_file import ROLE_COMMANDS, LaunchFile
+from teleop.nodes.launch_file import ROLE_COMMANDS, LaunchFile, secured
 from teleop.nodes.launcher import Supervisor, load_launch_file, with_observers
 
 
@@ -93,6 +93,8 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", metavar="FILE.mcap", help="also record every session topic to this MCAP file")
     add_foxglove_option(p)
     add_ros2_option(p)
+    p.add_argument("--keys", metavar="DIR", help="a secure session with the certificates in DIR (palpate keys "
+                   "init; overrides the file's [security] keys): mutual TLS on every link, the session's access rules")
     p.add_argument("--dry-run", action="store_true", help="print the commands and exit")
 
 
@@ -101,12 +103,14 @@ def run_launch(args: argparse.Namespace) -> int:
         raise ConfigError(f"--timeout must be a positive number of seconds, got {args.timeout:g}")
     lf = with_observers(check_commands(load_launch_file(args.file)), args.view, args.record, args.foxglove,
                         args.ros2)
+    lf = secured(lf, args.keys)
     sup = Supervisor(lf, seed=args.seed, run_dir=args.run_dir, session=args.session)
     if args.dry_run:
         for role, cmd in sup.commands().items():
             print(f"{role}: {' '.join(cmd)}")
         return 0
     Path(args.run_dir).mkdir(parents=True, exist_ok=True)
-    print(f"[launch] session {sup.session!r} from {lf.path}: {', '.join(p.role for p in lf.processes)}")
+    secure = f", secure (mutual TLS, access rules; certificates in {lf.keys})" if lf.keys else ""
+    print(f"[launch] session {sup.session!r} from {lf.path}: {', '.join(p.role for p in lf.processes)}{secure}")
     sup.start()
     return sup.wait(args.timeout)

@@ -23,13 +23,20 @@ def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
     add_foxglove_option(p)
     add_ros2_option(p)
     p.add_argument("--launch-file", default="loopback", help="launch file to run (default: the shipped loopback.toml)")
+    p.add_argument("--run-dir", metavar="DIR",
+                   help="keep the session's files here: each process's statistics, endpoints.json (the session's "
+                        "name and each role's listen endpoint, written at the start), keys/ with --secure "
+                        "(default: a temporary folder, removed at the end)")
+    p.add_argument("--secure", action="store_true",
+                   help="mutual TLS on every link and the session's access rules (docs/security.md), with fresh "
+                        "certificates in RUN_DIR/keys (palpate keys layout) that outside clients may use to join")
 
 
 def run_loopback(args: argparse.Namespace) -> int:
     # --duration is checked by loopback(), before any process starts
     check_commands(load_launch_file(args.launch_file))
     report = loopback(args.duration, args.report, args.seed, args.view, args.record, args.launch_file,
-                      foxglove=args.foxglove, ros2=args.ros2)
+                      foxglove=args.foxglove, ros2=args.ros2, run_dir=args.run_dir, secure=args.secure)
     print_summary(report)
     if args.report:
         print(f"report written to {args.report}")

@@ -10,7 +10,7 @@ from teleop.transport.session import add_zenoh_arguments, options_from_args
 
 
 def add_master_arguments(p: argparse.ArgumentParser) -> None:
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="master")
     add_loop_arguments(p, "master")
     add_settings(p.add_argument_group("force reflection"), MasterConfig)
 

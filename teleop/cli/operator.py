@@ -11,7 +11,7 @@ from teleop.transport.session import add_zenoh_arguments, options_from_args
 
 
 def add_operator_arguments(p: argparse.ArgumentParser) -> None:
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="operator")
     add_settings(p.add_argument_group("script"), OperatorConfig)
     p.add_argument("--log-level", default="INFO", help="logging level: DEBUG, INFO, WARNING or ERROR (default INFO)")
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 
 from teleop.transport import protocol as P
-from teleop.transport.query import ask, selector
+from teleop.transport.query import ask, selector, wait_for_queryable
 from teleop.transport.session import add_zenoh_arguments, open_session, options_from_args
 
 
@@ -17,7 +18,7 @@ def add_query_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", nargs=2, metavar=("A", "B"), help="zones to compare (zones)")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the answer")
     p.add_argument("--json", action="store_true", help="print the raw JSON reply")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="query")
 
 
 def run_query(args: argparse.Namespace) -> int:
@@ -25,8 +26,19 @@ def run_query(args: argparse.Namespace) -> int:
     key = {"identify": keys.identify, "zones": keys.zones, "rearm": keys.rearm}[args.what]
     a, b = args.compare or (None, None)
     sel = selector(key, label=args.label, a=a, b=b)
-    with open_session(options_from_args(args).config()) as session:
-        reply = ask(session, sel, args.timeout)
+    options = options_from_args(args)
+    with open_session(options.config()) as session:
+        try:
+            t0 = time.monotonic()
+            wait_for_queryable(session, key, args.timeout)
+            reply = ask(session, sel, max(1.0, args.timeout - (time.monotonic() - t0)))
+        except TimeoutError as exc:
+            if options.keys is None:
+                raise
+            role = options.identity().role
+            raise TimeoutError(f"{exc}; in a secure session, also check that a {role} certificate may ask "
+                               f"{args.what} (docs/security.md: the session's access rules answer nothing "
+                               "to a query they refuse)") from None
     if args.json:
         print(json.dumps(reply, indent=2))
         return 0 if reply.get("ok", True) else 1

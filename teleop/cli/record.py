@@ -37,7 +37,7 @@ def add_record_arguments(p: argparse.ArgumentParser) -> None:
     _add_decoded_rate(p)
     p.add_argument("--no-decoded", action="store_true",
                    help="write only the raw channels (no decoded channels for Foxglove; 'palpate export' adds them)")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="recorder")
 
 
 def _add_decoded_rate(p: argparse.ArgumentParser) -> None:

@@ -46,7 +46,7 @@ def add_ros2_bridge_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--status-rate", type=float, default=DEFAULT_STATUS_RATE, metavar="HZ",
                    help=f"rate of /diagnostics when nothing changes (default {DEFAULT_STATUS_RATE:g})")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="bridge")
 
 
 def ros_config(args: argparse.Namespace):

@@ -6,15 +6,16 @@ The command line of :mod:`teleop.nodes.router`.
 from __future__ import annotations
 
 import argparse
+import logging
 
 from teleop.nodes.router import main
-from teleop.transport.session import ZenohOptions, add_zenoh_arguments
+from teleop.transport.session import add_zenoh_arguments, options_from_args
 
 
 def add_router_arguments(p: argparse.ArgumentParser) -> None:
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="router")
 
 
 def run_router(args: argparse.Namespace) -> int:
-    options = ZenohOptions("router", tuple(args.listen), tuple(args.connect), args.multicast_scouting, args.zenoh_config)
-    return main(options)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return main(options_from_args(args, mode="router"))

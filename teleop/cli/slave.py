@@ -17,7 +17,7 @@ from teleop.transport.session import add_zenoh_arguments, options_from_args
 def add_slave_arguments(p: argparse.ArgumentParser) -> None:
     """``--phantom``, ``--model``, ``--observer``, ``--mapping``, ``--scale``, ``--offset X Y Z``,
     ``--force-limit``, ``--watchdog-ms``, ``--library``, with the Zenoh and loop options."""
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="slave")
     add_loop_arguments(p, "slave")
     add_settings(p, SlaveProcess)
     add_settings(p, SlaveConfig)

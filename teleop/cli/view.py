@@ -17,7 +17,7 @@ def add_view_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"drawing rate, ≤ {MAX_RATE:g} Hz (default {MAX_RATE:g})")
     p.add_argument("--no-browser-hint", action="store_true", help="print only the meshcat URL")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, role="viewer")
 
 
 def run_view(args: argparse.Namespace) -> int:

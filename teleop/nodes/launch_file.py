@@ -5,8 +5,11 @@ A launch file names a session and lists processes::
     [session]
     name = "auto"                 # "auto": a unique name per run
     [zenoh]
-    host = "127.0.0.1"            # endpoints tcp/<host>:<port>
+    host = "127.0.0.1"            # endpoints tcp/<host>:<port> (tls/<host>:<port> in a secure session)
     multicast_scouting = false
+    [security]
+    keys = "keys"                 # a secure session: the certificates of `palpate keys init keys` (relative to
+                                  # the current folder); every link mutual TLS, the session's access rules
     [[process]]
     role = "master"               # master, slave, operator, router, recorder, viewer, foxglove, ros2, replay
     command = ["master", "--device", "sim", "--seed", "{seed}"]
@@ -21,7 +24,8 @@ refused with the nearest valid name, a string where a list is meant (``connect
 and the role must be a known one.  Beyond the types, :func:`load_launch_file`
 checks what a schema cannot: the command is the role's own sub-command with
 known placeholders only (``{seed}``, ``{run_dir}``, ``{session}``), the
-endpoints are Zenoh endpoints, and the roles are unique; the command line
+endpoints are Zenoh endpoints (``tls/`` ones in a secure session), and the
+roles are unique; the command line
 (:func:`teleop.cli.launch.check_commands`) also parses each command with its
 sub-command's own parser, so an option that sub-command does not take is
 refused before anything starts.  Every error is a
@@ -31,6 +35,7 @@ the key.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import string
 import tomllib
@@ -83,6 +88,12 @@ class LaunchFile:
     host: str
     multicast_scouting: bool
     processes: list[ProcessSpec]
+    keys: str | None = None   # a secure session's certificate folder ([security] keys)
+
+    @property
+    def scheme(self) -> str:
+        """The link protocol of the session's endpoints: ``tls`` in a secure session, else ``tcp``."""
+        return "tls" if self.keys else "tcp"
 
 
 # ---------------------------------------------------------------- the schema
@@ -99,6 +110,10 @@ class _Zenoh(_Strict):
     multicast_scouting: bool = False
 
 
+class _Security(_Strict):
+    keys: str | None = Field(None, min_length=1)
+
+
 class _Process(_Strict):
     role: Literal[tuple(ROLE_COMMANDS)]  # type: ignore[valid-type]
     command: list[str] = Field(min_length=1)
@@ -111,11 +126,12 @@ class _Process(_Strict):
 class _LaunchDoc(_Strict):
     session: _Session = _Session()
     zenoh: _Zenoh = _Zenoh()
+    security: _Security = _Security()
     process: list[_Process] = Field(min_length=1)
 
 
 #: the tables of a launch file and their schemas
-_SECTIONS = {"session": _Session, "zenoh": _Zenoh, "process": _Process}
+_SECTIONS = {"session": _Session, "zenoh": _Zenoh, "security": _Security, "process": _Process}
 
 
 def _keys_of(loc: tuple) -> list[str]:
@@ -232,6 +248,7 @@ def load_launch_file(path: str | Path) -> LaunchFile:
     except ValidationError as exc:
         raise ConfigError(_message(path, exc)) from None
     procs = []
+    keys = checked.security.keys
     for i, p in enumerate(checked.process):
         where = f"{path}: [[process]] #{i + 1} ({p.role})"
         _check_words(p.command, p.role, where)
@@ -240,13 +257,45 @@ def load_launch_file(path: str | Path) -> LaunchFile:
         for ep in p.connect:
             check_endpoint(ep, f"{where} 'connect'")
         procs.append(ProcessSpec(p.role, list(p.command), p.listen, list(p.connect), p.until_exit, p.optional))
+    check_secure(procs, keys, str(path))
     roles = [p.role for p in procs]
     if len(set(roles)) != len(roles):
         twice = sorted({r for r in roles if roles.count(r) > 1})
         raise ConfigError(f"{path}: each role may appear once; {', '.join(twice)} appear{'s' if len(twice) == 1 else ''} "
                           "more than once")
     check_endpoint(f"tcp/{checked.zenoh.host}:0", f"{path}: [zenoh] 'host'")
-    return LaunchFile(str(path), checked.session.name, checked.zenoh.host, checked.zenoh.multicast_scouting, procs)
+    return LaunchFile(str(path), checked.session.name, checked.zenoh.host, checked.zenoh.multicast_scouting, procs,
+                      keys)
+
+
+#: roles that cannot join a secure session: a replay publishes a recording as its master and slave
+INSECURE_ONLY = ("replay",)
+
+
+def check_secure(procs: list[ProcessSpec], keys: str | None, where: str) -> None:
+    """In a secure session (``keys``), the endpoints a file names are ``tls/`` ones and no process is one that
+    cannot hold a role's certificate; ConfigError naming the entry otherwise."""
+    if not keys:
+        return
+    for i, p in enumerate(procs):
+        at = f"{where}: [[process]] #{i + 1} ({p.role})"
+        if p.role in INSECURE_ONLY:
+            raise ConfigError(f"{at}: a {p.role} process cannot join a secure session ([security] keys): it "
+                              "publishes as master and slave; run it in a session of its own without keys")
+        for key, eps in (("listen", [p.listen] if p.listen not in ("auto", "") else []), ("connect", p.connect)):
+            for ep in eps:
+                if not ep.startswith("tls/"):
+                    raise ConfigError(f"{at} '{key}': {ep} is not a tls/ endpoint, and a secure session ([security] "
+                                      f"keys) runs every link over mutual TLS: write tls/{ep.partition('/')[2]}")
+
+
+def secured(lf: LaunchFile, keys: str | Path | None) -> LaunchFile:
+    """``lf`` as a secure session with the certificates in ``keys`` (None: ``lf`` unchanged); checked like a
+    file's ``[security]`` table."""
+    if keys is None:
+        return lf
+    check_secure(lf.processes, str(keys), lf.path)
+    return dataclasses.replace(lf, keys=str(keys))
 
 
 def with_observers(lf: LaunchFile, view: bool, record: str | None, foxglove: int | None = None,
@@ -264,4 +313,4 @@ def with_observers(lf: LaunchFile, view: bool, record: str | None, foxglove: int
     if ros2 is not None:
         procs.append(ProcessSpec("ros2", ["ros2-bridge", "--ros-connect", ros2, "--ros-listen", "tcp/127.0.0.1:0"],
                                  listen="auto", optional=True))
-    return LaunchFile(lf.path, lf.session, lf.host, lf.multicast_scouting, procs)
+    return dataclasses.replace(lf, processes=procs)

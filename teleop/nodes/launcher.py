@@ -29,6 +29,7 @@ them at interpreter exit.
 from __future__ import annotations
 
 import atexit
+import json
 import os
 import signal
 import subprocess
@@ -43,11 +44,14 @@ from teleop.nodes.launch_file import (  # noqa: F401  (the launcher's public nam
     find_launch_file,
     launch_dir,
     load_launch_file,
+    secured,
     with_observers,
 )
 from teleop.nodes.supervised import SUPERVISOR_ENV
 from teleop.transport.session import free_port
 
+#: a launch file's role -> the certificate it presents by default (otherwise the role's own)
+CERTIFICATE = {"foxglove": "bridge", "ros2": "bridge"}
 #: roles stopped after the others (the slave comes to rest while its master still streams)
 STOP_LAST = ("master",)
 #: the supervisor's signals that stop the session
@@ -80,7 +84,7 @@ class Supervisor:
         eps = {}
         for p in self.lf.processes:
             if p.listen == "auto":
-                eps[p.role] = f"tcp/{self.lf.host}:{free_port(self.lf.host)}"
+                eps[p.role] = f"{self.lf.scheme}/{self.lf.host}:{free_port(self.lf.host)}"
             elif p.listen:
                 eps[p.role] = p.listen
         self._eps = eps
@@ -93,11 +97,15 @@ class Supervisor:
         for p in self.lf.processes:
             cmd = [c.format(**subst) for c in p.command]
             args = [sys.executable, "-m", "teleop.cli", *cmd, "--session", self.session]
+            if self.lf.keys:
+                args += ["--keys", str(Path(self.lf.keys).resolve())]
             if p.role in eps:
                 args += ["--listen", eps[p.role]]
             for role, ep in eps.items():
                 if role != p.role:
-                    args += ["--connect", ep.replace("tcp/0.0.0.0", f"tcp/{self.lf.host}")]
+                    scheme, _, address = ep.partition("/")
+                    args += ["--connect", f"{scheme}/{self.lf.host}{address[7:]}" if address.startswith("0.0.0.0:")
+                             else ep]
             for ep in p.connect:
                 args += ["--connect", ep]
             if self.lf.multicast_scouting:
@@ -136,9 +144,35 @@ class Supervisor:
             signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
         self._saved_handlers = {}
 
+    def check_keys(self) -> None:
+        """In a secure session, every process's certificate is usable (ConfigError naming the first that is not,
+        before anything starts)."""
+        if not self.lf.keys:
+            return
+        from teleop.security.keys import identity
+
+        for p in self.lf.processes:
+            words = p.command
+            name = words[words.index("--cert") + 1] if "--cert" in words[:-1] else CERTIFICATE.get(p.role, p.role)
+            identity(self.lf.keys, name)
+
+    def write_endpoints(self) -> Path:
+        """``run_dir/endpoints.json``: the session's name, whether it is secure (and where its certificates are),
+        and each role's listen endpoint, for a client that joins the session from outside."""
+        doc = {"session": self.session, "secure": bool(self.lf.keys),
+               "keys": str(Path(self.lf.keys).resolve()) if self.lf.keys else None,
+               "endpoints": self.endpoints()}
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        path = self.run_dir / "endpoints.json"
+        path.write_text(json.dumps(doc, indent=2) + "\n")
+        return path
+
     # ------------------------------------------------------------ processes
     def start(self) -> None:
-        """Start the processes (each in a process group of its own) and the threads that relay their output."""
+        """Start the processes (each in a process group of its own) and the threads that relay their output;
+        first check the certificates of a secure session and write ``endpoints.json`` in the run folder."""
+        self.check_keys()
+        self.write_endpoints()
         self._install_signal_handlers()
         atexit.register(self.stop)
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_ENV: str(os.getpid())})

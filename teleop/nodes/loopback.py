@@ -14,6 +14,7 @@ simulator's true contact force).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -23,7 +24,7 @@ import time
 from pathlib import Path
 
 from device.errors import ConfigError
-from teleop.nodes.launcher import Supervisor, load_launch_file, with_observers
+from teleop.nodes.launcher import Supervisor, load_launch_file, secured, with_observers
 from teleop.nodes.process import warm_up_compiled_core
 
 
@@ -85,6 +86,7 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
             "master_rejected": inbox_m.get("rejected"),
             "slave_received_master_states": inbox_s.get("received"),
             "slave_rejected": inbox_s.get("rejected"),
+            "slave_refused_other_masters": inbox_s.get("foreign"),   # well-formed, from a master it does not follow
             "slave_stale_dropped": inbox_s.get("stale"),
             "slave_lost_master_states": inbox_s.get("gaps"),
         },
@@ -145,7 +147,8 @@ def print_summary(report: dict, stream=sys.stdout) -> None:
       f"p99 {rtt.get('p99', float('nan')) / 1e3:.2f} ms; publish -> reflected force applied p50 "
       f"{e2e.get('p50', float('nan')) / 1e3:.2f} ms, p99 {e2e.get('p99', float('nan')) / 1e3:.2f} ms\n")
     w(f"messages: master sent {m['master_sent'].get('state')}, slave received {m['slave_received_master_states']} "
-      f"(rejected {m['slave_rejected']}, lost {m['slave_lost_master_states']}); slave sent estimates "
+      f"(rejected {m['slave_rejected']}, from another master {m['slave_refused_other_masters']}, lost "
+      f"{m['slave_lost_master_states']}); slave sent estimates "
       f"{m['slave_sent'].get('estimate')}, master received {m['master_received_estimates']} (rejected {m['master_rejected']})\n")
     rms = t["reflected_vs_true_force_rms_N"]
     w(f"watchdog trips {t['watchdog_trips']}, loop overruns master {t['loop_overruns']['master']} / slave "
@@ -175,13 +178,29 @@ ONE_PASS_LIMIT = 600.0
 STARTUP_AND_STOP = 60.0
 
 
+def fresh_keys(directory: Path) -> Path:
+    """A new session authority and one certificate per role in ``directory`` (which must not hold keys yet:
+    key material is never replaced silently); returns ``directory``."""
+    from teleop.security.keys import init_keys
+
+    if directory.exists() and any(directory.iterdir()):
+        raise ConfigError(f"{directory} already holds files: a secure loopback makes fresh keys there; remove the "
+                          "folder or give another --run-dir")
+    init_keys(directory)
+    return directory
+
+
 def loopback(duration: float | None = None, report_path: str | None = None, seed: int = 0, view: bool = False,
              record: str | None = None, launch_file: str = "loopback", stream=sys.stdout,
-             foxglove: int | None = None, ros2: str | None = None) -> dict:
+             foxglove: int | None = None, ros2: str | None = None, run_dir: str | Path | None = None,
+             secure: bool = False) -> dict:
     """Run the main job; returns its report (see :func:`build_report`).
 
     Parameters
     ----------
+    run_dir : the folder for the session's files (statistics, ``endpoints.json``, ``keys/``); None: a temporary
+        one, removed at the end
+    secure : mutual TLS and the session's access rules, with fresh certificates in ``run_dir/keys``
     duration : None: the operator visits each zone once and the session ends; a number S > 0: the operator
         goes through the zones again and again and the session ends S seconds after the operator started
         (``palpate operator --duration``: no visit starts that would not end by then; one still running is
@@ -190,15 +209,23 @@ def loopback(duration: float | None = None, report_path: str | None = None, seed
     if duration is not None and not (duration > 0 and math.isfinite(duration)):
         raise ConfigError(f"--duration must be a positive number of seconds, got {duration:g}")
     lf = with_observers(load_launch_file(launch_file), view, record, foxglove, ros2)
-    with tempfile.TemporaryDirectory(prefix="palpate-loopback-") as tmp:
-        run_dir = Path(tmp)
+    if run_dir is not None:
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as stack:
+        if run_dir is None:
+            run_dir = stack.enter_context(tempfile.TemporaryDirectory(prefix="palpate-loopback-"))
+        run_dir = Path(run_dir)
+        if secure:
+            lf = secured(lf, fresh_keys(run_dir / "keys"))
         extra = {"operator": [] if duration is None else ["--duration", f"{duration:g}", "--repeat"]}
         sup = Supervisor(lf, seed=seed, run_dir=run_dir, extra=extra, stream=stream)
         t_warm = warm_up_compiled_core()
         if t_warm > 2.0:
             stream.write(f"[loopback] compiled the control loops' numba kernels in {t_warm:.0f} s (once after an "
                          "install; later runs load them from the cache)\n")
-        stream.write(f"[loopback] session {sup.session!r}: master, slave and operator on loopback (seed {seed})\n")
+        how = f"mutual TLS and access rules, certificates in {lf.keys}" if lf.keys else "plain TCP"
+        stream.write(f"[loopback] session {sup.session!r}: master, slave and operator on loopback (seed {seed}; "
+                     f"{how}); endpoints in {run_dir / 'endpoints.json'}\n")
         t0 = time.monotonic()
         sup.start()
         status = sup.wait(timeout=ONE_PASS_LIMIT if duration is None else duration + STARTUP_AND_STOP)

@@ -18,7 +18,7 @@ import zenoh
 from device.backends.base import Device
 from device.settings import Settings, setting
 from teleop.nodes.stop_signals import StopOnSignals
-from teleop.transport.session import ZenohOptions, open_session
+from teleop.transport.session import LinkAudit, ZenohOptions, open_session
 from teleop.transport.timing import CpuMeter, prepare_realtime_process, realtime_thread, service_threads_priority
 
 
@@ -123,6 +123,9 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
     """
     prepare_realtime_process()
     with open_session(options.config()) as session:
+        # every peer that links to this process, with its certificate's role (logged; in the statistics)
+        links = LinkAudit(session, secure=options.keys is not None,
+                          own_role=options.roles[0] if len(options.roles) == 1 else None)
         node = make_node(session)
         with StopOnSignals(node.stop):   # never Python code in a signal handler (teleop.nodes.stop_signals)
             node.declare()
@@ -136,6 +139,8 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
                     node.run(duration)
             finally:
                 node.stats["cpu"] = meter.summary()
+                node.stats["links"] = links.summary()
+                links.close()
                 node.undeclare()
                 if stats_path:
                     with open(stats_path, "w") as fh:

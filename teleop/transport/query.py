@@ -105,6 +105,22 @@ def ask(session: zenoh.Session, sel: str, timeout: float, check=None, period: fl
         raise ValueError(f"the reply to {sel} is not JSON: {exc}") from None
 
 
+def wait_for_queryable(session: zenoh.Session, key: str, timeout: float, period: float = 0.02) -> bool:
+    """Wait until a queryable that answers ``key`` is known to ``session`` (its peers' declarations have come in),
+    at most ``timeout`` s; True if one is.  A query sent before then ends at once without a reply: a process
+    that has just opened its session (a mutual-TLS handshake takes a while) waits here first."""
+    querier = session.declare_querier(key)
+    try:
+        t_end = time.monotonic() + timeout
+        while not querier.matching_status.matching:
+            if time.monotonic() >= t_end:
+                return False
+            time.sleep(period)
+        return True
+    finally:
+        querier.undeclare()
+
+
 def try_ask(session: zenoh.Session, sel: str, timeout: float) -> dict | None:
     """The first OK reply that parses as JSON, or None (no reply, an error reply, a closing session)."""
     try:

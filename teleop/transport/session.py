@@ -5,6 +5,11 @@ scouting off (nothing is discovered by accident on a lab network), explicit
 ``listen`` / ``connect`` endpoints.  A launch file gives every process its
 own listen port and the others' as connect endpoints (a full mesh), so no
 router is needed on one machine; for several machines see launch/router.toml.
+
+A secure session (``--keys DIR``, docs/security.md) adds mutual TLS on every
+link, with the certificates of ``DIR`` (:mod:`teleop.security.keys`), and the
+session's access-control rules (:mod:`teleop.security.acl`) to the same
+configuration.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import logging
 import re
 import socket
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,6 +41,12 @@ class ZenohOptions:
     listen, connect : endpoints such as ``tcp/127.0.0.1:7447``
     multicast_scouting : enable UDP multicast discovery (off by default)
     config_file : a Zenoh JSON5 configuration applied first (then the above)
+    session : the session's name (the access rules of a secure session are written for its keys)
+    keys : a secure session: the folder of the session's certificates (``palpate keys init``); every endpoint
+        is then ``tls/...``, with mutual authentication, and the session's access rules apply
+    cert : which certificate of ``keys`` this process presents (its file name without ``.pem``)
+    roles : the certificate roles (CNs) this process may run as (empty: any); e.g. a master needs a
+        master certificate, since the session's rules would silently drop what it sends as anything else
     """
 
     mode: str = "peer"
@@ -43,6 +55,10 @@ class ZenohOptions:
     multicast_scouting: bool = False
     config_file: str | None = None
     extra: dict = field(default_factory=dict)
+    session: str = "default"
+    keys: str | None = None
+    cert: str | None = None
+    roles: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.mode not in ("peer", "client", "router"):
@@ -53,6 +69,27 @@ class ZenohOptions:
             check_endpoint(ep, "--connect")
         if self.config_file is not None:
             check_config_file(self.config_file)
+        if self.keys is not None:
+            self.identity()
+            for what, eps in (("--listen", self.listen), ("--connect", self.connect)):
+                for ep in eps:
+                    if not ep.startswith("tls/"):
+                        raise ConfigError(f"{what} {ep}: a secure session (--keys) runs every link over mutual "
+                                          f"TLS, so its endpoints are tls/HOST:PORT (e.g. tls/{ep.partition('/')[2]})")
+
+    def identity(self):
+        """The checked certificate this process presents (:func:`teleop.security.keys.identity`); ConfigError if
+        it cannot be used, or if its role is not one of :attr:`roles`."""
+        from teleop.security.keys import identity
+
+        if self.cert is None:
+            raise ConfigError("--keys: say which certificate of the folder to present with --cert NAME")
+        ident = identity(self.keys, self.cert)
+        if self.roles and ident.role not in self.roles:
+            raise ConfigError(f"--cert {self.cert}: {ident.cert} is a {ident.role} certificate, and this process "
+                              f"runs as {' or '.join(self.roles)}: the session's access rules would drop what it "
+                              f"sends; use a {self.roles[0]} certificate (palpate keys issue {self.roles[0]})")
+        return ident
 
     def config(self) -> zenoh.Config:
         """The zenoh.Config these options describe."""
@@ -63,9 +100,35 @@ class ZenohOptions:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.keys is not None:
+            from teleop.security import acl
+
+            log_refused_links()
+            ident = self.identity()
+            conf.insert_json5("transport/link/tls", json.dumps(acl.tls(str(ident.ca), str(ident.cert),
+                                                                       str(ident.key))))
+            conf.insert_json5("access_control", json.dumps(acl.access_control(self.session)))
+            if not self.listen:   # not Zenoh's default (a plain TCP listener on every interface)
+                conf.insert_json5("listen/endpoints", "[]")
+            # peers learn of each other only from the launch file's endpoints (each enforces its own rules)
+            conf.insert_json5("scouting/gossip/enabled", "false")
         for k, v in self.extra.items():
             conf.insert_json5(k, json.dumps(v))
         return conf
+
+
+#: Zenoh's own log in a secure session (``RUST_LOG`` replaces it): errors, and the TLS links refused (a peer
+#: without a certificate, or with one of another authority, trying to join), one line per attempt on stdout
+ZENOH_LOG = "error,zenoh_link_tls=warn,zenoh::net::routing::interceptor::access_control=info"
+
+
+def log_refused_links() -> None:
+    """Turn on Zenoh's own log (:data:`ZENOH_LOG`, or ``RUST_LOG`` if set) for this process, without colours
+    (once per process; later calls do nothing)."""
+    import os
+
+    os.environ.setdefault("NO_COLOR", "1")
+    zenoh.init_log_from_env_or(ZENOH_LOG)
 
 
 #: the link protocols of Zenoh 1.x endpoints; those with an IP address and a port
@@ -150,6 +213,59 @@ def open_session(conf: zenoh.Config, close_timeout: float = CLOSE_TIMEOUT):
     return closing_session(zenoh.open(conf), close_timeout)
 
 
+class LinkAudit:
+    """Who is linked to this process: every link that comes up or goes down, logged with the peer's certificate
+    role (the CN its TLS certificate carries; None on links without mutual TLS) and counted.
+
+    In a secure session (``secure``) a link comes up only for a certificate of the session's authority, and
+    each is logged at INFO; a second peer presenting the certificate role of this process's own kind, or one
+    the session does not know, is a warning.  Elsewhere links are logged at DEBUG.  The callback runs on a
+    Zenoh thread, once per link event (joins are rare), and does nothing else.
+    """
+
+    def __init__(self, session: zenoh.Session, secure: bool, own_role: str | None = None) -> None:
+        self.log = logging.getLogger("palpate.links")
+        self.secure = secure
+        self.own_role = own_role
+        self._lock = threading.Lock()
+        self.joined: dict[str, int] = {}    # role (or "unauthenticated") -> links that came up
+        self.up: dict[str, str] = {}        # "zid@dst" -> role, the links up now (a peer may have two)
+        self.events: list[dict] = []        # the first 100 events, for the statistics
+        self._listener = session.info.declare_link_events_listener(self._on_event, history=True)
+
+    def _on_event(self, event) -> None:
+        link = event.link
+        role = link.auth_identifier or "unauthenticated"
+        key = f"{link.zid}@{link.dst}"
+        put = event.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            if put:
+                self.joined[role] = self.joined.get(role, 0) + 1
+                self.up[key] = role
+            else:
+                self.up.pop(key, None)
+            if len(self.events) < 100:
+                self.events.append({"t": time.monotonic(), "peer": str(link.zid), "role": role,
+                                    "link": str(link.dst), "up": put})
+            same = len({k.partition("@")[0] for k, r in self.up.items() if r == role})   # peers, not links
+        level = logging.INFO if self.secure else logging.DEBUG
+        self.log.log(level, "link %s: peer %s as %s (%s)", "up" if put else "down", link.zid, role, link.dst)
+        if put and self.secure and role == self.own_role:
+            self.log.warning("another peer presents a %s certificate, like this process (%s): two %ss in one "
+                             "session?", role, link.zid, role)
+        elif put and self.secure and same > 1 and role in ("master", "slave"):
+            self.log.warning("%d peers linked as %s: a session has one %s", same, role, role)
+
+    def summary(self) -> dict:
+        """The links that came up, per role, and the first events (for a process's statistics)."""
+        with self._lock:
+            return {"secure": self.secure, "joined": dict(self.joined), "up": sorted(set(self.up.values())),
+                    "events": list(self.events)}
+
+    def close(self) -> None:
+        undeclare_all(self._listener)
+
+
 def check_config_file(path: str) -> zenoh.Config:
     """The Zenoh configuration in the JSON5 file ``path``; ConfigError saying what is wrong with it."""
     p = Path(path)
@@ -178,7 +294,22 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
+#: command role -> (the certificate it presents by default, the certificate roles it may run as)
+CERTIFICATES = {
+    "master": ("master", ("master",)),
+    "slave": ("slave", ("slave",)),
+    "operator": ("operator", ("operator",)),
+    "recorder": ("recorder", ("recorder",)),
+    "viewer": ("viewer", ("viewer",)),
+    "bridge": ("bridge", ("bridge",)),
+    "router": ("router", ("router",)),
+    "query": ("operator", ("operator", "viewer", "recorder", "bridge")),
+}
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser, role: str | None = None) -> None:
+    """The session options every process takes; ``role`` (a key of :data:`CERTIFICATES`) is what the process
+    runs as in a secure session (which certificate it presents by default, which it accepts)."""
     g = p.add_argument_group("zenoh")
     g.add_argument("--session", default="default", help="session name: keys are palpate/<session>/... (default 'default')")
     g.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh mode (default peer)")
@@ -186,10 +317,24 @@ def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to (repeatable)")
     g.add_argument("--multicast-scouting", action="store_true", help="enable multicast discovery (off by default)")
     g.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 configuration applied before these options")
+    if role is None:
+        return
+    cert, roles = CERTIFICATES[role]
+    g.set_defaults(_certificate_roles=roles)
+    g.add_argument("--keys", metavar="DIR", help="a secure session: mutual TLS on every link with the certificates "
+                   "in DIR (palpate keys init; docs/security.md) and the session's access rules; every endpoint "
+                   "is then tls/HOST:PORT")
+    g.add_argument("--cert", default=cert, metavar="NAME",
+                   help=f"with --keys: the certificate DIR/NAME.pem this process presents (default {cert}; "
+                        f"its role must be {' or '.join(roles)})")
 
 
-def options_from_args(args: argparse.Namespace) -> ZenohOptions:
-    return ZenohOptions(args.mode, tuple(args.listen), tuple(args.connect), args.multicast_scouting, args.zenoh_config)
+def options_from_args(args: argparse.Namespace, mode: str | None = None) -> ZenohOptions:
+    """The :class:`ZenohOptions` of the arguments :func:`add_zenoh_arguments` added (``mode`` overrides
+    ``--mode``)."""
+    return ZenohOptions(mode or args.mode, tuple(args.listen), tuple(args.connect), args.multicast_scouting,
+                        args.zenoh_config, session=args.session, keys=getattr(args, "keys", None),
+                        cert=getattr(args, "cert", None), roles=getattr(args, "_certificate_roles", ()))
 
 
 def undeclare_all(*entities) -> None:
