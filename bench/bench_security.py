@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import io
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -146,11 +147,13 @@ def main() -> None:
     if args.seconds > 0 and args.sessions > 0:
         print(f"loopback round trip (master publish -> estimate arrival), {args.seconds:g} s sessions:", flush=True)
         lb = loopback_round_trips(args.seconds, args.sessions)
-        med = {k: sorted(x["p50"] for x in v)[len(v) // 2] for k, v in lb.items()}
-        p99 = {k: sorted(x["p99"] for x in v)[len(v) // 2] for k, v in lb.items()}
+        # a session's round trip is about one or two control periods, by the phase between the two loops (which
+        # one polls just after the other published): per-session p50s are bimodal, so the median is over sessions
+        med = {k: statistics.median(x["p50"] for x in v) for k, v in lb.items()}
+        p99 = {k: statistics.median(x["p99"] for x in v) for k, v in lb.items()}
         print(f"  median over sessions: plain p50 {med['tcp']:.0f} / p99 {p99['tcp']:.0f} µs; secure p50 "
               f"{med['tls']:.0f} / p99 {p99['tls']:.0f} µs; ratio TLS / plain p50 {med['tls'] / med['tcp']:.2f}, "
-              f"p99 {p99['tls'] / p99['tcp']:.2f}")
+              f"p99 {p99['tls'] / p99['tcp']:.2f} (each session's p50 is about 1 or 2 periods: see the lines above)")
 
 
 if __name__ == "__main__":

@@ -109,6 +109,7 @@ def run_launch(args: argparse.Namespace) -> int:
         for role, cmd in sup.commands().items():
             print(f"{role}: {' '.join(cmd)}")
         return 0
+    sup.check_keys()
     Path(args.run_dir).mkdir(parents=True, exist_ok=True)
     secure = f", secure (mutual TLS, access rules; certificates in {lf.keys})" if lf.keys else ""
     print(f"[launch] session {sup.session!r} from {lf.path}: {', '.join(p.role for p in lf.processes)}{secure}")

@@ -31,7 +31,7 @@ def run_query(args: argparse.Namespace) -> int:
         try:
             t0 = time.monotonic()
             wait_for_queryable(session, key, args.timeout)
-            reply = ask(session, sel, max(1.0, args.timeout - (time.monotonic() - t0)))
+            reply = ask(session, sel, max(1.0, round(args.timeout - (time.monotonic() - t0), 1)))
         except TimeoutError as exc:
             if options.keys is None:
                 raise

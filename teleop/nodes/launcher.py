@@ -47,6 +47,7 @@ from teleop.nodes.launch_file import (  # noqa: F401  (the launcher's public nam
     secured,
     with_observers,
 )
+from device.errors import ConfigError
 from teleop.nodes.supervised import SUPERVISOR_ENV
 from teleop.transport.session import free_port
 
@@ -151,6 +152,11 @@ class Supervisor:
             return
         from teleop.security.keys import identity
 
+        if not Path(self.lf.keys).is_dir():
+            raise ConfigError(f"{self.lf.path}: a secure session needs its certificates in {self.lf.keys}/, and "
+                              f"there is no such folder: make them with `palpate keys init {self.lf.keys} --host "
+                              "HOST ...` (docs/security.md), give another with --keys DIR, or run an insecure "
+                              "variant (e.g. master-insecure) on a closed bench")
         for p in self.lf.processes:
             words = p.command
             name = words[words.index("--cert") + 1] if "--cert" in words[:-1] else CERTIFICATE.get(p.role, p.role)
