@@ -30,8 +30,8 @@ import time
 from pathlib import Path
 
 import zenoh
-
 from common import machine, percentiles, steal_since
+
 from teleop.security.keys import init_keys
 from teleop.transport import protocol as P
 from teleop.transport.session import ZenohOptions, free_port

@@ -9,6 +9,7 @@ valid samples from the test's own Zenoh session.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import threading
@@ -58,6 +59,7 @@ def test_the_first_source_locks_the_inbox_and_others_are_refused_and_counted():
     ring = FakeRing()
     a, b = b"a" * 32, b"b" * 32
     qa, qb = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)
+    t0 = time.monotonic()
     for k in range(200):
         ring.samples.append(sample(k, qa, a))
         ring.samples.append(sample(k + 7, qb, b))        # ahead of a's numbering, as an intruder would be
@@ -74,8 +76,10 @@ def test_the_first_source_locks_the_inbox_and_others_are_refused_and_counted():
     assert s.accepted == 200 and s.gaps == 0 and s.stale == 0 and s.rejected == 0   # b touched no bookkeeping
     assert s.foreign == 200 + 20 + 10 and s.received == 200 + s.foreign
     assert s.reasons == {"another master": 200, P.NO_SOURCE_ID: 30}
-    # the listeners heard of each refused source once (the poll clock ran for far less than a second)
-    assert sorted(r[0] or "" for r in refusals) == ["", "b" * 32]
+    # the listeners heard of each refused source at least once, and at most once a second (poll's clock is real)
+    per_source = max(1, int(time.monotonic() - t0) + 1)
+    for source in ("", "b" * 32):
+        assert 1 <= [r[0] or "" for r in refusals].count(source) <= per_source, refusals
     assert all(r[1] == "a" * 32 for r in refusals)
 
 
@@ -92,7 +96,7 @@ def test_foreign_reports_come_at_most_once_a_second_per_source():
     assert inbox.stats.foreign == 2 * 2499 and inbox.stats.accepted == 1
 
 
-def test_release_and_switch_change_the_source_only_when_asked():
+def test_only_a_switch_after_a_silence_changes_the_source():
     inbox = P.Inbox(P.MsgType.MASTER_STATE, single_source=True, sender="master")
     changes = []
     inbox.on_source(lambda old, new: changes.append((old, new)))
@@ -113,14 +117,10 @@ def test_release_and_switch_change_the_source_only_when_asked():
     assert inbox.stats.gaps == 0 and inbox.stats.source_changes == 1
     # B silent, nobody else streaming: nothing to switch to
     assert inbox.switch_source(400 * MS, timeout) is None and inbox.source == b"B"
-    # release: the next sample with a source id locks, and its numbering starts over (no stale, no gap)
-    inbox.release()
-    assert inbox.source is None and inbox.stats.source is None
-    inbox.on_bytes(master_state(1150, (0.0, 0.0, 0.0)), None, rx=401 * MS)   # still needs an id
-    inbox.on_bytes(master_state(3, (0.1, 0.0, 0.0)), b"C", rx=402 * MS)
-    assert inbox.source == b"C" and inbox.latest()[0].seq == 3
-    assert inbox.stats.stale == 0 and inbox.stats.gaps == 0 and inbox.stats.source_changes == 2
-    assert changes == [(None, "A"), ("A", "B"), ("B", "C")]
+    # a newer source whose newest sample is malformed is not switched to (it is decoded only now)
+    inbox.on_bytes(b"\x00" * 20, b"C", rx=401 * MS)
+    assert inbox.switch_source(402 * MS, timeout) is None and inbox.source == b"B"
+    assert changes == [(None, "A"), ("A", "B")]
 
 
 def test_refused_samples_never_feed_the_watchdog():
@@ -272,7 +272,7 @@ def test_a_second_master_is_refused_while_the_first_streams(tmp_path):
         assert fault["followed_source"] == master_id and fault["reason"] == "another master"
         assert fault["fault"] == "FOREIGN_MASTER" and intruder.id in fault["error"]
         faults = [e for e in h.events if e["type"] == "fault" and e.get("refused_source") == intruder.id]
-        assert 1 <= len(faults) <= 5                                # at most one a second over ~3.3 s
+        assert 1 <= len(faults) <= math.ceil(t1 - t0) + 1         # at most one a second while it streamed
         assert reply["ok"] and "master_source" not in reply, reply
         assert not any(e["type"] == "master_source" for e in h.events)
         assert len(statuses) > 20

@@ -176,10 +176,13 @@ def check_results(results: dict[str, dict], master: dict, slave: dict, log: str,
     second = results["second-master"]
     assert second["published"] > 100 * ATTACK and "slave" in second["links"]
     assert inbox["accepted"] <= master["sent"]["state"], (inbox, master["sent"])
-    assert inbox["foreign"] > 0.5 * second["published"], (inbox, second["published"])
+    assert 0.5 * second["published"] < inbox["foreign"] <= second["published"], (inbox, second["published"])
     assert inbox["received"] - inbox["foreign"] <= master["sent"]["state"], "a viewer's sample reached the slave"
     faults = [e for e in events if e.get("type") == "fault" and e.get("fault") == "FOREIGN_MASTER"]
-    assert faults and faults[0]["refused_source"] == second["zid"], events[-5:]
+    # refused samples came from the second master only: had a viewer's reached the slave, it would be refused
+    # as another master too, and named
+    assert faults and {e["refused_source"] for e in faults} == {second["zid"]}, faults
+    assert not any(v["zid"] in json.dumps(e) for e in events), "the viewer's samples reached the slave"
     assert "viewer" in slave["links"]["joined"], slave["links"]
     # and the session went on: the intruders never made the slave leave TELEOP by what they sent.  Six programs
     # starting at once beside the two 1 kHz loops can stall a loaded machine (on one busy core the master's
@@ -346,10 +349,12 @@ def test_a_secure_session_refuses_what_would_weaken_it(tmp_path):
         ZenohOptions("peer", (), (), keys=str(keys), cert="viewer", roles=("master",))
     with pytest.raises(ConfigError, match=r"--cert NAME"):
         ZenohOptions("peer", (), (), keys=str(keys))
+    with pytest.raises(ConfigError, match=r"--multicast-scouting: a secure session"):
+        ZenohOptions("peer", (), (), multicast_scouting=True, keys=str(keys), cert="slave")
     # a launch file: a tcp endpoint, or a replay, in a secure session
     f = tmp_path / "bad.toml"
     f.write_text('[security]\nkeys = "k"\n[[process]]\nrole = "slave"\ncommand = ["slave"]\nlisten = "tcp/0.0.0.0:7448"\n')
-    with pytest.raises(ConfigError, match=r"\[\[process\]\] #1 \(slave\) 'listen': tcp/0.0.0.0:7448 is not a tls/"):
+    with pytest.raises(ConfigError, match=r"\[\[process\]\] #1 \(slave\) 'listen': tcp/0.0.0.0:7448: a secure session"):
         load_launch_file(f)
     g = tmp_path / "replay.toml"
     g.write_text('[[process]]\nrole = "replay"\ncommand = ["replay", "x.mcap"]\n')
@@ -422,7 +427,7 @@ def test_secure_loopback_runs_and_outside_clients_join_with_their_certificates(t
             return subprocess.run([sys.executable, "-m", "teleop.cli", "query", what, "--json", "--timeout", "20",
                                    "--session", doc["session"], "--connect", doc["endpoints"]["slave"],
                                    "--keys", doc["keys"], "--cert", cert], capture_output=True, text=True,
-                                  timeout=90, cwd=ROOT)
+                                  timeout=90, cwd=ROOT, check=False)
 
         zones = query("zones", "viewer")
         assert zones.returncode == 0 and "zones" in json.loads(zones.stdout), zones.stderr[-2000:]
@@ -436,3 +441,29 @@ def test_secure_loopback_runs_and_outside_clients_join_with_their_certificates(t
     assert [z["label"] for z in report["zones"] if z["ok"]] == ["A"], report["zones"]
     assert report["zones"][0]["class"] == "ecoflex-gel"   # far from the others: always right
     assert read_recording(rec).has("slave/state")   # the recorder joined with the recorder certificate
+
+
+def test_zenoh_trace_shows_a_refused_put_with_the_certificate_role(tmp_path):
+    """The diagnosis docs/security.md gives: on the process a suspect is linked to, Zenoh's access-control
+    trace names the refused message, the key and the certificate's role."""
+    keys = tmp_path / "keys"
+    init_keys(keys)
+    name = f"tr{uuid.uuid4().hex[:8]}"
+    ep = f"tls/127.0.0.1:{free_port()}"
+    env = dict(os.environ, RUST_LOG="error,zenoh::net::routing::interceptor::access_control=trace")
+    rec = subprocess.Popen([sys.executable, "-m", "teleop.cli", "record", "-o", str(tmp_path / "r.mcap"),
+                            "--session", name, "--listen", ep, "--keys", str(keys)], stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
+    try:
+        cmd = [sys.executable, str(INTRUDER), "--connect", ep, "--session", name, "--as", "viewer", "--keys",
+               str(keys), "--seconds", "1", "--publish-master", "--out", str(tmp_path / "viewer.json")]
+        subprocess.run(cmd, capture_output=True, timeout=60, check=True)
+        viewer = json.loads((tmp_path / "viewer.json").read_text())
+    finally:
+        rec.send_signal(2)
+        out, _ = rec.communicate(timeout=30)
+    assert viewer["links"] == ["recorder"] and viewer["published"] > 100, viewer
+    refused = [line for line in out.splitlines() if "unauthorized to Put (ingress)" in line
+               and f"palpate/{name}/master/state" in line]
+    assert refused, out[-3000:]
+    assert any("CertCommonName(viewer)" in line for line in refused), refused[:3]

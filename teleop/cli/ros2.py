@@ -45,6 +45,9 @@ def add_ros2_bridge_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"most messages per second per topic (default {DEFAULT_RATE:g})")
     g.add_argument("--status-rate", type=float, default=DEFAULT_STATUS_RATE, metavar="HZ",
                    help=f"rate of /diagnostics when nothing changes (default {DEFAULT_STATUS_RATE:g})")
+    g.add_argument("--ros-identify", action=argparse.BooleanOptionalAction, default=None,
+                   help="offer the identify service to ROS peers (default: yes, but no in a secure session, --keys: "
+                        "the ROS side has no authentication, so any ROS peer could start a palpation)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     add_zenoh_arguments(p, role="bridge")
 
@@ -73,6 +76,7 @@ def run_ros2_bridge(args: argparse.Namespace) -> int:
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
     stop = threading.Event()
+    identify = args.ros_identify if args.ros_identify is not None else args.keys is None
 
     def ready(s) -> None:
         where = []
@@ -81,12 +85,14 @@ def run_ros2_bridge(args: argparse.Namespace) -> int:
         if s.ros_endpoints:
             where.append(f"ROS peers: connect to {', '.join(s.ros_endpoints)}")
         print(f"ROS 2 bridge: session {args.session!r} as node {ros.namespace.rstrip('/')}/{ros.node} "
-              f"(domain {ros.domain}, {ros.distro}), {len(TOPICS)} topics and the service "
-              f"{ros.name(SERVICE)}; {'; '.join(where)} (Ctrl-C to stop)", flush=True)
+              f"(domain {ros.domain}, {ros.distro}), {len(TOPICS)} topics and "
+              + (f"the service {ros.name(SERVICE)}" if identify else
+                 "no identify service (a secure session: --ros-identify offers it to every ROS peer)")
+              + f"; {'; '.join(where)} (Ctrl-C to stop)", flush=True)
 
     with StopOnSignals(stop):
         s = main(options_from_args(args).config(), args.session, ros, stop=stop, duration=args.duration,
-                 on_ready=ready)
+                 on_ready=ready, serve_identify=identify)
     n = sum(s.published.values())
     print(f"ROS 2 bridge stopped after {s.duration:.1f} s: {s.received} samples in, {n} messages on "
           f"{len(s.published)} topics out, {s.calls} identify calls"

@@ -47,7 +47,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from device.errors import ConfigError
-from teleop.transport.session import check_endpoint
+from teleop.transport.session import check_endpoint, check_tls_endpoint
 
 #: role -> the palpate sub-command that role runs
 ROLE_COMMANDS = {
@@ -284,9 +284,7 @@ def check_secure(procs: list[ProcessSpec], keys: str | None, where: str) -> None
                               "publishes as master and slave; run it in a session of its own without keys")
         for key, eps in (("listen", [p.listen] if p.listen not in ("auto", "") else []), ("connect", p.connect)):
             for ep in eps:
-                if not ep.startswith("tls/"):
-                    raise ConfigError(f"{at} '{key}': {ep} is not a tls/ endpoint, and a secure session ([security] "
-                                      f"keys) runs every link over mutual TLS: write tls/{ep.partition('/')[2]}")
+                check_tls_endpoint(ep, f"{at} '{key}':")
 
 
 def secured(lf: LaunchFile, keys: str | Path | None) -> LaunchFile:

@@ -38,6 +38,7 @@ import threading
 import time
 from pathlib import Path
 
+from device.errors import ConfigError
 from teleop.nodes.launch_file import (  # noqa: F401  (the launcher's public names, re-exported)
     LaunchFile,
     ProcessSpec,
@@ -47,7 +48,6 @@ from teleop.nodes.launch_file import (  # noqa: F401  (the launcher's public nam
     secured,
     with_observers,
 )
-from device.errors import ConfigError
 from teleop.nodes.supervised import SUPERVISOR_ENV
 from teleop.transport.session import free_port
 
@@ -159,7 +159,9 @@ class Supervisor:
                               "variant (e.g. master-insecure) on a closed bench")
         for p in self.lf.processes:
             words = p.command
-            name = words[words.index("--cert") + 1] if "--cert" in words[:-1] else CERTIFICATE.get(p.role, p.role)
+            given = [w.partition("=")[2] for w in words if w.startswith("--cert=")]
+            given += [words[i + 1] for i, w in enumerate(words[:-1]) if w == "--cert"]
+            name = given[-1] if given else CERTIFICATE.get(p.role, p.role)
             identity(self.lf.keys, name)
 
     def write_endpoints(self) -> Path:

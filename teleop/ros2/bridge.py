@@ -300,7 +300,8 @@ class _Translator:
 
 
 def main(conf, session: str, ros: Ros2Config = Ros2Config(), *, stop: threading.Event | None = None,
-         duration: float | None = None, on_ready=None, identify_timeout: float = IDENTIFY_TIMEOUT) -> BridgeSummary:
+         duration: float | None = None, on_ready=None, identify_timeout: float = IDENTIFY_TIMEOUT,
+         serve_identify: bool = True) -> BridgeSummary:
     """Bridge session ``session`` to ROS 2 until ``stop`` is set or ``duration`` s have passed.
 
     Parameters
@@ -314,6 +315,9 @@ def main(conf, session: str, ros: Ros2Config = Ros2Config(), *, stop: threading.
         Called with the summary (its ``ros_endpoints`` filled in) once both sides are up.
     identify_timeout : s
         The longest an identify request waits for the slave.
+    serve_identify : bool
+        Offer the ``~/identify`` service (False: topics only; the ROS side has no authentication, so in a
+        secure session the service is off unless asked for: docs/security.md).
 
     Raises
     ------
@@ -342,7 +346,7 @@ def main(conf, session: str, ros: Ros2Config = Ros2Config(), *, stop: threading.
         for eid, (name, type_name) in enumerate(TOPICS.items(), start=1):
             pubs[name] = _Publisher(rz, node, eid, ros.name(name), interfaces.type(type_name), ros.domain)
         service = _IdentifyService(rz, z, node, len(TOPICS) + 1, ros.name(SERVICE), interfaces,
-                                   ros.domain, keys.identify, identify_timeout)
+                                   ros.domain, keys.identify, identify_timeout) if serve_identify else None
         streams = [(name, z.declare_subscriber(P.key(session, *name.split("/")), zenoh.handlers.RingChannel(1)))
                    for name in STREAMS]
         events = z.declare_subscriber(keys.events, zenoh.handlers.RingChannel(EVENT_CAPACITY))
@@ -365,7 +369,8 @@ def main(conf, session: str, ros: Ros2Config = Ros2Config(), *, stop: threading.
         next_tick = next_status = time.monotonic()
         check_at = next_tick + ROUTER_CHECK if ros.connect else math.inf
         try:
-            service.start()
+            if service is not None:
+                service.start()
             while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
                 stamp = time.time_ns()
                 while (e := events.try_recv()) is not None:   # events first: a mode change precedes its samples
@@ -387,10 +392,11 @@ def main(conf, session: str, ros: Ros2Config = Ros2Config(), *, stop: threading.
                 next_tick = max(next_tick + period, now)
                 stop.wait(max(0.0, next_tick - time.monotonic()))
         finally:
-            service.close()
+            if service is not None:
+                service.close()
             undeclare_all(token, events, *(sub for _, sub in streams), node_token, *pubs.values())
     summary.rejected = dict(translator.rejected)
-    summary.calls = service.calls
+    summary.calls = 0 if service is None else service.calls
     summary.duration = time.monotonic() - t0
     return summary
 

@@ -22,7 +22,7 @@ an inbox follows one publisher only, told apart by the Zenoh attachment of
 each sample (its source id: the master's Zenoh session id, ASCII): the
 first accepted sample's source locks the inbox, another source's samples are
 refused and counted (``foreign``) and only :meth:`Inbox.switch_source`
-(the slave's re-arm) or :meth:`Inbox.release` change the source.
+(the slave's re-arm) changes the source.
 
 Queries (identify, zones, rearm, scene) and the events stream carry UTF-8
 JSON (schema_version 1).
@@ -355,7 +355,7 @@ class InboxStats:
     restarts: int = 0        # sender restarted its numbering after a silence
     foreign: int = 0         # single-source mode: well-formed samples refused for their source (also in ``reasons``)
     source: str | None = None   # single-source mode: the source id followed
-    source_changes: int = 0  # single-source mode: times the followed source changed after the first lock
+    source_changes: int = 0  # single-source mode: times a re-arm switched the followed source
     reasons: dict = field(default_factory=dict)
 
 
@@ -382,13 +382,14 @@ class Inbox:
     name : str, optional
         The stream's name in logs.
     single_source : bool, optional
-        Follow one publisher only (module docstring).  A well-formed sample
-        is then checked for its source id, the sample's attachment (1 to
-        :data:`MAX_SOURCE_ID` bytes), before it can touch the newest value
-        or the sequence bookkeeping: the first one accepted locks the inbox
-        to its source; a sample from another source is refused under the
-        reason ``"another <sender>"``, one without a usable id under
-        :data:`NO_SOURCE_ID`.  Both count as ``foreign`` (not as
+        Follow one publisher only (module docstring).  A sample's source id
+        is its attachment (1 to :data:`MAX_SOURCE_ID` bytes): the first
+        well-formed sample with one locks the inbox to its source; after
+        that, a sample from another source is refused before it is even
+        decoded (a flood from a second publisher costs a comparison per
+        sample) under the reason ``"another <sender>"``, and before the lock
+        one without a usable id is refused under :data:`NO_SOURCE_ID`;
+        neither touches the newest value or the sequence bookkeeping.  Both count as ``foreign`` (not as
         ``rejected``), are logged at most once a second per reason and are
         reported to the :meth:`on_foreign` listeners at most once a second
         per source.
@@ -408,8 +409,7 @@ class Inbox:
         self._last_log: dict[str, float] = {}
         self._listeners = []
         self._source: bytes | None = None          # the followed source id (single-source mode)
-        self._previous: bytes | None = None        # the one followed before a release
-        self._candidate: tuple[bytes, Message, float] | None = None   # newest refused sample with a usable id
+        self._candidate: tuple[bytes, bytes, float] | None = None   # newest refused sample with a usable id
         self._reported: dict[bytes | None, float] = {}   # source -> last time the foreign listeners heard of it
         self._foreign_listeners = []
         self._source_listeners = []
@@ -419,7 +419,7 @@ class Inbox:
 
     @property
     def source(self) -> bytes | None:
-        """The source id followed (single-source mode; None before the first sample or after a release)."""
+        """The source id followed (single-source mode; None before the first sample)."""
         return self._source
 
     def on_sample(self, sample) -> None:
@@ -435,53 +435,45 @@ class Inbox:
         """Take and decode every sample waiting in ``subscriber`` (anything with ``try_recv()``
         returning a sample or None, e.g. a Zenoh subscriber with a channel handler); returns how many."""
         n = 0
-        if self.single_source:
-            while (sample := subscriber.try_recv()) is not None:
-                att = sample.attachment
-                self._process(sample.payload.to_bytes(), time.monotonic(), None if att is None else att.to_bytes())
-                n += 1
-            return n
         while (sample := subscriber.try_recv()) is not None:
-            self._process(sample.payload.to_bytes(), time.monotonic())
+            att = sample.attachment if self.single_source else None
+            self._process(sample.payload.to_bytes(), time.monotonic(), None if att is None else att.to_bytes())
             n += 1
         return n
 
     def _process(self, data: bytes, rx: float, source: bytes | None = None) -> None:
-        locked = None
+        locked = report = None
+        refused = False
         with self._lock:
             self.stats.received += 1
-            c = time.perf_counter()
-            try:
-                msg = decode(data, self.type)
-                if self.decode_timer is not None:
-                    self.decode_timer.add(time.perf_counter() - c)
-            except ProtocolError as exc:
-                self.stats.rejected += 1
-                reason = count_reason(self.stats.reasons, str(exc).split(":")[0][:80])
-                if rx - self._last_log.get(reason, -math.inf) > 1.0:
-                    self._last_log[reason] = rx
-                    log.warning("%s: rejected a sample: %s", self.name, exc)
-                return
-            last = self._latest
-            if self.single_source and (source is None or source != self._source):
-                if self._source is not None or source is None or not 0 < len(source) <= MAX_SOURCE_ID:
-                    # refused before it touches the newest value or the sequence bookkeeping
-                    report = self._refuse(msg, source, rx)
-                    foreign = list(self._foreign_listeners) if report is not None else ()
-                    refused = True
-                else:
-                    # the first sample with a source id (or the first after a release) locks the inbox: the
-                    # sequence bookkeeping starts over with it
-                    refused = False
-                    self._source, last = source, None
-                    locked = (source_text(self._previous), source_text(source))
-                    if self._previous is not None:
-                        self.stats.source_changes += 1
-                    self._previous = None
-                    self.stats.source = locked[1]
+            if self.single_source and self._source is not None and source != self._source:
+                # another source, once one is followed: refused before anything else, not even decoded (a flood
+                # from a second publisher costs the loop a comparison per sample)
+                refused, report = True, self._refuse(data, source, rx)
             else:
-                refused = False
-            if not refused:
+                c = time.perf_counter()
+                try:
+                    msg = decode(data, self.type)
+                    if self.decode_timer is not None:
+                        self.decode_timer.add(time.perf_counter() - c)
+                except ProtocolError as exc:
+                    self.stats.rejected += 1
+                    reason = count_reason(self.stats.reasons, str(exc).split(":")[0][:80])
+                    if rx - self._last_log.get(reason, -math.inf) > 1.0:
+                        self._last_log[reason] = rx
+                        log.warning("%s: rejected a sample: %s", self.name, exc)
+                    return
+                last = self._latest
+                if self.single_source and self._source is None:
+                    if source is None or not 0 < len(source) <= MAX_SOURCE_ID:
+                        refused, report = True, self._refuse(data, source, rx)   # before it touches the newest value
+                    else:   # the first well-formed sample with a source id locks the inbox
+                        self._source, last = source, None
+                        locked = (None, source_text(source))
+                        self.stats.source = locked[1]
+            if refused:
+                foreign = list(self._foreign_listeners) if report is not None else []
+            else:
                 if last is not None:
                     ahead = (msg.seq - last.seq) % 2**32
                     if ahead == 0 or ahead > 2**31:  # duplicate, or older (modulo wrap-around)
@@ -505,7 +497,7 @@ class Inbox:
         for fn in listeners:
             fn(msg)
 
-    def _refuse(self, msg: Message, source: bytes | None, rx: float):
+    def _refuse(self, data: bytes, source: bytes | None, rx: float):
         """Count a well-formed sample refused for its source (lock held); returns the foreign listeners'
         arguments when they are due to hear of this source, else None."""
         usable = source is not None and 0 < len(source) <= MAX_SOURCE_ID
@@ -514,7 +506,7 @@ class Inbox:
         count_reason(self.stats.reasons, reason)
         self.last_foreign = rx
         if usable:
-            self._candidate = (source, msg, rx)
+            self._candidate = (source, data, rx)   # decoded only if a re-arm switches to it
         key = source if usable else None
         if rx - self._last_log.get(reason, -math.inf) > FOREIGN_REPORT_PERIOD:
             self._last_log[reason] = rx
@@ -548,8 +540,13 @@ class Inbox:
             if (self._source is None or cand is None or not now - self._rx_time > silence
                     or not now - cand[2] <= silence):
                 return None
-            old, (new, msg, rx) = self._source, cand
-            self._source, self._candidate, self._previous = new, None, None
+            old, (new, data, rx) = self._source, cand
+            try:
+                msg = decode(data, self.type)
+            except ProtocolError:   # its newest sample was malformed: wait for a well-formed one
+                self._candidate = None
+                return None
+            self._source, self._candidate = new, None
             self._latest, self._rx_time = msg, rx
             self.stats.accepted += 1
             self.stats.source_changes += 1
@@ -561,16 +558,6 @@ class Inbox:
         for fn in listeners:
             fn(msg)
         return change
-
-    def release(self) -> None:
-        """Forget the followed source (single-source mode): the next sample with a source id locks the inbox
-        again, and the sequence bookkeeping starts over with it.  The newest value stays until then."""
-        with self._lock:
-            if self._source is not None:
-                self._previous = self._source
-            self._source = None
-            self._candidate = None
-            self.stats.source = None
 
     def on_foreign(self, fn) -> None:
         """Call ``fn(refused, followed, reason, foreign_count)`` when a source's samples are refused, at most

@@ -73,9 +73,10 @@ class ZenohOptions:
             self.identity()
             for what, eps in (("--listen", self.listen), ("--connect", self.connect)):
                 for ep in eps:
-                    if not ep.startswith("tls/"):
-                        raise ConfigError(f"{what} {ep}: a secure session (--keys) runs every link over mutual "
-                                          f"TLS, so its endpoints are tls/HOST:PORT (e.g. tls/{ep.partition('/')[2]})")
+                    check_tls_endpoint(ep, what)
+            if self.multicast_scouting:
+                raise ConfigError("--multicast-scouting: a secure session (--keys) finds its peers only through "
+                                  "the endpoints it is given (announcing them on the network helps nobody else)")
 
     def identity(self):
         """The checked certificate this process presents (:func:`teleop.security.keys.identity`); ConfigError if
@@ -135,6 +136,14 @@ def log_refused_links() -> None:
 ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
 IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 _HOSTNAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+
+
+def check_tls_endpoint(endpoint: str, what: str = "endpoint") -> str:
+    """``endpoint`` if it is a ``tls/`` one; else ConfigError saying that a secure session needs it."""
+    if not endpoint.startswith("tls/"):
+        raise ConfigError(f"{what} {endpoint}: a secure session (--keys, [security] keys) runs every link over "
+                          f"mutual TLS, so its endpoints are tls/HOST:PORT: write tls/{endpoint.partition('/')[2]}")
+    return endpoint
 
 
 def check_endpoint(endpoint: object, what: str = "endpoint") -> str:
@@ -218,8 +227,8 @@ class LinkAudit:
     role (the CN its TLS certificate carries; None on links without mutual TLS) and counted.
 
     In a secure session (``secure``) a link comes up only for a certificate of the session's authority, and
-    each is logged at INFO; a second peer presenting the certificate role of this process's own kind, or one
-    the session does not know, is a warning.  Elsewhere links are logged at DEBUG.  The callback runs on a
+    each is logged at INFO; a second peer presenting the certificate role of this process's own kind, or a
+    second master or slave, is a warning.  Elsewhere links are logged at DEBUG.  The callback runs on a
     Zenoh thread, once per link event (joins are rare), and does nothing else.
     """
 
