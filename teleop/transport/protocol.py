@@ -387,9 +387,10 @@ class Inbox:
         well-formed sample with one locks the inbox to its source; after
         that, a sample from another source is refused before it is even
         decoded (a flood from a second publisher costs a comparison per
-        sample) under the reason ``"another <sender>"``, and before the lock
-        one without a usable id is refused under :data:`NO_SOURCE_ID`;
-        neither touches the newest value or the sequence bookkeeping.  Both count as ``foreign`` (not as
+        sample) under the reason ``"another <sender>"``; a sample without a
+        usable id is decoded (a malformed one is ``rejected``) and refused
+        under :data:`NO_SOURCE_ID`; neither touches the newest value or the
+        sequence bookkeeping.  Both count as ``foreign`` (not as
         ``rejected``), are logged at most once a second per reason and are
         reported to the :meth:`on_foreign` listeners at most once a second
         per source.
@@ -446,9 +447,10 @@ class Inbox:
         refused = False
         with self._lock:
             self.stats.received += 1
-            if self.single_source and self._source is not None and source != self._source:
+            if self.single_source and self._source is not None and source is not None and source != self._source:
                 # another source, once one is followed: refused before anything else, not even decoded (a flood
-                # from a second publisher costs the loop a comparison per sample)
+                # from a second master costs the loop a comparison per sample); a sample with no source id is
+                # decoded first, so that a malformed one counts as rejected whoever sent it
                 refused, report = True, self._refuse(data, source, rx)
             else:
                 c = time.perf_counter()
@@ -464,7 +466,7 @@ class Inbox:
                         log.warning("%s: rejected a sample: %s", self.name, exc)
                     return
                 last = self._latest
-                if self.single_source and self._source is None:
+                if self.single_source and source != self._source:
                     if source is None or not 0 < len(source) <= MAX_SOURCE_ID:
                         refused, report = True, self._refuse(data, source, rx)   # before it touches the newest value
                     else:   # the first well-formed sample with a source id locks the inbox
