@@ -52,9 +52,9 @@ def synthetic_session(seconds: float, seed: int = 0):
         t = t0 + 1e-3 * k
         ns = int(t * 1e9) + 150_000
         q = np.array([0.0, 0.35, -1.25]) + 0.05 * np.sin(1e-3 * k + np.arange(3))
-        out.append(("master/state", P.encode(P.MsgType.MASTER_STATE, k, t, np.r_[q, rng.normal(0, 0.1, 3), 0.0, 0.0, -0.5]), ns))
+        out.append(("master/state", P.encode(P.MsgType.MASTER_STATE, k, t, np.r_[q, rng.normal(0, 0.1, 3), 0.0, 0.0, -0.5, 0.0, 0.0, 0.0]), ns))
         out.append(("slave/state", P.encode(P.MsgType.SLAVE_STATE, k, t, np.r_[q, rng.normal(0, 0.05, 3), 0.5]), ns + 1000))
-        est = np.zeros(20)
+        est = np.zeros(P.COUNTS[P.MsgType.ESTIMATE])
         est[:3] = (0.0, 0.0, -0.6 + rng.normal(0, 0.01))
         out.append(("slave/estimate", P.encode(P.MsgType.ESTIMATE, k, t, est), ns + 2000))
         if k % 5 == 0:

@@ -38,7 +38,7 @@ def pong(listen: str, connect: str, ident: str) -> None:
         out = P.Outbox(s.declare_publisher(f"bench/{ident}/pal/pong", congestion_control=zenoh.CongestionControl.BLOCK),
                        P.MsgType.ESTIMATE)
         box = P.Inbox(P.MsgType.MASTER_STATE)
-        box.subscribe(lambda m: out.send([0.0] * 12 + [float(m.seq), m.t] + [0.0] * 6))
+        box.subscribe(lambda m: out.send([0.0] * 12 + [float(m.seq), m.t] + [0.0] * 9))
         s.declare_subscriber(f"bench/{ident}/pal/ping", box.on_sample)
         s.declare_subscriber(f"bench/{ident}/quit", lambda smp: os._exit(0))
         time.sleep(3600)

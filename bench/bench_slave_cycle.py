@@ -105,7 +105,7 @@ def session(teleop_cycles: int, paced: bool) -> tuple[dict[str, list], Slave]:
     slave.pub_events = null
     master_out = P.Outbox(null, P.MsgType.MASTER_STATE)
     slave.master_source = ring = Ring()
-    master = [*q0.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    master = [*q0.tolist()] + [0.0] * 9
     times: dict[str, list] = {}
     tau_prev = np.zeros(3)
     query = None
@@ -132,7 +132,8 @@ def session(teleop_cycles: int, paced: bool) -> tuple[dict[str, list], Slave]:
             msg = slave.master_used
             slave.pub_state.prepare([*st.q.tolist(), *tau_prev.tolist(), slave.f_desired])
             slave.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(), msg.seq, msg.t,
-                                   *est.q.tolist(), *est.zeta.tolist()], flags=int(est.flags) & 0xFFFF)
+                                   *est.q.tolist(), *est.zeta.tolist(),
+                                   *slave.machine.passivity.energies()], flags=int(est.flags) & 0xFFFF)
             dt = (c1 - c0) + (time.perf_counter() - c2)
             if k > 200:   # after the first cycles' lazy set-up
                 times.setdefault(slave.mode.name, []).append(dt)
@@ -162,7 +163,7 @@ def control_part(reps: int = 7, calls: int = 5000) -> tuple[list[float], list[fl
     slave.pub_events = NullPublisher()   # the mode events of STARTING -> RESYNC -> TELEOP
     master_out = P.Outbox(NullPublisher(), P.MsgType.MASTER_STATE)
     slave.master_source = ring = Ring()
-    master = [*q0.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    master = [*q0.tolist()] + [0.0] * 9
     cycle_us, law_us = [], []
     with sim:
         st = sim.read()

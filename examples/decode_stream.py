@@ -18,10 +18,12 @@ import threading
 import zenoh
 
 HEADER = struct.Struct("<2sBBIdHH")   # magic, version, type, seq, t, n, flags: 20 bytes
+VERSION = 2                            # the protocol version this reader speaks (docs/protocol.md, "Versions")
 TYPES = {
-    1: ("MASTER_STATE", [("q", 3), ("qd", 3), ("f_reflected", 3)]),
+    1: ("MASTER_STATE", [("q", 3), ("qd", 3), ("f_reflected", 3), ("energy", 3)]),
     2: ("SLAVE_STATE", [("q", 3), ("tau", 3), ("f_desired", 1)]),
-    3: ("ESTIMATE", [("f", 3), ("v", 3), ("tau_e", 3), ("qd", 3), ("echo_seq", 1), ("echo_t", 1), ("q_hat", 3), ("zeta", 3)]),
+    3: ("ESTIMATE", [("f", 3), ("v", 3), ("tau_e", 3), ("qd", 3), ("echo_seq", 1), ("echo_t", 1), ("q_hat", 3), ("zeta", 3),
+                  ("energy", 3)]),
     4: ("STATUS", [("mode", 1), ("faults", 1), ("watchdog_trips", 1), ("rejected", 1), ("overruns", 1), ("zones", 1)]),
     5: ("TRUTH", [("f_true", 3), ("p_tip", 3)]),
     6: ("HAND", [("p_goal", 3), ("stiffness", 1), ("damping", 1), ("grip", 1)]),
@@ -33,8 +35,8 @@ def decode(data):
     if len(data) < HEADER.size:
         raise ValueError(f"{len(data)} bytes: shorter than the header")
     magic, version, mtype, seq, t, n, flags = HEADER.unpack_from(data)
-    if magic != b"PL" or version != 1:
-        raise ValueError(f"not a palpate v1 message (magic {magic!r}, version {version})")
+    if magic != b"PL" or version != VERSION:
+        raise ValueError(f"not a palpate v{VERSION} message (magic {magic!r}, version {version})")
     if mtype not in TYPES:
         raise ValueError(f"unknown message type {mtype}")
     name, layout = TYPES[mtype]

@@ -99,7 +99,7 @@ def main(argv=None) -> int:
         while time.monotonic() < t_end:
             if pub is not None:
                 pub.seq = max(pub.seq, latest_seq[0] + 5)   # a little ahead of the real master
-                pub.send([a.q1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+                pub.send([a.q1] + [0.0] * 11)
                 out["published"] += 1
             time.sleep(0.001)
         ask_all("end")

@@ -108,13 +108,13 @@ def test_rate_is_decimated_on_log_times_and_keeps_its_average_through_bursts():
     times = []
     for k in range(2000):
         log_time = (k // 5) * 5 * MS        # 5 samples share each receive time
-        for d in dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, k, 1.0 + 1e-3 * k, np.zeros(20)), log_time):
+        for d in dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, k, 1.0 + 1e-3 * k, np.zeros(P.COUNTS[P.MsgType.ESTIMATE])), log_time):
             times.append(d.log_time)
     assert 198 <= len(times) <= 201          # 2 s at 100 Hz
     counts = Counter(t // (10 * MS) for t in times)
     assert max(counts.values()) <= 2         # a catch-up never sends more than two in one period
     every = SessionDecoder(rate=0)
-    n = sum(len(every.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, k, 1.0, np.zeros(20)), k)) for k in range(300))
+    n = sum(len(every.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, k, 1.0, np.zeros(P.COUNTS[P.MsgType.ESTIMATE])), k)) for k in range(300))
     assert n == 300
 
 
@@ -134,7 +134,7 @@ def test_samples_no_channel_needs_wait_undecoded_and_are_caught_up_when_one_does
     try:
         for k in range(1000):
             qm = np.array([0.0, 0.3 + 1e-4 * k, -1.2])
-            dec.decode("master/state", _msg(P.MsgType.MASTER_STATE, k, 1.0, np.r_[qm, 0, 0, 0, 0, 0, 0]), k * MS)
+            dec.decode("master/state", _msg(P.MsgType.MASTER_STATE, k, 1.0, np.r_[qm, 0, 0, 0, 0, 0, 0, 0, 0, 0]), k * MS)
             for d in dec.decode("slave/state", _msg(P.MsgType.SLAVE_STATE, k, 1.0, [0.0, 0.3, -1.2, 0, 0, 0, 0]),
                                 k * MS + 1000):
                 if d.topic == "/tf":
@@ -169,7 +169,7 @@ def test_palpation_channel_mirrors_the_slaves_contact_rule():
         q = np.array([0.0, 0.3, -1.2 - 0.002 * k])
         x_of[k] = float(np.array(D.DEFAULT_NORMAL) @ kin.fk(q))
         dec.decode("slave/state", _msg(P.MsgType.SLAVE_STATE, k, 1.0 + k * 1e-3, np.r_[q, 0, 0, 0, 0.25]), k * MS)
-        est = np.zeros(20)
+        est = np.zeros(P.COUNTS[P.MsgType.ESTIMATE])
         est[2] = f
         out += [json.loads(d.data) for d in dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, k, 1.0 + k * 1e-3, est),
                                                           k * MS) if d.topic == "/slave/palpation"]
@@ -183,7 +183,7 @@ def test_palpation_channel_mirrors_the_slaves_contact_rule():
     assert out[-1]["indentation"] > 0        # the tip went along n: into the tissue
     # leaving PALPATING ends the channel and forgets the contact
     dec.decode("slave/status", status, 100 * MS)
-    assert not [d for d in dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, 99, 2.0, np.zeros(20)), 101 * MS)
+    assert not [d for d in dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, 99, 2.0, np.zeros(P.COUNTS[P.MsgType.ESTIMATE])), 101 * MS)
                 if d.topic == "/slave/palpation"]
 
 
@@ -205,8 +205,8 @@ def test_well_known_channels_use_the_sdks_schemas_and_decode_with_protobuf():
                         "color": [0.35, 0.45, 0.85]}], "master_to_slave": {"offset": [0.01, 0.0, 0.0], "scale": 2.0}}
     got = {d.topic: d for d in dec.scene(scene, 0)}
     q_s, q_m = np.array([0.1, 0.4, -1.3]), np.array([-0.2, 0.5, -1.1])
-    got |= {d.topic: d for d in dec.decode("master/state", _msg(P.MsgType.MASTER_STATE, 0, 1.0, np.r_[q_m, 1, 2, 3, 0, 0, 0]), MS)}
-    est = np.zeros(20)
+    got |= {d.topic: d for d in dec.decode("master/state", _msg(P.MsgType.MASTER_STATE, 0, 1.0, np.r_[q_m, 1, 2, 3, 0, 0, 0, 0, 0, 0]), MS)}
+    est = np.zeros(P.COUNTS[P.MsgType.ESTIMATE])
     est[:3] = (0.0, 0.1, -0.8)
     dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, 0, 1.0, est), MS)
     got |= {d.topic: d for d in dec.decode("slave/state", _msg(P.MsgType.SLAVE_STATE, 0, 1.0, np.r_[q_s, 0.1, 0.2, 0.3, 0]), 2 * MS)}
@@ -244,7 +244,7 @@ def test_well_known_channels_use_the_sdks_schemas_and_decode_with_protobuf():
 
 @pytest.mark.parametrize("stream,data", [
     ("slave/estimate", b"PL\x01\x03garbage"),
-    ("slave/estimate", P.HEADER.pack(P.MAGIC, P.VERSION, 3, 0, 1.0, 22, 0) + b"\x00" * 8 * 21 + b"\x00\x00\x00\x00\x00\x00\xf8\x7f"),
+    ("slave/estimate", P.HEADER.pack(P.MAGIC, P.VERSION, 3, 0, 1.0, 23, 0) + b"\x00" * 8 * 22 + b"\x00\x00\x00\x00\x00\x00\xf8\x7f"),
     ("slave/events", b"{not json"),
     ("slave/events", b'{"schema_version": 1}'),
     ("slave/zones", b'{"zones": 3}'),
@@ -293,7 +293,7 @@ def test_malformed_replies_and_events_never_raise_nor_poison_the_decoder(doc, li
 
 def test_a_finite_but_huge_timestamp_is_refused_by_the_protocol():
     dec = SessionDecoder(rate=0)
-    huge = P.HEADER.pack(P.MAGIC, P.VERSION, int(P.MsgType.ESTIMATE), 0, 1e300, 20, 0) + b"\x00" * 160
+    huge = P.HEADER.pack(P.MAGIC, P.VERSION, int(P.MsgType.ESTIMATE), 0, 1e300, 23, 0) + b"\x00" * 184
     assert dec.decode("slave/estimate", huge, 0) == [] and "beyond" in next(iter(dec.reasons))
 
 
@@ -311,7 +311,7 @@ def test_palpation_takes_the_slaves_contact_point_from_its_event_and_ignores_old
     assert "contact at x0 = -28.70 mm" in _proto_decoder(channels()["/log"])(log[0].data)["message"]
     q = np.array([0.0, 0.3, -1.2])
     dec.decode("slave/state", _msg(P.MsgType.SLAVE_STATE, 0, 10.6, np.r_[q, 0, 0, 0, 0.4]), 0)
-    est = np.zeros(20)
+    est = np.zeros(P.COUNTS[P.MsgType.ESTIMATE])
     est[2] = -0.02    # below the threshold: the mirror alone would not have found a contact
     out = [json.loads(d.data) for d in dec.decode("slave/estimate", _msg(P.MsgType.ESTIMATE, 0, 10.6, est), 0)
            if d.topic == "/slave/palpation"]
@@ -324,7 +324,7 @@ def test_palpation_takes_the_slaves_contact_point_from_its_event_and_ignores_old
 def test_palpation_uses_the_slaves_normal_and_no_contact_point_when_joined_halfway():
     kin = OmniKinematics()
     q = np.array([0.0, 0.3, -1.2])
-    est = np.zeros(20)
+    est = np.zeros(P.COUNTS[P.MsgType.ESTIMATE])
     est[0] = 0.3    # pressing along +x, as a slave with n = (1, 0, 0) would
     for joined_halfway in (False, True):
         dec = SessionDecoder(rate=0)

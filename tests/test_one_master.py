@@ -42,7 +42,7 @@ class FakeRing:
 
 
 def master_state(seq: int, q, t: float = 1.0) -> bytes:
-    return P.encode(P.MsgType.MASTER_STATE, seq % 2**32, t, [*q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    return P.encode(P.MsgType.MASTER_STATE, seq % 2**32, t, [*q] + [0.0] * 9)
 
 
 def sample(seq: int, q, source: bytes | None) -> FakeSample:
@@ -215,7 +215,7 @@ class Intruder:
                 seq = max(seq + 1, m.seq + 5)
                 self.box.seq = seq % 2**32
                 q = [m.field("q")[0] + 0.2, *m.field("q")[1:].tolist()]
-                _, t = self.box.send([*q, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+                _, t = self.box.send([*q] + [0.0] * 9)
                 with self.lock:
                     self.sent.add((seq % 2**32, t))
                     self.q = q

@@ -10,7 +10,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from device.errors import ProtocolError
-from teleop.transport.protocol import COUNTS, HEADER_SIZE, LAYOUT, Inbox, Keys, MsgType, decode, encode
+from teleop.transport.protocol import (
+    COUNTS,
+    ENERGY_AT,
+    HEADER,
+    HEADER_SIZE,
+    LAYOUT,
+    MAGIC,
+    VERSION,
+    Inbox,
+    Keys,
+    MsgType,
+    decode,
+    encode,
+)
 
 
 def _values(msg_type):
@@ -39,7 +52,7 @@ def test_encode_decode_round_trip(m):
 
 def test_exact_byte_layout():
     data = encode(MsgType.SLAVE_STATE, 7, 1.5, [0.1, 0.2, -0.3, 0.01, 0.02, 0.03, 0.9], flags=3)
-    assert data[:2] == b"PL" and data[2] == 1 and data[3] == 2
+    assert data[:2] == b"PL" and data[2] == 2 and data[3] == 2
     assert struct.unpack_from("<IdHH", data, 4) == (7, 1.5, 7, 3)
     assert struct.unpack_from("<7d", data, 20) == (0.1, 0.2, -0.3, 0.01, 0.02, 0.03, 0.9)
     assert decode(data).field("f_desired")[0] == 0.9
@@ -68,7 +81,7 @@ def test_corrupted_messages_are_rejected_with_a_reason(m, data):
     elif how == "magic":
         raw[0] ^= 0xFF
     elif how == "version":
-        raw[2] = data.draw(st.integers(2, 255))
+        raw[2] = data.draw(st.integers(0, 255).filter(lambda v: v != VERSION))
     elif how == "type":
         raw[3] = data.draw(st.integers(7, 255))
     elif how == "count":
@@ -85,12 +98,12 @@ def test_corrupted_messages_are_rejected_with_a_reason(m, data):
 
 def test_inbox_counts_rejections_and_drops_stale_samples():
     box = Inbox(MsgType.MASTER_STATE)
-    ok = lambda seq: encode(MsgType.MASTER_STATE, seq, 1.0, np.zeros(9))
+    ok = lambda seq: encode(MsgType.MASTER_STATE, seq, 1.0, np.zeros(12))
     box.on_bytes(ok(10))
     box.on_bytes(ok(9))           # reordered: dropped
     box.on_bytes(ok(10))          # duplicate: dropped
     box.on_bytes(b"garbage")      # rejected
-    box.on_bytes(encode(MsgType.ESTIMATE, 11, 1.0, np.zeros(20)))  # wrong type for this key
+    box.on_bytes(encode(MsgType.ESTIMATE, 11, 1.0, np.zeros(23)))  # wrong type for this key
     box.on_bytes(ok(13))          # accepted, two lost
     msg, _ = box.latest()
     s = box.stats
@@ -130,7 +143,7 @@ class _Ring:
 def test_inbox_polls_a_channel_subscriber_and_counts_what_the_ring_dropped():
     box = Inbox(MsgType.MASTER_STATE)
     ring = _Ring(capacity=4)
-    ok = lambda seq: encode(MsgType.MASTER_STATE, seq, 1.0, np.full(9, 0.01 * seq))
+    ok = lambda seq: encode(MsgType.MASTER_STATE, seq, 1.0, np.full(12, 0.01 * seq))
     ring.put(ok(1))
     assert box.poll(ring) == 1 and box.latest()[0].seq == 1
     assert box.poll(ring) == 0                       # nothing waiting: nothing decoded, nothing raised
@@ -154,3 +167,59 @@ def test_rejection_reasons_stay_bounded_under_varied_garbage():
         box.on_bytes(bytes(rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8)))
     assert box.stats.rejected == 500 and sum(box.stats.reasons.values()) == 500
     assert len(box.stats.reasons) <= MAX_REASONS + 1                     # + "other"
+
+
+# ---------------------------------------------------------------- versions
+def _load_v1_reader():
+    """tests/decode_stream_v1.py: the third-party reader example as it shipped with protocol version 1."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("decode_stream_v1", Path(__file__).with_name("decode_stream_v1.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_version_2_carries_the_port_energies_and_a_version_1_reader_refuses_it_by_name():
+    assert VERSION == 2
+    values = [0.1, 0.2, -0.3, 0.0, 0.0, 0.0, 0.5, 0.0, -1.0, 1.25, 0.75, 0.125]
+    data = encode(MsgType.MASTER_STATE, 3, 2.0, values)
+    assert data[2] == 2 and len(data) == HEADER_SIZE + 8 * 12
+    msg = decode(data, MsgType.MASTER_STATE)
+    assert msg.field("energy").tolist() == [1.25, 0.75, 0.125] and ENERGY_AT[MsgType.MASTER_STATE] == 9
+    est = np.zeros(COUNTS[MsgType.ESTIMATE])
+    est[ENERGY_AT[MsgType.ESTIMATE]:] = (2.0, 1.0, 0.5)
+    assert decode(encode(MsgType.ESTIMATE, 1, 1.0, est)).field("energy").tolist() == [2.0, 1.0, 0.5]
+    v1 = _load_v1_reader()
+    with pytest.raises(ValueError, match=r"not a palpate v1 message \(magic b'PL', version 2\)"):
+        v1.decode(data)
+
+
+def test_a_version_1_message_is_refused_naming_both_versions_and_the_upgrade():
+    v1_master_state = HEADER.pack(MAGIC, 1, int(MsgType.MASTER_STATE), 0, 1.0, 9, 0) + b"\x00" * 72
+    with pytest.raises(ProtocolError, match=r"protocol version 1 is not supported \(this build speaks 2; upgrade the "
+                                            r"sender"):
+        decode(v1_master_state)
+    newer = bytearray(encode(MsgType.MASTER_STATE, 0, 1.0, np.zeros(12)))
+    newer[2] = 3
+    with pytest.raises(ProtocolError, match="version 3 is not supported .*upgrade this reader"):
+        decode(bytes(newer))
+    box = Inbox(MsgType.MASTER_STATE)
+    box.on_bytes(v1_master_state)   # counted under its reason, never raised
+    assert box.stats.rejected == 1 and any("version 1" in r for r in box.stats.reasons)
+
+
+def test_the_example_reader_speaks_the_current_version():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "decode_stream.py"
+    spec = importlib.util.spec_from_file_location("decode_stream", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(2)
+    for t in MsgType:
+        vals = rng.uniform(-0.5, 0.5, COUNTS[t])
+        out = mod.decode(encode(t, 5, 1.0, vals))
+        assert out["type"] == t.name and [f for f, _, _ in LAYOUT[t]] == [k for k in out if k not in ("type", "seq", "t", "flags")]

@@ -111,7 +111,7 @@ def emulate_slave(conf, session: str, n: int, ready: threading.Event, result: di
                 applied = sim.write(tau)
                 fd = 0.5 if k > n // 2 else 0.0
                 out_state.send(np.r_[st.q, applied, fd])
-                out_est.send(np.r_[est.f, est.v, est.tau_e, est.qd, 0.0, 0.0, est.q, est.zeta if est.zeta is not None else np.zeros(3)],
+                out_est.send(np.r_[est.f, est.v, est.tau_e, est.qd, 0.0, 0.0, est.q, est.zeta if est.zeta is not None else np.zeros(3), np.zeros(3)],
                              flags=int(est.flags) & 0xFFFF)
                 truth = sim.ground_truth()
                 out_truth.send(np.r_[truth.force_on_env, truth.p])
@@ -324,11 +324,11 @@ def _synthetic(path: Path, session: str = "synth", *, k_l: float = 400.0, b_l: f
                 w.add(f"palpate/{session}/slave/state", P.encode(P.MsgType.SLAVE_STATE, k, tk, np.r_[q, 0.1, 0.2, 0.3, 0.5]),
                       t0 + k * 1_000_000 + 50_000)
             w.add(f"palpate/{session}/slave/estimate",
-                  P.encode(P.MsgType.ESTIMATE, k, tk, np.r_[f + rng.normal(0, 0.01, 3), np.zeros(9), 0, 0, np.zeros(6)]),
+                  P.encode(P.MsgType.ESTIMATE, k, tk, np.r_[f + rng.normal(0, 0.01, 3), np.zeros(9), 0, 0, np.zeros(9)]),
                   t0 + k * 1_000_000 + 60_000)
             w.add(f"palpate/{session}/sim/truth", P.encode(P.MsgType.TRUTH, k, tk, np.r_[f, 0.18, 0.0, 0.03]),
                   t0 + k * 1_000_000 + 70_000)
-            w.add(f"palpate/{session}/master/state", P.encode(P.MsgType.MASTER_STATE, k, tk, np.r_[q, np.zeros(3), -f]),
+            w.add(f"palpate/{session}/master/state", P.encode(P.MsgType.MASTER_STATE, k, tk, np.r_[q, np.zeros(3), -f, np.zeros(3)]),
                   t0 + k * 1_000_000 + 80_000)
         if events:
             t = np.arange(0.0, 2.0, DT)

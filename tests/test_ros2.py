@@ -205,7 +205,7 @@ def test_malformed_samples_and_events_are_counted_never_raised():
     good = P.encode(P.MsgType.SLAVE_STATE, 1, 1.0, [0.1, 0.2, 0.3, 0.01, 0.02, 0.03, 0.0])
     assert [topic for topic, _ in t.sample("slave/state", good, 5)] == ["slave/joint_states", "slave/tip_pose"]
     nan = P.encode(P.MsgType.SLAVE_STATE, 2, 1.0, [np.nan, 0, 0, 0, 0, 0, 0])
-    wrong = P.encode(P.MsgType.ESTIMATE, 3, 1.0, np.zeros(20))
+    wrong = P.encode(P.MsgType.ESTIMATE, 3, 1.0, np.zeros(23))
     for data in (b"junk", nan, wrong, good[:-8]):
         assert t.sample("slave/state", data, 5) == []
     assert t.event(b"{not json", 5) == [] and t.event(b'{"no": "type"}', 5) == []
@@ -213,7 +213,7 @@ def test_malformed_samples_and_events_are_counted_never_raised():
     assert sum(t.rejected.values()) == 6 and all(k.startswith(("slave/state: ", "slave/events: ")) for k in t.rejected)
     assert any("non-finite" in k for k in t.rejected) and any("expected a SLAVE_STATE" in k for k in t.rejected)
     for k in range(2 * P.MAX_REASONS):   # hostile traffic that varies the reason cannot grow the table
-        t.sample("slave/status", P.HEADER.pack(b"PL", 1, 4, 1, float(10 ** 11 + k), 6, 0) + bytes(48), 5)
+        t.sample("slave/status", P.HEADER.pack(b"PL", P.VERSION, 4, 1, float(10 ** 11 + k), 6, 0) + bytes(48), 5)
     assert len(t.rejected) <= P.MAX_REASONS + 1 and t.rejected.get("other", 0) > 0
 
 
@@ -337,9 +337,9 @@ def test_a_live_bridge_is_seen_and_decoded_by_the_sdk(sdk):
         while (time.monotonic() < t_min or min(map(len, got.values())) < 100) and time.monotonic() < deadline:
             seq += 1
             q, qd, tau, f = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3), rng.uniform(-0.1, 0.1, 3), rng.normal(size=3)
-            fake.pub["master_state"].put(P.encode(P.MsgType.MASTER_STATE, seq, P.now(), [*q, *qd, 0, 0, 0]))
+            fake.pub["master_state"].put(P.encode(P.MsgType.MASTER_STATE, seq, P.now(), [*q, *qd, 0, 0, 0, 0, 0, 0]))
             fake.pub["slave_state"].put(P.encode(P.MsgType.SLAVE_STATE, seq, P.now(), [*q, *tau, 0]))
-            est = np.zeros(20)
+            est = np.zeros(P.COUNTS[P.MsgType.ESTIMATE])
             est[:3] = f
             fake.pub["estimate"].put(P.encode(P.MsgType.ESTIMATE, seq, P.now(), est))
             sent["master"].add((*q, *qd))
@@ -348,7 +348,7 @@ def test_a_live_bridge_is_seen_and_decoded_by_the_sdk(sdk):
             time.sleep(0.001)
         # malformed samples last, one per stream: each ring keeps it until the bridge takes it
         fake.pub["slave_state"].put(b"junk")
-        fake.pub["master_state"].put(P.encode(P.MsgType.MASTER_STATE, seq + 1, P.now(), [np.inf] + [0.0] * 8))
+        fake.pub["master_state"].put(P.encode(P.MsgType.MASTER_STATE, seq + 1, P.now(), [np.inf] + [0.0] * 11))
         topics = dict(get_topic_names_and_types(router_port=pb))
         services = dict(get_service_names_and_types(router_port=pb))
         # the SDK cannot read an empty request from a .srv file: give it the request as rosidl has it, one uint8

@@ -288,13 +288,13 @@ def test_hostile_messages_are_rejected_and_the_decoder_example_reads_the_stream(
             if kind == 0:
                 payload = rng.bytes(int(rng.integers(0, 120)))
             elif kind == 1:
-                payload = P.encode(P.MsgType.ESTIMATE, i, 0.0, np.zeros(20))      # wrong type for the key
+                payload = P.encode(P.MsgType.ESTIMATE, i, 0.0, np.zeros(23))      # wrong type for the key
             elif kind == 2:
-                raw = bytearray(P.encode(P.MsgType.MASTER_STATE, 2**31, 0.0, np.zeros(9)))
+                raw = bytearray(P.encode(P.MsgType.MASTER_STATE, 2**31, 0.0, np.zeros(12)))
                 raw[20:28] = b"\x00\x00\x00\x00\x00\x00\xf8\x7f"                   # NaN
                 payload = bytes(raw)
             else:
-                payload = P.encode(P.MsgType.MASTER_STATE, 3, 0.0, np.zeros(9))   # stale sequence number
+                payload = P.encode(P.MsgType.MASTER_STATE, 3, 0.0, np.zeros(12))   # stale sequence number
             bad.put(payload)
             time.sleep(0.002)
         time.sleep(0.5)

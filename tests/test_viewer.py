@@ -250,7 +250,7 @@ def test_session_feed_drops_stale_forces_but_keeps_the_last_pose():
     feed = SessionFeed("stale")
     feed.inboxes["slave/state"].on_bytes(P.encode(P.MsgType.SLAVE_STATE, 1, 0.0, np.r_[Q_POSE, np.zeros(4)]))
     feed.inboxes["slave/estimate"].on_bytes(
-        P.encode(P.MsgType.ESTIMATE, 1, 0.0, np.r_[0.0, 0.0, -1.2, np.zeros(9), 0, 0, Q_POSE, np.zeros(3)]))
+        P.encode(P.MsgType.ESTIMATE, 1, 0.0, np.r_[0.0, 0.0, -1.2, np.zeros(9), 0, 0, Q_POSE, np.zeros(6)]))
     _, rx = feed.inboxes["slave/estimate"].latest()
     now = feed.snapshot(rx + 0.5 * STALE_AFTER)
     assert np.allclose(now.slave_q, Q_POSE) and np.allclose(now.f_est, [0, 0, -1.2]) and now.master_q is None
@@ -294,9 +294,9 @@ def test_live_viewer_follows_a_session():
             q_m = np.array([0.0, 0.6, -1.3])
             while time.monotonic() - t0 < 2.5:
                 pubs["state"].send(np.r_[Q_POSE, np.zeros(3), 0.0])
-                pubs["est"].send(np.r_[0.0, 0.0, -1.2, np.zeros(9), 0, 0, Q_POSE, np.zeros(3)])
+                pubs["est"].send(np.r_[0.0, 0.0, -1.2, np.zeros(9), 0, 0, Q_POSE, np.zeros(6)])
                 pubs["truth"].send(np.r_[0.0, 0.0, -1.1, kin.fk(Q_POSE)])
-                pubs["master"].send(np.r_[q_m, np.zeros(6)])
+                pubs["master"].send(np.r_[q_m, np.zeros(9)])
                 time.sleep(0.005)
         finally:  # the viewer thread must end whatever happened above
             stop.set()

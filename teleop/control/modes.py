@@ -2,13 +2,15 @@
 
 The slave process (teleop.nodes.slave) calls, every control period::
 
-    tau = machine.step(now, t, q, est, q_master, rx, gaps)
+    tau = machine.step(now, t, q, est, q_master, rx, gaps, energy_in)
 
 with ``now`` the receive clock (s, the clock of ``rx``), ``t`` the device's
 sample time (s), q the measured joint positions (rad), ``est`` the observer's
 estimate, ``q_master`` the newest accepted master joint positions (rad, or
 None before the first), ``rx`` its receive time (s, −inf before the first)
-and ``gaps`` the inbox's running count of lost master samples.  Queries
+``gaps`` the inbox's running count of lost master samples and ``energy_in``
+the master port's energy-in carried by that sample (J, protocol v2; None:
+none received).  Queries
 arrive as :meth:`ModeMachine.identify` and :meth:`ModeMachine.rearm`.  Every
 time is an argument, so the tests step the machine in lockstep with a fake
 clock (tests/test_modes.py).
@@ -26,7 +28,11 @@ Modes::
   master's stream healthy for ``arm_after`` (0.5 s), then RESYNC.
 * TELEOP — track the mapped master position, p_d = offset + scale · p(q_m)
   (``mapping="cartesian"``) or p(q_m) (``"joint"``), with the tracking law
-  τ = g(q) + Jᵀ clamp(K (p_d − p) − D v̂) (teleop.control.tracking).
+  τ = g(q) + Jᵀ clamp(K (p_d − p) − D v̂) (teleop.control.tracking), where
+  p_d is first passed through the slave port's passivity controller
+  (teleop.control.passivity.SlavePassivity: the commanded motion slowed
+  when the delayed channel would create energy; ``passivity=False`` keeps
+  the observer and turns the controller off).
 * PALPATING — the palpation routine (teleop.control.palpation) at the
   current place; the master is not followed.  When it finishes, its result
   goes to ``on_palpation`` and the machine re-syncs.
@@ -62,6 +68,7 @@ from device.models.interface import RobotModel
 from device.settings import Settings, setting
 from estimation.observers.interface import OBSERVERS, Estimate, Flags
 from teleop.control.palpation import Palpation, PalpationConfig, PalpationResult
+from teleop.control.passivity import PassivityConfig, SlavePassivity
 from teleop.control.tracking import CartesianPD
 from teleop.control.watchdog import TripKind, Watchdog
 from teleop.transport.protocol import Fault, Mode  # the wire values STATUS carries: one definition
@@ -99,6 +106,8 @@ class SlaveConfig(Settings):
     watchdog_timeout: float = setting(0.014, "master silence that triggers safe-hold (with the 2 ms confirmation and up "
                                       "to two periods, within 20 ms)", unit="ms", scale=1e-3, bounds=(1e-3, 0.016),
                                       cli="--watchdog-ms")
+    passivity: bool = setting(True, "time-domain passivity control of the delayed channel (docs/passivity.md); "
+                              "off: the energies are still observed and reported", cli="--passivity")
     max_gap: int = setting(20, "master samples lost at once that trigger safe-hold", bounds=(0, None), cli_hidden=True)
     status_period: float = setting(0.05, "period of the STATUS message", unit="s", bounds=(0.0, None), open_low=True,
                                    cli_hidden=True)
@@ -164,15 +173,23 @@ class ModeMachine:
         cart = config.mapping != "joint"
         (self._o0, self._o1, self._o2), self._s = (config.offset if cart else (0.0, 0.0, 0.0)), (config.scale if cart else 1.0)
         self._cartesian = cart
+        self.passivity = SlavePassivity(PassivityConfig(enabled=config.passivity), config.dt, self._s)
+        self._followed = False   # this period's command came from the master (the slave port carried flow)
 
     # ------------------------------------------------------------ the cycle
-    def step(self, now: float, t: float, q: np.ndarray, est: Estimate, q_master, rx: float, gaps: int) -> np.ndarray:
+    def step(self, now: float, t: float, q: np.ndarray, est: Estimate, q_master, rx: float, gaps: int,
+             energy_in: float | None = None) -> np.ndarray:
         """One control period: the torque to apply, N·m (3,), always finite (module docstring for the arguments)."""
         if est.flags and est.flags & ESTIMATE_FAULTS:
             self.faults |= Fault.ESTIMATE
         if not self.watchdog.check(now, rx, gaps) and self.mode is not Mode.SAFE_HOLD and self.mode is not Mode.STOPPED:
             self.trip(q)
+        if energy_in is not None:
+            self.passivity.receive(energy_in)
+        self._followed = False
         tau = self._law(now, t, q, est, q_master)
+        if not self._followed:
+            self.passivity.idle()
         if not math.isfinite(sum(tau.tolist())):
             self.faults |= Fault.BAD_COMMAND
             self.stats["bad_commands"] += 1
@@ -214,7 +231,8 @@ class ModeMachine:
             if s >= 1.0:
                 self.set_mode(Mode.TELEOP, "re-synced")
             return self.track(q, est, (a0 + d0 * s, a1 + d1 * s, a2 + d2 * s))   # p_d = p₀ + s (p_master − p₀)
-        return self.track(q, est, target)          # TELEOP
+        self._followed = True                      # TELEOP: p_d through the slave port's passivity controller
+        return self.track(q, est, self.passivity.step(target, est.f.tolist()))
 
     def target(self, q_master) -> tuple[float, float, float]:
         """The slave's setpoint for master joint positions q_m (rad): offset + scale · p(q_m), or p(q_m), m."""

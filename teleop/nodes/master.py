@@ -7,8 +7,14 @@ Every control period (1 kHz, absolute deadlines)::
     fade   = 1 while the estimate is fresh, → 0 linearly between ``fade_start``
              and ``fade_end`` of age (default 5 → 15 ms), 0 beyond
     F_m    = clamp(−k_f F̂_e · fade, 3.3 N)                  force on the operator's hand
+    F_m    ← passivity controller (F_m − α v_m, then the clamp again; v_m = J_m q̇̂)
     τ_m    = g_m(q) + J_mᵀ F_m                               (τ_m = J_mᵀ(−k_f F̂_e), plus gravity)
-    publish MASTER_STATE (q, q̇̂, F_m), attachment: this master's source id (its Zenoh session id)
+    publish MASTER_STATE (q, q̇̂, F_m, energy), attachment: this master's source id (its Zenoh session id)
+
+The master port's passivity observer books F_m · v_m every period and sends
+its energy-in to the slave; the slave's energy-in comes back in each
+ESTIMATE (teleop.control.passivity; docs/passivity.md).  ``--no-passivity``
+keeps the books and turns the controller off.
 
 F̂_e is the force the slave's tip exerts on the tissue, so −F̂_e pushes the
 operator's hand back the way the tissue pushes the slave (for the identity
@@ -39,6 +45,7 @@ from device.errors import ConfigError, DeviceError
 from device.models.by_name import make_model
 from device.settings import Settings, setting
 from estimation.observers.differentiator import FilteredDifferentiator
+from teleop.control.passivity import MasterPassivity, PassivityConfig
 from teleop.control.tracking import clamp_force_floats, jacobian_transpose_torque
 from teleop.nodes.process import LoopOptions, open_loop_device, serve, uses_standin
 from teleop.transport import protocol as P
@@ -65,6 +72,8 @@ class MasterConfig(Settings):
                                  bounds=(0.0, OMNI_FORCE_LIMIT), open_low=True, cli_hidden=True)
     model: str = setting("rigid", "the master's dynamic model (gravity compensation)", choices=("rigid", "paper"),
                          cli_hidden=True)
+    passivity: bool = setting(True, "time-domain passivity control of the delayed channel (docs/passivity.md); "
+                              "off: the energies are still observed and reported", cli="--passivity")
     params: str | None = setting(None, "the master model's parameters π: a file from `palpate calibrate` on this "
                                  "device (default: the model's own; docs/hardware.md, 'Calibration')",
                                  metavar="SET|FILE")
@@ -120,6 +129,7 @@ class Master:
         self._last_est_seq = None
         self._sources = []
         self._max_f2 = 0.0   # largest ‖F_m‖² reflected so far
+        self.passivity = MasterPassivity(PassivityConfig(enabled=config.passivity), config.dt, config.force_gain)
 
     def declare(self):
         s, k = self.session, self.keys
@@ -164,8 +174,16 @@ class Master:
             self.stats["rejected_hand_goals"] = self.stats.get("rejected_hand_goals", 0) + 1
             log.warning("ignored a hand goal: %s", exc)
 
+    def clamp(self, f) -> tuple[float, float, float]:
+        """‖F_m‖ ≤ force_limit (three floats, N); counts the clamped cycles."""
+        f, clamped = clamp_force_floats(f, (0.0, 0.0, 0.0), math.inf, self.config.force_limit)
+        if clamped:
+            self.stats["clamped_cycles"] += 1
+        return f
+
     def reflected_force(self, now: float) -> tuple[tuple[float, float, float], P.Message | None]:
-        """F_m = clamp(−k_f F̂_e · fade(age), force_limit), three floats (N), and the estimate it came from."""
+        """F_m = clamp(−k_f F̂_e · fade(age), force_limit), three floats (N), and the estimate it came from
+        (before the passivity controller)."""
         c = self.config
         est, rx = self.est_in.latest()
         if est is None:
@@ -179,14 +197,20 @@ class Master:
         e0, e1, e2 = est.values[0:3].tolist()                 # F̂_e, the ESTIMATE's first field
         s = -c.force_gain * a
         f = (s * e0, s * e1, s * e2)                           # −k_f F̂_e · fade
-        f, clamped = clamp_force_floats(f, (0.0, 0.0, 0.0), math.inf, c.force_limit)   # ‖F_m‖ ≤ limit
-        if clamped:
-            self.stats["clamped_cycles"] += 1
-        return f, est
+        return clamp_force_floats(f, (0.0, 0.0, 0.0), math.inf, c.force_limit)[0], est   # ‖F_m‖ ≤ limit
 
-    def torque(self, q: np.ndarray, f) -> np.ndarray:
-        """τ_m = g_m(q) + J_m(q)ᵀ F_m, N·m (3,), on floats (teleop.control.tracking)."""
+    def passivated_force(self, q: np.ndarray, qd: np.ndarray, f):
+        """The force to apply (N, after the passivity controller and the clamp) and J_m(q) (rows)."""
         _, J = self.model.kinematics.fk_and_J_floats(q)
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J
+        w0, w1, w2 = qd.tolist()
+        v = (j00 * w0 + j01 * w1 + j02 * w2, j10 * w0 + j11 * w1 + j12 * w2, j20 * w0 + j21 * w1 + j22 * w2)  # v_m = J q̇
+        return self.passivity.step(f, v, self.clamp), J
+
+    def torque(self, q: np.ndarray, f, J=None) -> np.ndarray:
+        """τ_m = g_m(q) + J_m(q)ᵀ F_m, N·m (3,), on floats (teleop.control.tracking)."""
+        if J is None:
+            _, J = self.model.kinematics.fk_and_J_floats(q)
         return jacobian_transpose_torque(J, f, self.model.g(q).tolist())
 
     def run(self, duration: float | None = None) -> None:
@@ -195,7 +219,7 @@ class Master:
         c = self.config
         # warm up every code path of the cycle once (lazy imports, first calls) before the loop's first deadline
         st = self.device.read()
-        self.torque(st.q, self.reflected_force(time.monotonic())[0])
+        self.torque(st.q, *self.passivated_force(st.q, np.zeros(3), self.reflected_force(time.monotonic())[0]))
         self.diff.update(st.q)
         self.diff.reset(st.q)
         self.pub.seq = 0
@@ -219,7 +243,10 @@ class Master:
             qd = self.diff.update(st.q)
             now = time.monotonic()
             f, est = self.reflected_force(now)
-            tau = self.torque(st.q, f)
+            if est is not None:
+                self.passivity.receive(float(est.values[P.ENERGY_AT[P.MsgType.ESTIMATE]]))   # the slave's E_in
+            f, J = self.passivated_force(st.q, qd, f)
+            tau = self.torque(st.q, f, J)
             m3 = perf()
             try:
                 self.device.write(tau)
@@ -228,7 +255,7 @@ class Master:
                 break
             t_apply = time.monotonic()
             m4 = perf()
-            data, _, _ = self.pub.prepare([*st.q.tolist(), *qd.tolist(), *f])
+            data, _, _ = self.pub.prepare([*st.q.tolist(), *qd.tolist(), *f, *self.passivity.energies()])
             m5 = perf()
             self.pub.put(data)
             m6 = perf()
@@ -275,6 +302,7 @@ class Master:
             "stages_us": stages,
             "reflected_vs_true_force_rms_N": None if n_err == 0 else float(np.sqrt(sq_err / n_err)),
             "reflected_vs_true_samples": n_err,
+            "passivity": {"controller": self.config.passivity, **self.passivity.summary()},
         }
 
 

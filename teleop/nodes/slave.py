@@ -7,7 +7,8 @@ Every control period (1 kHz by default, absolute deadlines)::
     master = newest accepted MASTER_STATE (taken from Zenoh's ring, decoded here)
     τ      = machine.step(now, t, q, est, q_master, rx, gaps)     teleop.control.modes
     device.write(τ) → τ_applied
-    publish SLAVE_STATE (q, τ_applied, F_d), ESTIMATE (F̂_e, v̂, τ̂_e, q̂̇, echo of the master sample used)
+    publish SLAVE_STATE (q, τ_applied, F_d), ESTIMATE (F̂_e, v̂, τ̂_e, q̂̇, echo of the master sample used,
+                                                       the slave port's energies)
 
 The modes (STARTING, TELEOP, PALPATING, RESYNC, SAFE_HOLD, STOPPED), the
 tracking law, the clamps and the watchdog live in
@@ -273,8 +274,10 @@ class Slave:
             self.master_in.poll(self.master_source)
         msg, rx = self.master_in.latest()
         self.master_used = msg
-        return self.machine.step(now, st.t, st.q, est, None if msg is None else msg.values[:3], rx,
-                                 self.master_in.stats.gaps)
+        if msg is None:
+            return self.machine.step(now, st.t, st.q, est, None, rx, self.master_in.stats.gaps)
+        return self.machine.step(now, st.t, st.q, est, msg.values[:3], rx, self.master_in.stats.gaps,
+                                 float(msg.values[P.ENERGY_AT[P.MsgType.MASTER_STATE]]))   # the master's E_in
 
     @property
     def zone_entries(self) -> list[dict]:
@@ -378,7 +381,8 @@ class Slave:
             zeta = est.zeta.tolist() if est.zeta is not None else [0.0, 0.0, 0.0]
             data_state, _, _ = self.pub_state.prepare([*st.q.tolist(), *tau_prev.tolist(), machine.f_desired])
             data_est, _, _ = self.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(),
-                                                   last_echo[0], last_echo[1], *est.q.tolist(), *zeta],
+                                                   last_echo[0], last_echo[1], *est.q.tolist(), *zeta,
+                                                   *machine.passivity.energies()],
                                                   flags=int(est.flags) & 0xFFFF)
             m5 = perf()
             self.pub_state.put(data_state)
@@ -433,6 +437,7 @@ class Slave:
             "stages_us": stages,
             "estimate_vs_truth_in_contact_N": None if n_err == 0 else {"rms": math.sqrt(sq_err / n_err), "n": n_err},
             "zones": list(self.zone_entries),
+            "passivity": {"controller": self.config.passivity, **self.machine.passivity.summary()},
         }
 
 

@@ -44,6 +44,7 @@ FIELD_DOCS: dict[P.MsgType, dict[str, tuple[str, str]]] = {
         "q": ("rad", "master joint positions"),
         "qd": ("rad/s", "master joint velocities (filtered difference)"),
         "f_reflected": ("N", "force the master applies to the operator's hand, base frame"),
+        "energy": ("J", "master port energies: in, out, dissipated by its passivity controller (docs/passivity.md)"),
     },
     P.MsgType.SLAVE_STATE: {
         "q": ("rad", "slave joint positions q_k read at this cycle"),
@@ -59,6 +60,7 @@ FIELD_DOCS: dict[P.MsgType, dict[str, tuple[str, str]]] = {
         "echo_t": ("s", "sender timestamp of that master state"),
         "q_hat": ("rad", "the observer's joint-position state q̂"),
         "zeta": ("rad/s²", "the observer's disturbance state ζ̂ (q̂, q̂̇, ζ̂: its whole state, to resume it offline)"),
+        "energy": ("J", "slave port energies: in, out, dissipated by its passivity controller (docs/passivity.md)"),
     },
     P.MsgType.STATUS: {
         "mode": ("1", "slave mode (teleop.transport.protocol.Mode)"),

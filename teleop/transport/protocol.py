@@ -4,7 +4,7 @@ Every stream sample is one message::
 
     offset  size  type      field
     0       2     bytes     magic b"PL"
-    2       1     uint8     protocol version (1)
+    2       1     uint8     protocol version (2)
     3       1     uint8     message type (MsgType)
     4       4     uint32    sequence number (per sender and key, +1 per message)
     8       8     float64   sender timestamp, s (the sender's CLOCK_MONOTONIC)
@@ -12,7 +12,11 @@ Every stream sample is one message::
     18      2     uint16    flags (meaning per type; 0 if unused)
     20      8 n   float64   values (layout per type, SI units)
 
-little-endian throughout; total length 20 + 8 n bytes.  Decoding validates
+little-endian throughout; total length 20 + 8 n bytes.  Version 2 added the
+port energies of the time-domain passivity scheme to MASTER_STATE and
+ESTIMATE (docs/passivity.md); a version-1 reader refuses a version-2 message
+("protocol version 2 is not supported (this build speaks 1)") and this one
+refuses version 1 the same way, naming the upgrade.  Decoding validates
 the length, magic, version, type, the value count for the type, finiteness
 and ranges, and raises :class:`ProtocolError` naming the problem;
 :class:`Inbox` wraps decoding for subscriber callbacks so that a rejected
@@ -44,7 +48,7 @@ import numpy as np
 from device.errors import ProtocolError
 
 MAGIC = b"PL"
-VERSION = 1
+VERSION = 2
 HEADER = struct.Struct("<2sBBIdHH")
 HEADER_SIZE = HEADER.size  # 20
 MAX_VALUES = 64
@@ -57,26 +61,48 @@ log = logging.getLogger("palpate.protocol")
 
 
 class MsgType(enum.IntEnum):
-    MASTER_STATE = 1   # q(3) rad, qd(3) rad/s, f_reflected(3) N (force the master applies to the hand)
+    MASTER_STATE = 1   # q(3) rad, qd(3) rad/s, f_reflected(3) N (force the master applies to the hand), energy(3) J
     SLAVE_STATE = 2    # q(3) rad, tau(3) N·m applied this cycle, f_desired N (palpation; 0 otherwise)
-    ESTIMATE = 3       # f(3) N, v(3) m/s, tau_e(3) N·m, qd(3) rad/s, echo_seq, echo_t, q_hat(3) rad, zeta(3) rad/s²  (flags: Flags)
+    ESTIMATE = 3       # f(3) N, v(3) m/s, tau_e(3) N·m, qd(3) rad/s, echo_seq, echo_t, q_hat(3) rad, zeta(3) rad/s²,
+    #                    energy(3) J  (flags: Flags)
     STATUS = 4         # mode, faults, watchdog_trips, rejected, overruns, zone_count  (flags: mode)
     TRUTH = 5          # simulation only: f_true(3) N, p_tip(3) m
     HAND = 6           # operator: p_goal(3) m (master frame), stiffness N/m, damping N·s/m, grip (0/1)
 
 
+#: J: the largest port energy carried (a 3.3 N device moving at 1 m/s without pause for a month is 8.6e6 J)
+MAX_ENERGY = 1e9
+#: the ``energy`` block of MASTER_STATE and ESTIMATE (protocol version 2): the sender's port energies in the
+#: channel's units (teleop.control.passivity): energy in (entered the channel at the sender's port), energy out
+#: (left it there) and the energy the sender's passivity controller dissipated, each accumulated since the
+#: sender started, J
+ENERGY_FIELDS = ("in", "out", "dissipated")
+
 #: value count and the physical range of each value block, per type
 LAYOUT: dict[MsgType, tuple[tuple[str, int, float], ...]] = {
-    MsgType.MASTER_STATE: (("q", 3, 10.0), ("qd", 3, 200.0), ("f_reflected", 3, 50.0)),
+    MsgType.MASTER_STATE: (("q", 3, 10.0), ("qd", 3, 200.0), ("f_reflected", 3, 50.0), ("energy", 3, MAX_ENERGY)),
     MsgType.SLAVE_STATE: (("q", 3, 10.0), ("tau", 3, 50.0), ("f_desired", 1, 50.0)),
     MsgType.ESTIMATE: (("f", 3, 1e3), ("v", 3, 100.0), ("tau_e", 3, 1e3), ("qd", 3, 200.0), ("echo_seq", 1, 2.0**32), ("echo_t", 1, 1e12),
-                       ("q_hat", 3, 10.0), ("zeta", 3, 1e7)),
+                       ("q_hat", 3, 10.0), ("zeta", 3, 1e7), ("energy", 3, MAX_ENERGY)),
     MsgType.STATUS: (("mode", 1, 16.0), ("faults", 1, 2.0**32), ("watchdog_trips", 1, 1e12), ("rejected", 1, 1e12),
                      ("overruns", 1, 1e12), ("zones", 1, 1e9)),
     MsgType.TRUTH: (("f_true", 3, 1e4), ("p_tip", 3, 10.0)),
     MsgType.HAND: (("p_goal", 3, 10.0), ("stiffness", 1, 1e5), ("damping", 1, 1e4), ("grip", 1, 1.0)),
 }
 COUNTS = {t: sum(n for _, n, _ in blocks) for t, blocks in LAYOUT.items()}
+
+
+def _offset(msg_type: MsgType, name: str) -> int:
+    i = 0
+    for fname, n, _ in LAYOUT[msg_type]:
+        if fname == name:
+            return i
+        i += n
+    raise KeyError(name)
+
+
+#: where the ``energy`` block starts in the values of the types that carry one (its first value: energy in)
+ENERGY_AT = {t: _offset(t, "energy") for t in (MsgType.MASTER_STATE, MsgType.ESTIMATE)}
 
 
 class Mode(enum.IntEnum):
@@ -256,7 +282,9 @@ def decode(data: bytes | bytearray | memoryview, expect: MsgType | None = None) 
     if magic != MAGIC:
         raise ProtocolError(f"bad magic {magic!r} (expected {MAGIC!r}): not a palpate message")
     if version != VERSION:
-        raise ProtocolError(f"protocol version {version} is not supported (this build speaks {VERSION})")
+        newer = "upgrade this reader" if version > VERSION else "upgrade the sender"
+        raise ProtocolError(f"protocol version {version} is not supported (this build speaks {VERSION}; {newer}: "
+                            f"docs/protocol.md, 'Versions')")
     mt = _TYPES.get(mtype)
     if mt is None:
         raise ProtocolError(f"unknown message type {mtype}")

@@ -1,0 +1,298 @@
+"""Time-domain passivity of the delayed channel: passivity observers and controllers at both ports.
+
+The channel between the operator's hand and the tissue is a two-port: the
+master sends motion (the flow) and receives force (the effort), the slave
+receives motion and sends force back.  Delay, jitter and loss can make it
+*create* energy, and a position–force loop that gains energy oscillates.
+Each port keeps its own books, every period (docs/passivity.md has the
+equations with their references)::
+
+    P(k)      = F(k) · v(k)                      power leaving the channel at this port (channel units)
+    E_out(k)  = E_out(k−1) + dt · max(0,  P(k))
+    E_in(k)   = E_in(k−1)  + dt · max(0, −P(k))
+    W(k)      = E_in_remote − E_out(k)           passivity observer: must stay ≥ 0
+
+``E_in`` travels to the other side in the stream messages (protocol
+version 2); since it never decreases, the newest value received is the one
+to use, whatever the delay, and a lost sample only makes the observer more
+cautious.  When this period's output would make W negative, the passivity
+controller dissipates exactly the deficit:
+
+* master (impedance causality: motion in, force out) — a damper on the
+  reflected force, ``F' = F − α v``, ``α = −W / (dt |v|²)``;
+* slave (admittance causality: force in, motion out) — a series resistor on
+  the commanded velocity, ``v' = v − β F``, ``β = −W / (dt |F|²)``.
+
+Refinements (each can be turned off): the damping and the resistance are
+capped (``alpha_max``, ``beta_max``) and the master's damping force may
+change by at most ``jump_limit`` per period, so the controller never kicks
+the operator's hand (energy not dissipated in one period stays a deficit and
+is dissipated in the next ones); the slave spends energy *surplus* on
+bringing its command back to the master's position (drift compensation), so
+the position drift the resistor causes does not accumulate.
+
+Units: the *channel's* units.  The master's port power is divided by the
+force gain k_f and the slave's by the motion scale s, so a channel with
+k_f ≠ 1 or s ≠ 1 is lossless when there is no delay and the controllers
+dissipate only what the network creates; with the default k_f = s = 1 these
+are joules.  Everything here is floats (three-vectors as tuples): it runs in
+the 1 kHz loops.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+#: |v|² (m²/s²) or |F|² (N²) below which a controller does not act (nothing leaves the port through it anyway)
+EPS_SQ = 1e-9
+
+
+def split_power(p: float, dt: float) -> tuple[float, float]:
+    """(energy in, energy out) of one period of port power ``p`` (W) over ``dt`` (s): dt·max(0, −p), dt·max(0, p)."""
+    return (-p * dt, 0.0) if p < 0.0 else (0.0, p * dt)
+
+
+def dot(a, b) -> float:
+    """a · b of two three-vectors (floats)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def impedance_pc(f, v, w: float, dt: float, alpha_max: float) -> tuple[tuple[float, float, float], float]:
+    """The master's passivity controller: (F − α v, α) with α = min(−W/(dt|v|²), alpha_max), or (F, 0) if W ≥ 0.
+
+    ``w`` is the observer's value with this period's output counted (J); F in N, v in m/s.
+    """
+    v2 = dot(v, v)
+    if w >= 0.0 or v2 < EPS_SQ:
+        return (f[0], f[1], f[2]), 0.0
+    alpha = min(-w / (dt * v2), alpha_max)                       # α = −W / (dt |v|²)
+    return (f[0] - alpha * v[0], f[1] - alpha * v[1], f[2] - alpha * v[2]), alpha   # F' = F − α v
+
+
+def admittance_pc(v, f, w: float, dt: float, beta_max: float) -> tuple[tuple[float, float, float], float]:
+    """The slave's passivity controller: (v − β F, β) with β = min(−W/(dt|F|²), beta_max), or (v, 0) if W ≥ 0.
+
+    ``w`` is the observer's value with this period's output counted (J); v in m/s, F in N.
+    """
+    f2 = dot(f, f)
+    if w >= 0.0 or f2 < EPS_SQ:
+        return (v[0], v[1], v[2]), 0.0
+    beta = min(-w / (dt * f2), beta_max)                         # β = −W / (dt |F|²)
+    return (v[0] - beta * f[0], v[1] - beta * f[1], v[2] - beta * f[2]), beta        # v' = v − β F
+
+
+@dataclass(frozen=True)
+class PassivityConfig:
+    """Passivity controller settings (SI; docs/passivity.md).
+
+    Attributes
+    ----------
+    enabled : run the controllers (the observers always run and are reported)
+    alpha_max : largest damping the master's controller adds, N·s/m
+    jump_limit : largest change of the master controller's force per period, N (0: no limit)
+    beta_max : largest series resistance of the slave's controller, (m/s)/N
+    drift_time : the slave's drift compensation returns the command to the master's position with this time
+        constant when energy allows, s (0: no drift compensation)
+    drift_speed : the drift compensation's largest speed, m/s
+    """
+
+    enabled: bool = True
+    alpha_max: float = 10.0
+    jump_limit: float = 0.02
+    beta_max: float = 1.0
+    drift_time: float = 0.2
+    drift_speed: float = 0.02
+
+
+class PortBooks:
+    """One port's energy books and its observer (the state both ports share).
+
+    Attributes
+    ----------
+    e_in, e_out : energy that entered / left the channel at this port, J (channel units)
+    dissipated : energy this port's controller dissipated, J
+    remote_in : the newest (largest) energy-in received from the other port, J
+    w_min : the smallest observed energy W = remote_in − e_out − forgotten so far, J (after the controller acted)
+    forgotten : credit given up by :meth:`forget`, J
+    active : periods in which the controller acted
+    periods : periods booked
+    """
+
+    def __init__(self) -> None:
+        self.e_in = self.e_out = self.dissipated = 0.0
+        self.remote_in = 0.0
+        self.forgotten = 0.0
+        self.w_min = 0.0
+        self.active = 0
+        self.periods = 0
+        self.nonfinite = 0      # periods whose inputs were not finite (not booked; the port carried nothing)
+        self.remote_seen = False
+
+    def receive(self, remote: float) -> None:
+        """Take the other port's energy-in from a message: the largest seen is kept (it never decreases, so an
+        older, smaller one — reordered or after a loss — changes nothing)."""
+        self.remote_seen = True
+        if remote > self.remote_in:
+            self.remote_in = remote
+
+    def book(self, p: float, dt: float) -> float:
+        """Account one period of port power ``p`` (W, after the controller); returns the observed W (J)."""
+        de_in, de_out = split_power(p, dt)
+        self.e_in += de_in
+        self.e_out += de_out
+        self.periods += 1
+        w = self.remote_in - self.e_out - self.forgotten              # W = E_in_remote − E_out
+        if w < self.w_min:
+            self.w_min = w
+        return w
+
+    @property
+    def w(self) -> float:
+        """The observed energy now, J."""
+        return self.remote_in - self.e_out - self.forgotten
+
+    def forget(self) -> None:
+        """Give up the credit (W > 0) stored so far: energy that entered at the other port while this one was
+        not following it must not be released later in one burst."""
+        if self.w > 0.0:
+            self.forgotten += self.w
+
+    def energies(self) -> tuple[float, float, float]:
+        """(in, out, dissipated), J: the ``energy`` block the stream messages carry."""
+        return self.e_in, self.e_out, self.dissipated
+
+    def summary(self) -> dict:
+        return {"energy_in_J": self.e_in, "energy_out_J": self.e_out, "dissipated_J": self.dissipated,
+                "remote_energy_in_J": self.remote_in, "forgotten_credit_J": self.forgotten, "observed_energy_J": self.w,
+                "min_observed_energy_J": self.w_min, "active_fraction": self.active / self.periods if self.periods else 0.0,
+                "periods": self.periods, "nonfinite_periods": self.nonfinite}
+
+
+class MasterPassivity(PortBooks):
+    """The master port: observer and impedance-type controller on the reflected force.
+
+    Power leaving the channel here is F_m · v_m / k_f (F_m the force applied to the hand, v_m the master tip's
+    velocity).  :meth:`step` returns the force to apply instead of F_m.
+    """
+
+    def __init__(self, config: PassivityConfig, dt: float, force_gain: float = 1.0) -> None:
+        super().__init__()
+        self.config, self.dt = config, dt
+        self.unit = 1.0 / force_gain if force_gain > 0 else 0.0   # channel units per watt at this port
+        self._f_pc = (0.0, 0.0, 0.0)                              # the controller's force last period, N
+
+    def step(self, f, v, limit) -> tuple[float, float, float]:
+        """The force to apply (N): F_m passivated, then ``limit(F)`` (the clamp), booked with what is applied.
+
+        ``f``: F_m as the reflection computed it, within the clamp (N); ``v``: the master tip's velocity (m/s);
+        ``limit``: the clamp, a function of a force returning the force applied (it only shortens it, so it
+        never adds energy), applied again when the controller acted.
+        """
+        c, dt, u = self.config, self.dt, self.unit
+        if not math.isfinite(f[0] + f[1] + f[2] + v[0] + v[1] + v[2]):
+            self.nonfinite += 1        # never into the books: a NaN there would stay for the rest of the session
+            self._f_pc = (0.0, 0.0, 0.0)
+            return limit(f)
+        out = f
+        if c.enabled:
+            w = self.w - max(0.0, dot(f, v) * u) * dt                       # W if F_m were applied as it is
+            g, alpha = impedance_pc(f, v, w / u if u > 0 else 0.0, dt, c.alpha_max)
+            pc = (g[0] - f[0], g[1] - f[1], g[2] - f[2])             # −α v, N
+            if c.jump_limit > 0.0:                                   # |ΔF_pc| ≤ jump_limit per period
+                p0, p1, p2 = self._f_pc
+                d0, d1, d2 = pc[0] - p0, pc[1] - p1, pc[2] - p2
+                dn = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                if dn > c.jump_limit:
+                    s = c.jump_limit / dn
+                    pc = (p0 + s * d0, p1 + s * d1, p2 + s * d2)
+                    if dot(pc, v) > 0.0:   # a decaying damper force must never push along the motion
+                        pc = (0.0, 0.0, 0.0)
+            self._f_pc = pc
+            if alpha > 0.0 or pc != (0.0, 0.0, 0.0):
+                self.active += 1
+            if pc != (0.0, 0.0, 0.0):
+                out = limit((f[0] + pc[0], f[1] + pc[1], f[2] + pc[2]))
+        p = dot(out, v)
+        if out is not f:
+            self.dissipated += (dot(f, v) - p) * u * dt
+        self.book(p * u, dt)
+        return out
+
+
+class SlavePassivity(PortBooks):
+    """The slave port: observer and admittance-type controller on the commanded motion, with drift compensation.
+
+    Power leaving the channel here is F_s · v_sd / s (F_s the force sent back, F̂_e; v_sd the commanded
+    velocity the master's motion asks for; s the motion scale).  The slave commands a position: :meth:`step`
+    takes the master's mapped position p_d and returns the passivated command p_c, integrated from the
+    passivated velocity, so the command differs from p_d by the controller's drift (pulled back when energy
+    allows).
+    """
+
+    def __init__(self, config: PassivityConfig, dt: float, scale: float = 1.0) -> None:
+        super().__init__()
+        self.config, self.dt = config, dt
+        self.unit = 1.0 / scale
+        self.p_c: tuple[float, float, float] | None = None    # the passivated command, m
+        self._p_d: tuple[float, float, float] | None = None   # the master's mapped position last period, m
+        self.drift_max = 0.0                                   # the largest |p_d − p_c| seen, m
+
+    def restart(self, p) -> None:
+        """Follow the master again from position ``p`` (m: the command where following resumes; no drift), with
+        no credit from the time it did not follow."""
+        self.p_c = self._p_d = (p[0], p[1], p[2])
+        self.forget()
+
+    def idle(self) -> None:
+        """A period in which the channel commands nothing (hold, palpation, re-sync): no flow, W still booked."""
+        self._p_d = self.p_c = None
+        self.book(0.0, self.dt)
+
+    def step(self, p_d, f) -> tuple[float, float, float]:
+        """The command for this period (m) from the master's mapped position ``p_d`` (m) and the force sent
+        back ``f`` (F̂_e, N)."""
+        c, dt, u = self.config, self.dt, self.unit
+        if not math.isfinite(p_d[0] + p_d[1] + p_d[2] + f[0] + f[1] + f[2]):
+            self.nonfinite += 1        # never into the books or the command's integral; follow again afterwards
+            self._p_d = self.p_c = None
+            return p_d
+        if self.p_c is None or self._p_d is None:
+            self.restart(p_d)
+        q0, q1, q2 = self._p_d
+        self._p_d = (p_d[0], p_d[1], p_d[2])
+        v = ((p_d[0] - q0) / dt, (p_d[1] - q1) / dt, (p_d[2] - q2) / dt)    # v_sd: what the master's motion asks
+        c0, c1, c2 = self.p_c
+        p_v = dot(f, v)
+        v_pc, p = v, p_v
+        if c.enabled:
+            w0 = self.w
+            w = w0 - max(0.0, p_v * u) * dt                              # W if v_sd were commanded as it is
+            v_pc, beta = admittance_pc(v, f, w / u, dt, c.beta_max)
+            if beta > 0.0:
+                self.active += 1
+            elif c.drift_time > 0.0:
+                # drift compensation: with the energy left this period, move the command towards p_d
+                e0, e1, e2 = p_d[0] - c0 - v[0] * dt, p_d[1] - c1 - v[1] * dt, p_d[2] - c2 - v[2] * dt
+                e = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                if e > 1e-9:
+                    k = min(1.0 / c.drift_time, c.drift_speed / e, 1.0 / dt)     # v_c = e · min(1/T, v_max/|e|)
+                    vc = (k * e0, k * e1, k * e2)
+                    cost = dot(f, vc) * u                                        # power the correction lets out
+                    if cost > 0.0:   # spend at most the surplus: dt · max(0, P_v + λ P_c) ≤ W₀
+                        lam = min(1.0, max(0.0, (w0 / dt - p_v * u) / cost))
+                        vc = (lam * vc[0], lam * vc[1], lam * vc[2])
+                    v_pc = (v[0] + vc[0], v[1] + vc[1], v[2] + vc[2])
+            p = dot(f, v_pc)
+            if beta > 0.0:
+                self.dissipated += (p_v - p) * u * dt
+        self.p_c = (c0 + v_pc[0] * dt, c1 + v_pc[1] * dt, c2 + v_pc[2] * dt)     # p_c(k) = p_c(k−1) + dt v'
+        d0, d1, d2 = p_d[0] - self.p_c[0], p_d[1] - self.p_c[1], p_d[2] - self.p_c[2]
+        drift = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if drift > self.drift_max:
+            self.drift_max = drift
+        self.book(p * u, dt)
+        return self.p_c
+
+    def summary(self) -> dict:
+        return {**super().summary(), "max_position_drift_m": self.drift_max}
