@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "slave": ("teleop.cli.slave", "slave", "run the slave process (robot side, FTO, palpation)"),
     "operator": ("teleop.cli.operator", "operator", "run the scripted virtual operator"),
     "router": ("teleop.cli.router", "router", "run a Zenoh router for multi-machine sessions"),
+    "link": ("teleop.cli.link", "link", "a link impairment proxy between two endpoints: delay, jitter, loss, rate"),
     "query": ("teleop.cli.query", "query", "ask a live session to identify the current zone or to list zones"),
     "sim-demo": ("teleop.experiments.demo", "sim_demo", "the simulated Omni presses a tissue zone; prints what happened"),
     "devices": ("teleop.cli.devices", "devices", "list the devices each backend sees (sim, CAN interfaces, Touch)"),

@@ -17,6 +17,13 @@ A launch file names a session and lists processes::
     connect = []                  # extra endpoints; peers of this file are connected automatically
     until_exit = false            # true: the session ends when this process exits
     optional = false              # true: this process may end (or fail) without ending the session
+    [[link]]                      # an impaired link between two roles (docs/network.md)
+    between = ["master", "slave"] # the first reaches the second only through the link
+    delay_ms = 25                 # one-way, ms; a number (both directions) or [forward, backward]
+    jitter_ms = 2                 # ± ms; also loss_percent, reorder_percent, rate_kbps, stall_ms, stall_every_s
+    udp = false                   # also a UDP link (best-effort traffic; default: when loss or reordering is set)
+    after_s = 0                   # impairments start this long after the link (default 0; 5 with udp)
+    seed = 0
 
 The schema is a pydantic model in strict mode: a key that is not in it is
 refused with the nearest valid name, a string where a list is meant (``connect
@@ -47,6 +54,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from device.errors import ConfigError
+from teleop.transport.link import Impairment, check_value
 from teleop.transport.session import check_endpoint, check_tls_endpoint
 
 #: role -> the palpate sub-command that role runs
@@ -79,6 +87,88 @@ class ProcessSpec:
     optional: bool = False
 
 
+#: s: when a link has a UDP side, how long after it starts its impairments begin unless told (a Zenoh handshake
+#: datagram lost on the way costs the session about 10 s to open)
+UDP_AFTER = 5.0
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    """An impaired link between two roles of a launch file (SI units; each pair is (forward, backward)).
+
+    Attributes
+    ----------
+    between : (str, str)
+        Two roles: the first reaches the second only through the link ("forward" is first → second).
+    delay, jitter : (float, float)
+        One-way delay and jitter, s.
+    loss, reorder : (float, float)
+        Fractions 0..1 of datagrams lost and reordered (they need the UDP side).
+    rate : (float or None, float or None)
+        Bytes/s; None: unlimited.
+    stall, stall_every : (float, float), (float or None, float or None)
+        Hold the direction for ``stall`` s every ``stall_every`` s.
+    udp : bool or None
+        Also a UDP link, for best-effort traffic (Zenoh multilink); None: when any loss or reordering is set.
+    after : float or None
+        s after the link starts before anything applies; None: 0, or :data:`UDP_AFTER` with a UDP side.
+    seed : int
+        Seeds the link's random draws.
+
+    A single number for a pair means both directions.
+    """
+
+    between: tuple[str, str]
+    delay: tuple[float, float] = (0.0, 0.0)
+    jitter: tuple[float, float] = (0.0, 0.0)
+    loss: tuple[float, float] = (0.0, 0.0)
+    reorder: tuple[float, float] = (0.0, 0.0)
+    rate: tuple[float | None, float | None] = (None, None)
+    stall: tuple[float, float] = (0.0, 0.0)
+    stall_every: tuple[float | None, float | None] = (None, None)
+    udp: bool | None = None
+    after: float | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in _PAIRS:
+            v = getattr(self, name)
+            object.__setattr__(self, name, tuple(v) if isinstance(v, (tuple, list)) else (v, v))
+        object.__setattr__(self, "between", tuple(self.between))
+        lossy = any(self.loss) or any(self.reorder)
+        if lossy and self.udp is False:
+            raise ConfigError(f"link between {' and '.join(self.between)}: loss and reordering need its UDP side "
+                              "(udp = true): TCP retransmits what is lost (emulate that with stall_ms)")
+        self.impairments(udp=self.uses_udp)   # every value checked (ConfigError naming it)
+
+    @property
+    def uses_udp(self) -> bool:
+        """The link has a UDP side (best-effort traffic crosses it; loss and reordering apply there)."""
+        return self.udp if self.udp is not None else bool(any(self.loss) or any(self.reorder))
+
+    @property
+    def start_after(self) -> float:
+        """s after the link starts before its impairments apply."""
+        return self.after if self.after is not None else (UDP_AFTER if self.uses_udp else 0.0)
+
+    def impairments(self, udp: bool) -> tuple[Impairment, Impairment]:
+        """(forward, backward) of the link's TCP side (``udp`` False: no loss or reordering) or its UDP side."""
+        out = []
+        for i in range(2):
+            kw = {name: getattr(self, name)[i] for name in _PAIRS}
+            if not udp:
+                kw["loss"] = kw["reorder"] = 0.0
+            out.append(Impairment(**kw, after=self.start_after))
+        return out[0], out[1]
+
+
+#: LinkSpec's per-direction fields -> (the [[link]] key, SI units per unit of the key, the key's unit)
+_PAIRS = {"delay": ("delay_ms", 1e-3, "ms"), "jitter": ("jitter_ms", 1e-3, "ms"),
+          "loss": ("loss_percent", 1e-2, "%"), "reorder": ("reorder_percent", 1e-2, "%"),
+          "rate": ("rate_kbps", 1e3 / 8, "kbit/s"), "stall": ("stall_ms", 1e-3, "ms"),
+          "stall_every": ("stall_every_s", 1.0, "s")}
+
+
 @dataclass
 class LaunchFile:
     """A checked launch file."""
@@ -89,6 +179,7 @@ class LaunchFile:
     multicast_scouting: bool
     processes: list[ProcessSpec]
     keys: str | None = None   # a secure session's certificate folder ([security] keys)
+    links: list[LinkSpec] = field(default_factory=list)   # [[link]] tables
 
     @property
     def scheme(self) -> str:
@@ -123,15 +214,31 @@ class _Process(_Strict):
     optional: bool = False
 
 
+class _Link(_Strict):
+    between: list[str] = Field(min_length=2, max_length=2)
+    # a number (both directions) or [forward, backward]: checked by _link_pair, which names the key
+    delay_ms: object = 0.0
+    jitter_ms: object = 0.0
+    loss_percent: object = 0.0
+    reorder_percent: object = 0.0
+    rate_kbps: object = None
+    stall_ms: object = 0.0
+    stall_every_s: object = None
+    udp: bool | None = None
+    after_s: float | None = Field(None, ge=0.0)
+    seed: int = 0
+
+
 class _LaunchDoc(_Strict):
     session: _Session = _Session()
     zenoh: _Zenoh = _Zenoh()
     security: _Security = _Security()
     process: list[_Process] = Field(min_length=1)
+    link: list[_Link] = []
 
 
 #: the tables of a launch file and their schemas
-_SECTIONS = {"session": _Session, "zenoh": _Zenoh, "security": _Security, "process": _Process}
+_SECTIONS = {"session": _Session, "zenoh": _Zenoh, "security": _Security, "process": _Process, "link": _Link}
 
 
 def _keys_of(loc: tuple) -> list[str]:
@@ -144,8 +251,8 @@ def _where(loc: tuple) -> str:
     parts = []
     i = 0
     while i < len(loc):
-        if i + 1 < len(loc) and isinstance(loc[i + 1], int) and loc[i] == "process":
-            parts.append(f"[[process]] #{loc[i + 1] + 1}")
+        if i + 1 < len(loc) and isinstance(loc[i + 1], int) and loc[i] in ("process", "link"):
+            parts.append(f"[[{loc[i]}]] #{loc[i + 1] + 1}")
             i += 2
             continue
         if isinstance(loc[i], int):
@@ -180,6 +287,8 @@ def _message(path: Path, exc: ValidationError) -> str:
         text, where = "no [[process]] entries (each is a [[process]] table with a role and a command)", ""
     elif kind == "missing":
         text = "is required"
+    elif kind in ("too_short", "too_long") and loc[-1] == "between":
+        text = f"names two roles, e.g. [\"master\", \"slave\"] (the first reaches the second through the link), got {value!r}"
     elif kind == "too_short" and loc == ("process",):
         text = "no [[process]] entries"
         where = ""
@@ -264,8 +373,60 @@ def load_launch_file(path: str | Path) -> LaunchFile:
         raise ConfigError(f"{path}: each role may appear once; {', '.join(twice)} appear{'s' if len(twice) == 1 else ''} "
                           "more than once")
     check_endpoint(f"tcp/{checked.zenoh.host}:0", f"{path}: [zenoh] 'host'")
+    links = [_link_spec(link, f"{path}: [[link]] #{i + 1}") for i, link in enumerate(checked.link)]
+    for i in range(len(links)):
+        check_links(procs, links[:i + 1], keys, f"{path}: [[link]] #{i + 1}")
     return LaunchFile(str(path), checked.session.name, checked.zenoh.host, checked.zenoh.multicast_scouting, procs,
-                      keys)
+                      keys, links)
+
+
+def _link_pair(value: object, name: str, where: str) -> tuple:
+    """A [[link]] key's (forward, backward) SI values: a number, or a [forward, backward] pair."""
+    key, scale, unit = _PAIRS[name]
+    what = f"{where} '{key}'"
+    values = value if isinstance(value, list) else [value]
+    if not 1 <= len(values) <= 2:
+        raise ConfigError(f"{what}: a number (both directions) or [forward, backward], got {value!r}")
+    si = [check_value(v, name, what, scale, unit) for v in values]
+    return si[0], si[-1]
+
+
+def _link_spec(link: _Link, where: str) -> LinkSpec:
+    pairs = {name: _link_pair(getattr(link, key), name, where) for name, (key, _, _) in _PAIRS.items()}
+    try:
+        return LinkSpec(tuple(link.between), **pairs, udp=link.udp, after=link.after_s, seed=link.seed)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def check_links(procs: list[ProcessSpec], links: list[LinkSpec], keys: str | None, where: str) -> None:
+    """The last of ``links`` fits the processes and the links before it: both roles exist and differ, one link per
+    pair of roles, the second role listens, no UDP side in a secure session, and the two roles' commands leave
+    the Zenoh configuration to the launcher (it turns gossip off for them, so that they never learn each other's
+    real address and go round the link); ConfigError naming ``where`` otherwise."""
+    if not links:
+        return
+    spec = links[-1]
+    by_role = {p.role: p for p in procs}
+    a, b = spec.between
+    for role in (a, b):
+        if role not in by_role:
+            raise ConfigError(f"{where} 'between': no process has the role {role!r} (roles: {', '.join(by_role)})")
+    if a == b:
+        raise ConfigError(f"{where} 'between': a link joins two different roles, got {a!r} twice")
+    if any({a, b} == set(other.between) for other in links[:-1]):
+        raise ConfigError(f"{where} 'between': {a} and {b} already have a link (one link per pair of roles)")
+    if not by_role[b].listen:
+        raise ConfigError(f"{where} 'between': {b} has listen = \"\", so {a} cannot reach it through a link")
+    if keys and spec.uses_udp:
+        raise ConfigError(f"{where}: a secure session ([security] keys) cannot use a UDP link: Zenoh has no TLS over "
+                          "UDP (loss and reordering need one); use delay, jitter, rate and stalls over TCP, or run "
+                          "the session without keys")
+    for role in (a, b):
+        if any(w.split("=")[0] == "--zenoh-config" for w in by_role[role].command):
+            raise ConfigError(f"{where}: the {role} process is at one end of a link, and its command gives "
+                              "--zenoh-config: the launcher gives it a configuration of its own (gossip off, so "
+                              "that it cannot go round the link)")
 
 
 #: roles that cannot join a secure session: a replay publishes a recording as its master and slave
@@ -293,7 +454,17 @@ def secured(lf: LaunchFile, keys: str | Path | None) -> LaunchFile:
     if keys is None:
         return lf
     check_secure(lf.processes, str(keys), lf.path)
+    for i in range(len(lf.links)):
+        check_links(lf.processes, lf.links[:i + 1], str(keys), f"{lf.path}: link #{i + 1}")
     return dataclasses.replace(lf, keys=str(keys))
+
+
+def with_link(lf: LaunchFile, spec: LinkSpec) -> LaunchFile:
+    """``lf`` with one more impaired link (e.g. ``LinkSpec(between=("master", "slave"), delay=(d, d))``), checked
+    like a file's ``[[link]]`` table."""
+    links = [*lf.links, spec]
+    check_links(lf.processes, links, lf.keys, f"{lf.path}: link between {' and '.join(spec.between)}")
+    return dataclasses.replace(lf, links=links)
 
 
 def with_observers(lf: LaunchFile, view: bool, record: str | None, foxglove: int | None = None,

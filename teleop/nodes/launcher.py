@@ -12,6 +12,14 @@ rest while its master still streams; then SIGINT, SIGTERM and SIGKILL) when one 
 SIGTERM or SIGHUP; and each process ends by itself (SIGTERM from the kernel)
 when the supervisor dies, even by SIGKILL (:mod:`teleop.nodes.supervised`).
 
+A launch file's ``[[link]]`` (:class:`~teleop.nodes.launch_file.LinkSpec`)
+puts an impaired link between two roles: one more process, ``palpate link``
+(role "link"; with a UDP side a second, "link-udp"), starts first and stops
+last; the first role connects to the link instead of the second, the second
+does not connect to the first, both run with gossip off (so neither learns
+the other's address from a third peer), and the other processes keep the
+full mesh (docs/network.md).
+
 Shutdown: each process runs in a process group of its own (a terminal's
 Ctrl-C reaches the supervisor only, which then stops the processes
 together); the signals go to the whole group, so a process's children (the
@@ -41,14 +49,17 @@ from pathlib import Path
 from device.errors import ConfigError
 from teleop.nodes.launch_file import (  # noqa: F401  (the launcher's public names, re-exported)
     LaunchFile,
+    LinkSpec,
     ProcessSpec,
     find_launch_file,
     launch_dir,
     load_launch_file,
     secured,
+    with_link,
     with_observers,
 )
 from teleop.nodes.supervised import SUPERVISOR_ENV
+from teleop.transport.link import link_arguments
 from teleop.transport.session import free_port
 
 #: a launch file's role -> the certificate it presents by default (otherwise the role's own)
@@ -57,6 +68,18 @@ CERTIFICATE = {"foxglove": "bridge", "ros2": "bridge"}
 STOP_LAST = ("master",)
 #: the supervisor's signals that stop the session
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+#: the Zenoh configuration of the two roles at the ends of a link: gossip off, so that neither learns the other's
+#: real locators from a third peer and dials round the link (the launch file's full mesh needs no gossip)
+LINK_ZENOH_CONFIG = {"scouting": {"gossip": {"enabled": False}}}
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port that is free now on ``host``."""
+    import socket
+
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
 class Supervisor:
@@ -91,10 +114,61 @@ class Supervisor:
         self._eps = eps
         return eps
 
-    def commands(self) -> dict[str, list[str]]:
+    def _reachable(self, ep: str) -> str:
+        """``ep`` with a wildcard host (0.0.0.0) replaced by the file's host, for connecting to it."""
+        scheme, _, address = ep.partition("/")
+        return f"{scheme}/{self.lf.host}{address[7:]}" if address.startswith("0.0.0.0:") else ep
+
+    def links(self) -> list[dict]:
+        """The link processes (ports chosen once per supervisor): for each ``[[link]]`` a TCP one (role "link",
+        then "link-2", ...) and, with a UDP side, a UDP one ("link-udp", ...).
+
+        Each is a dict: ``role``, ``between`` (first, second), ``scheme``, ``listen`` (the link's endpoint),
+        ``to`` (the second role's), ``connect`` (what the first role connects to instead of the second),
+        ``forward`` and ``backward`` (:class:`~teleop.transport.link.Impairment`), ``seed`` and ``stats`` (its
+        statistics file).  With a UDP side, the second role also listens on the UDP link's ``to``.
+        """
+        if getattr(self, "_links", None) is not None:
+            return self._links
         eps = self.endpoints()
+        host = self.lf.host
+        out = []
+        for i, spec in enumerate(self.lf.links):
+            first, second = spec.between
+            name = "link" if i == 0 else f"link-{i + 1}"
+            port = free_port(host)
+            fwd, bwd = spec.impairments(udp=False)
+            out.append({"role": name, "between": (first, second), "scheme": "tcp", "listen": f"tcp/{host}:{port}",
+                        "to": "tcp/" + self._reachable(eps[second]).partition("/")[2],
+                        "connect": f"{self.lf.scheme}/{host}:{port}", "forward": fwd, "backward": bwd,
+                        "seed": spec.seed, "stats": str(self.run_dir / f"{name}.json")})
+            if spec.uses_udp:
+                port, target = free_udp_port(host), free_udp_port(host)
+                fwd, bwd = spec.impairments(udp=True)
+                out.append({"role": f"{name}-udp", "between": (first, second), "scheme": "udp",
+                            "listen": f"udp/{host}:{port}", "to": f"udp/{host}:{target}",
+                            "connect": f"udp/{host}:{port}", "forward": fwd, "backward": bwd, "seed": spec.seed + 1,
+                            "stats": str(self.run_dir / f"{name}-udp.json")})
+        self._links = out
+        return out
+
+    @property
+    def link_zenoh_config(self) -> Path:
+        """The Zenoh configuration file of the roles at the ends of a link (:data:`LINK_ZENOH_CONFIG`), written
+        by :meth:`start`."""
+        return (self.run_dir / "zenoh-link-ends.json5").resolve()
+
+    def commands(self) -> dict[str, list[str]]:
+        """Each process's command line, the link processes first (role -> argument list)."""
+        eps = self.endpoints()
+        links = self.links()
+        ends = {role for link in links for role in link["between"]}
         subst = {"seed": str(self.seed), "run_dir": str(self.run_dir), "session": self.session}
         out = {}
+        for link in links:   # not Zenoh peers: no session, no endpoints of their own
+            out[link["role"]] = [sys.executable, "-m", "teleop.cli", "link", "--listen", link["listen"], "--to",
+                                 link["to"], *link_arguments(link["forward"], link["backward"]), "--seed",
+                                 str(link["seed"]), "--stats", link["stats"], *self.extra.get(link["role"], [])]
         for p in self.lf.processes:
             cmd = [c.format(**subst) for c in p.command]
             args = [sys.executable, "-m", "teleop.cli", *cmd, "--session", self.session]
@@ -102,21 +176,30 @@ class Supervisor:
                 args += ["--keys", str(Path(self.lf.keys).resolve())]
             if p.role in eps:
                 args += ["--listen", eps[p.role]]
+            for link in links:   # the second role of a link with a UDP side listens on UDP too
+                if link["scheme"] == "udp" and link["between"][1] == p.role:
+                    args += ["--listen", link["to"]]
             for role, ep in eps.items():
-                if role != p.role:
-                    scheme, _, address = ep.partition("/")
-                    args += ["--connect", f"{scheme}/{self.lf.host}{address[7:]}" if address.startswith("0.0.0.0:")
-                             else ep]
+                if role == p.role:
+                    continue
+                through = [link["connect"] for link in links if link["between"] == (p.role, role)]
+                if through:          # the first role reaches the second through the link only
+                    for via in through:
+                        args += ["--connect", via]
+                elif not any(link["between"] == (role, p.role) for link in links):   # the second: no bypass
+                    args += ["--connect", self._reachable(ep)]
             for ep in p.connect:
                 args += ["--connect", ep]
             if self.lf.multicast_scouting:
                 args.append("--multicast-scouting")
+            if p.role in ends:
+                args += ["--zenoh-config", str(self.link_zenoh_config)]
             args += self.extra.get(p.role, [])
             out[p.role] = args
         return out
 
     def _pump(self, role: str, pipe) -> None:
-        width = max(len(p.role) for p in self.lf.processes)
+        width = max(len(r) for r in [*(p.role for p in self.lf.processes), *(link["role"] for link in self.links())])
         for line in iter(pipe.readline, ""):
             with self._lock:
                 self.stream.write(f"[{role:>{width}}] {line}")
@@ -169,10 +252,16 @@ class Supervisor:
         and each role's listen endpoint, for a client that joins the session from outside."""
         doc = {"session": self.session, "secure": bool(self.lf.keys),
                "keys": str(Path(self.lf.keys).resolve()) if self.lf.keys else None,
-               "endpoints": self.endpoints()}
+               "endpoints": self.endpoints(),
+               "links": [{"role": link["role"], "between": list(link["between"]), "listen": link["listen"],
+                          "to": link["to"], "impairments": {"forward": link["forward"].describe(),
+                                                            "backward": link["backward"].describe()},
+                          "stats": link["stats"]} for link in self.links()]}
         self.run_dir.mkdir(parents=True, exist_ok=True)
         path = self.run_dir / "endpoints.json"
         path.write_text(json.dumps(doc, indent=2) + "\n")
+        if self.links():
+            self.link_zenoh_config.write_text(json.dumps(LINK_ZENOH_CONFIG, indent=2) + "\n")
         return path
 
     # ------------------------------------------------------------ processes
@@ -205,18 +294,39 @@ class Supervisor:
             return True
         return True
 
+    def _escalate(self, procs: list[subprocess.Popen], grace: float) -> None:
+        """SIGINT, then SIGTERM, then SIGKILL to the process groups of ``procs`` that are alive, until each has gone
+        (``grace`` s after SIGINT, 2 s after each of the others)."""
+        for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+            alive = [p for p in procs if self._group_alive(p)]
+            if not alive:
+                break
+            for p in alive:
+                try:
+                    os.killpg(p.pid, sig)
+                except (ProcessLookupError, PermissionError):
+                    pass
+            t_end = time.monotonic() + wait
+            while time.monotonic() < t_end and any(self._group_alive(p) for p in alive):
+                time.sleep(0.05)
+
     def stop(self, grace: float = 4.0) -> None:
-        """Everyone but the master first (SIGINT; up to 2 s for the slave: its loop ends, torques zeroed, drives
-        disabled), then everyone: SIGINT, then SIGTERM, then SIGKILL (whole process groups, until each has gone).
+        """Everyone but the master and the links first (SIGINT; up to 2 s for the slave: its loop ends, torques
+        zeroed, drives disabled), then everyone but the links: SIGINT, then SIGTERM, then SIGKILL (whole process
+        groups, until each has gone); then the links the same way.
 
         The master stops last so that the slave never sees its master go
         silent while it still drives the arm; the operator stops with the
-        slave (so it does not take the slave's leaving for a failure).  Takes
-        at most ``grace`` + 6 s (+ 1 s for the output threads); idempotent.
+        slave (so it does not take the slave's leaving for a failure); the
+        links carry the master's stream until it has stopped.  Takes at most
+        ``grace`` + 6 s, + 6 s with links (+ 1 s for the output threads);
+        idempotent.
         """
         self._stopping = True
+        link_roles = {link["role"] for link in self.links()}
         try:
-            first = {r: p for r, p in self.procs.items() if r not in STOP_LAST and self._group_alive(p)}
+            first = {r: p for r, p in self.procs.items()
+                     if r not in STOP_LAST and r not in link_roles and self._group_alive(p)}
             for p in first.values():
                 try:
                     os.killpg(p.pid, signal.SIGINT)
@@ -226,18 +336,8 @@ class Supervisor:
             t_end = time.monotonic() + 2.0
             while time.monotonic() < t_end and any(self._group_alive(p) for p in slaves):
                 time.sleep(0.02)
-            for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
-                alive = [p for p in self.procs.values() if self._group_alive(p)]
-                if not alive:
-                    break
-                for p in alive:
-                    try:
-                        os.killpg(p.pid, sig)
-                    except (ProcessLookupError, PermissionError):
-                        pass
-                t_end = time.monotonic() + wait
-                while time.monotonic() < t_end and any(self._group_alive(p) for p in alive):
-                    time.sleep(0.05)
+            self._escalate([p for r, p in self.procs.items() if r not in link_roles], grace)
+            self._escalate([p for r, p in self.procs.items() if r in link_roles], 2.0)
             for t in self._threads:
                 t.join(timeout=1.0)
         finally:

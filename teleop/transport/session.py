@@ -113,9 +113,18 @@ class ZenohOptions:
                 conf.insert_json5("listen/endpoints", "[]")
             # peers learn of each other only from the launch file's endpoints (each enforces its own rules)
             conf.insert_json5("scouting/gossip/enabled", "false")
+        if self.multilink:
+            conf.insert_json5("transport/unicast/max_links", "2")
         for k, v in self.extra.items():
             conf.insert_json5(k, json.dumps(v))
         return conf
+
+    @property
+    def multilink(self) -> bool:
+        """Both a TCP (or TLS) and a UDP endpoint (listen or connect): the session then allows two links per peer
+        (Zenoh multilink: reliable traffic over TCP, best-effort over UDP; docs/network.md)."""
+        schemes = {ep.partition("/")[0] for ep in (*self.listen, *self.connect)}
+        return "udp" in schemes and bool(schemes & {"tcp", "tls"})
 
 
 #: Zenoh's own log in a secure session (``RUST_LOG`` replaces it): errors, and the TLS links refused (a peer
