@@ -328,11 +328,12 @@ def test_settings_are_checked_with_the_option_named():
 
     with pytest.raises(ConfigError, match="--force-limit"):
         SlaveConfig(force_limit=3.4)
-    with pytest.raises(ConfigError, match="--watchdog-ms"):
-        SlaveConfig(watchdog_timeout=0.017)
+    with pytest.raises(ConfigError, match=r"--watchdog-ms\) = 501 ms is outside \[1, 500\] ms"):
+        SlaveConfig(watchdog_timeout=0.501)
     with pytest.raises(ConfigError, match="--observer"):
         SlaveConfig(observer="psychic")
-    assert SlaveConfig(watchdog_timeout=0.016).watchdog_timeout == 0.016
+    assert SlaveConfig().watchdog_timeout == 0.014                       # the default acts within 20 ms
+    assert SlaveConfig(watchdog_timeout=0.034).watchdog_timeout == 0.034   # a network with ±10 ms of jitter
 
 
 class FakeQuery:

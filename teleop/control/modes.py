@@ -103,9 +103,10 @@ class SlaveConfig(Settings):
                                  bounds=(0.0, OMNI_FORCE_LIMIT), open_low=True)
     resync_speed: float = setting(0.02, "speed of the re-sync ramp", unit="m/s", bounds=(0.0, None), open_low=True,
                                   cli_hidden=True)
-    watchdog_timeout: float = setting(0.014, "master silence that triggers safe-hold (with the 2 ms confirmation and up "
-                                      "to two periods, within 20 ms)", unit="ms", scale=1e-3, bounds=(1e-3, 0.016),
-                                      cli="--watchdog-ms")
+    watchdog_timeout: float = setting(0.014, "master silence that triggers safe-hold: the default 14 ms acts within 20 ms "
+                                      "(+ 2 ms confirmation + up to two periods); over a network whose jitter spreads "
+                                      "the samples by up to J ms, give at least 14 + 2 J (docs/network.md)", unit="ms",
+                                      scale=1e-3, bounds=(1e-3, 0.5), cli="--watchdog-ms")
     passivity: bool = setting(True, "time-domain passivity control of the delayed channel (docs/passivity.md); "
                               "off: the energies are still observed and reported", cli="--passivity")
     max_gap: int = setting(20, "master samples lost at once that trigger safe-hold", bounds=(0, None), cli_hidden=True)

@@ -67,7 +67,7 @@ class MasterConfig(Settings):
     dt: float = setting(1e-3, "control period (set from --rate)", unit="s", bounds=(2e-4, 1e-2), cli_hidden=True)
     force_gain: float = setting(1.0, "k_f: reflected force per estimated force", bounds=(0.0, 5.0))
     fade: tuple[float, float] = setting((0.005, 0.015), "estimate age where the force fade starts and reaches zero",
-                                        unit="ms", scale=1e-3, bounds=(0.0, 0.020), cli="--fade-ms", metavar=("START", "END"))
+                                        unit="ms", scale=1e-3, bounds=(0.0, 0.5), cli="--fade-ms", metavar=("START", "END"))
     force_limit: float = setting(OMNI_FORCE_LIMIT, "largest force reflected to the hand", unit="N",
                                  bounds=(0.0, OMNI_FORCE_LIMIT), open_low=True, cli_hidden=True)
     model: str = setting("rigid", "the master's dynamic model (gravity compensation)", choices=("rigid", "paper"),
@@ -149,7 +149,10 @@ class Master:
         # every sample carries this master's source id, its Zenoh session id (ASCII), as the sample's attachment:
         # the slave follows one master and refuses another's samples (docs/protocol.md, "Source id")
         self.source_id = str(s.zid())
-        self.pub = P.Outbox(s.declare_publisher(k.master_state, congestion_control=zenoh.CongestionControl.DROP),
+        # best effort: a 1 kHz stream where only the newest sample matters; on a session with a UDP link beside the
+        # TCP one (a lossy network, docs/network.md) Zenoh sends it over UDP, never retransmitted
+        self.pub = P.Outbox(s.declare_publisher(k.master_state, congestion_control=zenoh.CongestionControl.DROP,
+                                                reliability=zenoh.Reliability.BEST_EFFORT),
                             P.MsgType.MASTER_STATE, attachment=zenoh.ZBytes(self.source_id.encode("ascii")))
         self._token = s.liveliness().declare_token(k.alive("master"))
 

@@ -158,12 +158,14 @@ class Slave:
         # samples, which the inbox counts as lost (sequence gaps)
         self.master_source = s.declare_subscriber(k.master_state, zenoh.handlers.RingChannel(MASTER_RING))
         self._subs = [self.master_source]
-        drop = zenoh.CongestionControl.DROP
-        self.pub_state = P.Outbox(s.declare_publisher(k.slave_state, congestion_control=drop), P.MsgType.SLAVE_STATE)
-        self.pub_est = P.Outbox(s.declare_publisher(k.estimate, congestion_control=drop), P.MsgType.ESTIMATE)
+        # the 1 kHz streams best effort (only the newest sample matters; over a session's UDP link, beside the TCP
+        # one, Zenoh sends them there, never retransmitted: docs/network.md); status, events and replies reliable
+        stream = {"congestion_control": zenoh.CongestionControl.DROP, "reliability": zenoh.Reliability.BEST_EFFORT}
+        self.pub_state = P.Outbox(s.declare_publisher(k.slave_state, **stream), P.MsgType.SLAVE_STATE)
+        self.pub_est = P.Outbox(s.declare_publisher(k.estimate, **stream), P.MsgType.ESTIMATE)
         self.pub_status = P.Outbox(s.declare_publisher(k.status), P.MsgType.STATUS)
         self.pub_events = s.declare_publisher(k.events)
-        self.pub_truth = P.Outbox(s.declare_publisher(k.truth, congestion_control=drop), P.MsgType.TRUTH) if self.sim else None
+        self.pub_truth = P.Outbox(s.declare_publisher(k.truth, **stream), P.MsgType.TRUTH) if self.sim else None
         # queries are served by a thread of ours below the loop's priority, not by callbacks on Zenoh's threads
         self.queries = QueryService(s, name="slave-queries")
         self.queries.declare(k.identify, self._on_identify)
