@@ -19,7 +19,7 @@ from teleop.control.passivity import (
 )
 
 DT = 1e-3
-EXACT = PassivityConfig(alpha_max=math.inf, beta_max=math.inf, jump_limit=0.0)   # no caps: exactly passive
+EXACT = PassivityConfig(jump_limit=0.0)   # no jump limit: exactly passive
 
 
 def vec(rng, scale):
@@ -34,17 +34,28 @@ def test_power_splits_into_energy_in_and_out():
 
 def test_each_controller_dissipates_exactly_the_deficit():
     rng = np.random.default_rng(0)
-    for _ in range(500):
+    n_exact = n_capped = 0
+    for _ in range(2000):
         f, v = vec(rng, 1.0), vec(rng, 0.1)
-        w = -abs(float(rng.normal(0.0, 1e-3)))       # a deficit with this period's output counted, J
-        g, alpha = impedance_pc(f, v, w, DT, math.inf)
-        assert alpha > 0 and dot(g, v) * DT == pytest.approx(dot(f, v) * DT + w, abs=1e-15)   # dt P' = dt P + W
-        u, beta = admittance_pc(v, f, w, DT, math.inf)
-        assert beta > 0 and dot(f, u) * DT == pytest.approx(dot(f, v) * DT + w, abs=1e-15)
-        # capped: never more than the cap, and the direction of the correction is −v (−F)
-        g, alpha = impedance_pc(f, v, w, DT, 2.0)
-        assert alpha <= 2.0 and np.allclose(np.subtract(g, f), -alpha * np.array(v))
-    assert impedance_pc((1.0, 0, 0), (0.1, 0, 0), 0.5, DT, math.inf) == ((1.0, 0.0, 0.0), 0.0)   # W ≥ 0: no action
+        p = dot(f, v)
+        if p <= 0:   # nothing leaves the port this period: nothing to do, whatever the deficit
+            assert impedance_pc(f, v, -1.0, DT) == (f, 0.0) and admittance_pc(v, f, -1.0, DT) == (v, 0.0)
+            continue
+        w0 = float(rng.uniform(-1e-4, 1e-4))               # the observer before this period, J
+        w = w0 - p * DT                                    # with this period's output counted
+        g, alpha = impedance_pc(f, v, w, DT)
+        u, beta = admittance_pc(v, f, w, DT)
+        assert np.allclose(np.subtract(g, f), -alpha * np.array(v)) and np.allclose(np.subtract(u, v), -beta * np.array(f))
+        if w >= 0:
+            assert alpha == beta == 0
+        elif w0 >= 0:   # not negative to begin with: exact, dt P' = W₀ (the deficit dissipated, no more)
+            n_exact += 1
+            assert dot(g, v) * DT == pytest.approx(p * DT + w, abs=1e-15) and dot(f, u) * DT == pytest.approx(p * DT + w, abs=1e-15)
+        else:           # already in deficit: capped where the power leaving reaches zero, never reversed
+            n_capped += 1
+            assert dot(g, v) == pytest.approx(0.0, abs=1e-12) and dot(f, u) == pytest.approx(0.0, abs=1e-12)
+        assert dot(g, g) <= dot(f, f) + 1e-12          # the damper never adds force beyond the reflected one
+    assert n_exact > 100 and n_capped > 100
 
 
 def test_the_master_port_stays_passive_against_any_remote_energy_when_uncapped():
@@ -100,18 +111,27 @@ def test_drift_compensation_brings_the_command_back_to_the_master_in_free_motion
 
 
 def test_the_master_controller_force_changes_by_at_most_the_jump_limit_per_period():
-    cfg = PassivityConfig(jump_limit=0.02)
+    cfg = PassivityConfig(jump_limit=0.02, jump_tolerance=5e-3)
     port = MasterPassivity(cfg, DT)
     rng = np.random.default_rng(3)
     f = (0.0, 0.0, 2.0)
     prev = np.zeros(3)
-    for _ in range(2000):
-        v = vec(rng, 0.05)
+    limited = 0
+    vel = np.array([0.0, 0.0, 0.01])
+    for _ in range(4000):
+        vel = 0.99 * vel + 0.01 * np.array([0.0, 0.0, 0.01]) + rng.normal(0.0, 5e-4, 3)   # a hand yielding, smooth
+        v = tuple(vel.tolist())
         out = np.array(port.step(f, v, lambda x: x))
         pc = out - np.array(f)
-        assert np.linalg.norm(pc - prev) <= 0.02 + 1e-12 or np.linalg.norm(pc) == 0.0
+        step = np.linalg.norm(pc - prev)
+        if step > 0.02 + 1e-12:   # a bigger step only when the deficit would pass the tolerance
+            assert port.w >= -5e-3 - 1e-9
+        else:
+            limited += 1
         assert dot(tuple(pc), v) <= 1e-12                        # it only ever damps
+        assert port.w_min >= -5e-3 - 2.1 * 0.02 * 0.05 * DT      # W ≥ −tolerance (to one period's worth)
         prev = pc
+    assert limited > 3000 and port.active > 1000
 
 
 def test_the_newest_energy_is_kept_and_non_finite_inputs_never_reach_the_books():
@@ -138,6 +158,29 @@ def test_with_the_controller_off_the_books_still_run_and_nothing_changes():
     slave.step((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
     assert slave.step((0.0, 0.0, 1e-4), (0.0, 0.0, 1.0)) == (0.0, 0.0, 1e-4)
     assert slave.e_out == pytest.approx(0.1 * DT)
+
+
+def test_energy_exchanged_while_the_slave_does_not_follow_is_not_the_networks():
+    """The slave palpating: the reflected force works on the hand (W falls), but the loop through the channel is
+    open, so the controller does not act, that deficit is not counted as created, and W restarts at 0."""
+    for enabled in (True, False):
+        port = MasterPassivity(PassivityConfig(enabled=enabled), DT)
+        f, v = (0.0, 0.0, 1.5), (0.0, 0.0, 0.01)                 # the hand yields to a 1.5 N palpation force
+        for _ in range(500):
+            assert port.step(f, v, lambda x: x, closed=False) == f
+        assert port.w == pytest.approx(-1.5 * 0.01 * 0.5) and port.active == 0
+        port.step((0.0, 0.0, 0.0), v, lambda x: x, closed=True)   # following again
+        assert port.w == pytest.approx(0.0, abs=1e-15) and port.w_min == 0.0
+        for _ in range(100):                                      # closed, with no energy from the slave
+            port.step(f, v, lambda x: x, closed=True)
+        s = port.summary()
+        if enabled:
+            assert s["network_created_J"] <= 1e-3 + 1e-9 and s["min_observed_energy_J"] >= -1e-3 - 1e-9
+        else:
+            assert s["network_created_J"] == pytest.approx(1.5 * 0.01 * 0.1) and port.w_min == pytest.approx(-1.5e-3)
+        port.step(f, v, lambda x: x, closed=False)                # opens again: the stretch's deficit is kept
+        assert port.summary()["network_created_J"] == pytest.approx(s["network_created_J"])
+        assert port.open_periods == 501
 
 
 # ---------------------------------------------------------------- a delayed 1-DOF loop

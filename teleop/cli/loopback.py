@@ -27,6 +27,19 @@ def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
                    help="keep the session's files here: each process's statistics, endpoints.json (the session's "
                         "name and each role's listen endpoint, written at the start), keys/ with --secure "
                         "(default: a temporary folder, removed at the end)")
+    g = p.add_argument_group("network", "a link between master and slave (palpate link, docs/network.md): the master "
+                                        "reaches the slave only through it")
+    g.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
+                   help="one-way delay each way (the round trip is about twice this, plus a period or two)")
+    g.add_argument("--jitter-ms", type=float, default=0.0, metavar="MS",
+                   help="each chunk's delay varies uniformly by ± MS (TCP keeps the order, so the samples bunch); the "
+                        "watchdog and the force fade are lengthened by 2 × MS so that jitter never trips them")
+    g.add_argument("--loss", type=float, default=0.0, metavar="PERCENT",
+                   help="lose PERCENT of the 1 kHz stream samples each way (they cross a UDP link beside the TCP one; "
+                        "over UDP Zenoh also drops what jitter reorders); impairments start 5 s in")
+    p.add_argument("--no-passivity", dest="passivity", action="store_false",
+                   help="turn the passivity controllers of master and slave off (the energies are still observed and "
+                        "reported; docs/passivity.md)")
     p.add_argument("--secure", action="store_true",
                    help="mutual TLS on every link and the session's access rules (docs/security.md), with fresh "
                         "certificates in RUN_DIR/keys (palpate keys layout) that outside clients may use to join")
@@ -36,7 +49,9 @@ def run_loopback(args: argparse.Namespace) -> int:
     # --duration is checked by loopback(), before any process starts
     check_commands(load_launch_file(args.launch_file))
     report = loopback(args.duration, args.report, args.seed, args.view, args.record, args.launch_file,
-                      foxglove=args.foxglove, ros2=args.ros2, run_dir=args.run_dir, secure=args.secure)
+                      foxglove=args.foxglove, ros2=args.ros2, run_dir=args.run_dir, secure=args.secure,
+                      delay=args.delay_ms * 1e-3, jitter=args.jitter_ms * 1e-3, loss=args.loss / 100,
+                      passivity=args.passivity)
     print_summary(report)
     if args.report:
         print(f"report written to {args.report}")

@@ -235,6 +235,11 @@ class ModeMachine:
         self._followed = True                      # TELEOP: p_d through the slave port's passivity controller
         return self.track(q, est, self.passivity.step(target, est.f.tolist()))
 
+    @property
+    def following(self) -> bool:
+        """The last period's command followed the master (TELEOP): the loop through the channel was closed."""
+        return self._followed
+
     def target(self, q_master) -> tuple[float, float, float]:
         """The slave's setpoint for master joint positions q_m (rad): offset + scale · p(q_m), or p(q_m), m."""
         p = self.model.kinematics.fk_floats(q_master)

@@ -23,13 +23,20 @@ controller dissipates exactly the deficit:
 * slave (admittance causality: force in, motion out) — a series resistor on
   the commanded velocity, ``v' = v − β F``, ``β = −W / (dt |F|²)``.
 
-Refinements (each can be turned off): the damping and the resistance are
-capped (``alpha_max``, ``beta_max``) and the master's damping force may
-change by at most ``jump_limit`` per period, so the controller never kicks
-the operator's hand (energy not dissipated in one period stays a deficit and
-is dissipated in the next ones); the slave spends energy *surplus* on
-bringing its command back to the master's position (drift compensation), so
-the position drift the resistor causes does not accumulate.
+Each is capped where it would reverse its port's power: the damper at most
+cancels the reflected force's component along the hand's motion (α ≤
+F·v/|v|²), the resistor at most stops the command's motion into the force
+(β ≤ F·v/|F|²).  While the observer is not negative to begin with, the cap
+is never reached, so it costs no exactness and no damping force beyond the
+reflected force itself is ever applied.
+
+Refinements: the master's controller force may change by at most
+``jump_limit`` per period, so it does not kick the operator's hand, as long
+as the deficit this leaves stays within ``jump_tolerance`` (beyond it the
+exact controller acts: W ≥ −jump_tolerance always); the slave spends energy
+*surplus* on bringing its command back to the master's position (drift
+compensation), so the position drift the resistor causes does not
+accumulate.
 
 Units: the *channel's* units.  The master's port power is divided by the
 force gain k_f and the slave's by the motion scale s, so a channel with
@@ -58,27 +65,31 @@ def dot(a, b) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def impedance_pc(f, v, w: float, dt: float, alpha_max: float) -> tuple[tuple[float, float, float], float]:
-    """The master's passivity controller: (F − α v, α) with α = min(−W/(dt|v|²), alpha_max), or (F, 0) if W ≥ 0.
+def impedance_pc(f, v, w: float, dt: float) -> tuple[tuple[float, float, float], float]:
+    """The master's passivity controller: (F − α v, α) with α = min(−W/(dt|v|²), F·v/|v|²), or (F, 0) if W ≥ 0.
 
-    ``w`` is the observer's value with this period's output counted (J); F in N, v in m/s.
+    ``w`` is the observer's value with this period's output counted (J); F in N, v in m/s.  The cap: the
+    damper at most cancels F's component along v (the power leaving goes to zero, never below).
     """
     v2 = dot(v, v)
-    if w >= 0.0 or v2 < EPS_SQ:
+    p = dot(f, v)
+    if w >= 0.0 or v2 < EPS_SQ or p <= 0.0:
         return (f[0], f[1], f[2]), 0.0
-    alpha = min(-w / (dt * v2), alpha_max)                       # α = −W / (dt |v|²)
+    alpha = min(-w / (dt * v2), p / v2)                          # α = −W / (dt |v|²), ≤ F·v / |v|²
     return (f[0] - alpha * v[0], f[1] - alpha * v[1], f[2] - alpha * v[2]), alpha   # F' = F − α v
 
 
-def admittance_pc(v, f, w: float, dt: float, beta_max: float) -> tuple[tuple[float, float, float], float]:
-    """The slave's passivity controller: (v − β F, β) with β = min(−W/(dt|F|²), beta_max), or (v, 0) if W ≥ 0.
+def admittance_pc(v, f, w: float, dt: float) -> tuple[tuple[float, float, float], float]:
+    """The slave's passivity controller: (v − β F, β) with β = min(−W/(dt|F|²), F·v/|F|²), or (v, 0) if W ≥ 0.
 
-    ``w`` is the observer's value with this period's output counted (J); v in m/s, F in N.
+    ``w`` is the observer's value with this period's output counted (J); v in m/s, F in N.  The cap: the
+    resistor at most stops the motion's component along F (the power leaving goes to zero, never below).
     """
     f2 = dot(f, f)
-    if w >= 0.0 or f2 < EPS_SQ:
+    p = dot(f, v)
+    if w >= 0.0 or f2 < EPS_SQ or p <= 0.0:
         return (v[0], v[1], v[2]), 0.0
-    beta = min(-w / (dt * f2), beta_max)                         # β = −W / (dt |F|²)
+    beta = min(-w / (dt * f2), p / f2)                           # β = −W / (dt |F|²), ≤ F·v / |F|²
     return (v[0] - beta * f[0], v[1] - beta * f[1], v[2] - beta * f[2]), beta        # v' = v − β F
 
 
@@ -89,18 +100,16 @@ class PassivityConfig:
     Attributes
     ----------
     enabled : run the controllers (the observers always run and are reported)
-    alpha_max : largest damping the master's controller adds, N·s/m
     jump_limit : largest change of the master controller's force per period, N (0: no limit)
-    beta_max : largest series resistance of the slave's controller, (m/s)/N
+    jump_tolerance : the deficit the jump limit may leave, J (beyond it the exact controller acts)
     drift_time : the slave's drift compensation returns the command to the master's position with this time
         constant when energy allows, s (0: no drift compensation)
     drift_speed : the drift compensation's largest speed, m/s
     """
 
     enabled: bool = True
-    alpha_max: float = 10.0
     jump_limit: float = 0.02
-    beta_max: float = 1.0
+    jump_tolerance: float = 1e-3
     drift_time: float = 0.2
     drift_speed: float = 0.02
 
@@ -113,8 +122,11 @@ class PortBooks:
     e_in, e_out : energy that entered / left the channel at this port, J (channel units)
     dissipated : energy this port's controller dissipated, J
     remote_in : the newest (largest) energy-in received from the other port, J
-    w_min : the smallest observed energy W = remote_in − e_out − forgotten so far, J (after the controller acted)
-    forgotten : credit given up by :meth:`forget`, J
+    w_min : the smallest observed energy W = remote_in − e_out − forgotten while the loop was closed, J (after
+        the controller acted)
+    created : the energy the network created, J: the deficits (−W < 0) the observer saw at the end of each
+        stretch of closed loop, summed (with the controller on, at most its tolerance each)
+    forgotten : the observed energy set aside by :meth:`restart` (credit, or a deficit), J
     active : periods in which the controller acted
     periods : periods booked
     """
@@ -124,6 +136,8 @@ class PortBooks:
         self.remote_in = 0.0
         self.forgotten = 0.0
         self.w_min = 0.0
+        self.created = 0.0
+        self.closed = True      # the loop through the channel is closed (the slave follows the master)
         self.active = 0
         self.periods = 0
         self.nonfinite = 0      # periods whose inputs were not finite (not booked; the port carried nothing)
@@ -136,14 +150,15 @@ class PortBooks:
         if remote > self.remote_in:
             self.remote_in = remote
 
-    def book(self, p: float, dt: float) -> float:
-        """Account one period of port power ``p`` (W, after the controller); returns the observed W (J)."""
+    def book(self, p: float, dt: float, closed: bool = True) -> float:
+        """Account one period of port power ``p`` (W, after the controller); returns the observed W (J).
+        ``closed``: the loop through the channel is closed (only then does W count in :attr:`w_min`)."""
         de_in, de_out = split_power(p, dt)
         self.e_in += de_in
         self.e_out += de_out
         self.periods += 1
         w = self.remote_in - self.e_out - self.forgotten              # W = E_in_remote − E_out
-        if w < self.w_min:
+        if closed and w < self.w_min:
             self.w_min = w
         return w
 
@@ -152,11 +167,19 @@ class PortBooks:
         """The observed energy now, J."""
         return self.remote_in - self.e_out - self.forgotten
 
-    def forget(self) -> None:
-        """Give up the credit (W > 0) stored so far: energy that entered at the other port while this one was
-        not following it must not be released later in one burst."""
-        if self.w > 0.0:
-            self.forgotten += self.w
+    def restart(self) -> None:
+        """The loop through the channel closes again: the observer starts from W = 0.  The energy exchanged
+        while it was open (the slave palpating or holding) was not the channel's: a credit from then must not
+        be released later in one burst, and a deficit from then is not the network's."""
+        self.forgotten += self.w
+        self.closed = True
+
+    def open_loop(self) -> None:
+        """The loop through the channel opens (the slave stops following): the deficit observed now is energy
+        the network created during the stretch of closed loop that ends."""
+        if self.closed:
+            self.created += max(0.0, -self.w)
+        self.closed = False
 
     def energies(self) -> tuple[float, float, float]:
         """(in, out, dissipated), J: the ``energy`` block the stream messages carry."""
@@ -164,7 +187,8 @@ class PortBooks:
 
     def summary(self) -> dict:
         return {"energy_in_J": self.e_in, "energy_out_J": self.e_out, "dissipated_J": self.dissipated,
-                "remote_energy_in_J": self.remote_in, "forgotten_credit_J": self.forgotten, "observed_energy_J": self.w,
+                "remote_energy_in_J": self.remote_in, "set_aside_J": self.forgotten, "observed_energy_J": self.w,
+                "network_created_J": self.created + (max(0.0, -self.w) if self.closed else 0.0),
                 "min_observed_energy_J": self.w_min, "active_fraction": self.active / self.periods if self.periods else 0.0,
                 "periods": self.periods, "nonfinite_periods": self.nonfinite}
 
@@ -181,43 +205,70 @@ class MasterPassivity(PortBooks):
         self.config, self.dt = config, dt
         self.unit = 1.0 / force_gain if force_gain > 0 else 0.0   # channel units per watt at this port
         self._f_pc = (0.0, 0.0, 0.0)                              # the controller's force last period, N
+        self._pc_sq = 0.0                                         # Σ |F_pc|² over the periods, N²
+        self.pc_max = 0.0                                         # the largest |F_pc|, N
+        self.open_periods = 0                                     # periods the slave did not follow the master
 
-    def step(self, f, v, limit) -> tuple[float, float, float]:
+    def step(self, f, v, limit, closed: bool = True) -> tuple[float, float, float]:
         """The force to apply (N): F_m passivated, then ``limit(F)`` (the clamp), booked with what is applied.
 
         ``f``: F_m as the reflection computed it, within the clamp (N); ``v``: the master tip's velocity (m/s);
         ``limit``: the clamp, a function of a force returning the force applied (it only shortens it, so it
-        never adds energy), applied again when the controller acted.
+        never adds energy), applied again when the controller acted; ``closed``: the slave follows the master
+        (the delayed loop is closed).  While it does not (the slave palpates or holds), the reflected force
+        is a bounded force on a passive hand, with no loop through the network to destabilise: the books
+        go on, the controller does not act, and when the loop closes again the observer starts from zero
+        (the energy exchanged meanwhile was not the channel's).
         """
         c, dt, u = self.config, self.dt, self.unit
+        if not closed:
+            self.open_periods += 1
+            self.open_loop()
+            self._f_pc = (0.0, 0.0, 0.0)
+        elif not self.closed:
+            self.restart()
         if not math.isfinite(f[0] + f[1] + f[2] + v[0] + v[1] + v[2]):
             self.nonfinite += 1        # never into the books: a NaN there would stay for the rest of the session
             self._f_pc = (0.0, 0.0, 0.0)
             return limit(f)
         out = f
-        if c.enabled:
-            w = self.w - max(0.0, dot(f, v) * u) * dt                       # W if F_m were applied as it is
-            g, alpha = impedance_pc(f, v, w / u if u > 0 else 0.0, dt, c.alpha_max)
+        if c.enabled and closed:
+            w0 = self.w
+            w = w0 - max(0.0, dot(f, v) * u) * dt                        # W if F_m were applied as it is
+            g, alpha = impedance_pc(f, v, w / u if u > 0 else 0.0, dt)
             pc = (g[0] - f[0], g[1] - f[1], g[2] - f[2])             # −α v, N
-            if c.jump_limit > 0.0:                                   # |ΔF_pc| ≤ jump_limit per period
+            if c.jump_limit > 0.0:                                   # |ΔF_pc| ≤ jump_limit per period ...
                 p0, p1, p2 = self._f_pc
                 d0, d1, d2 = pc[0] - p0, pc[1] - p1, pc[2] - p2
                 dn = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
                 if dn > c.jump_limit:
                     s = c.jump_limit / dn
-                    pc = (p0 + s * d0, p1 + s * d1, p2 + s * d2)
-                    if dot(pc, v) > 0.0:   # a decaying damper force must never push along the motion
-                        pc = (0.0, 0.0, 0.0)
+                    soft = (p0 + s * d0, p1 + s * d1, p2 + s * d2)
+                    if dot(soft, v) > 0.0:   # a decaying damper force must never push along the motion
+                        soft = (0.0, 0.0, 0.0)
+                    g = (f[0] + soft[0], f[1] + soft[1], f[2] + soft[2])
+                    if w0 - max(0.0, dot(g, v) * u) * dt >= -c.jump_tolerance:   # ... while W ≥ −tolerance
+                        pc = soft
             self._f_pc = pc
-            if alpha > 0.0 or pc != (0.0, 0.0, 0.0):
+            if alpha > 0.0:
                 self.active += 1
+            pc2 = dot(pc, pc)
+            self._pc_sq += pc2
+            if pc2 > self.pc_max * self.pc_max:
+                self.pc_max = math.sqrt(pc2)
             if pc != (0.0, 0.0, 0.0):
                 out = limit((f[0] + pc[0], f[1] + pc[1], f[2] + pc[2]))
         p = dot(out, v)
         if out is not f:
             self.dissipated += (dot(f, v) - p) * u * dt
-        self.book(p * u, dt)
+        self.book(p * u, dt, closed)
         return out
+
+
+    def summary(self) -> dict:
+        return {**super().summary(), "controller_force_rms_N": math.sqrt(self._pc_sq / self.periods) if self.periods else 0.0,
+                "controller_force_max_N": self.pc_max, "open_loop_fraction": self.open_periods / self.periods
+                if self.periods else 0.0}
 
 
 class SlavePassivity(PortBooks):
@@ -238,16 +289,17 @@ class SlavePassivity(PortBooks):
         self._p_d: tuple[float, float, float] | None = None   # the master's mapped position last period, m
         self.drift_max = 0.0                                   # the largest |p_d − p_c| seen, m
 
-    def restart(self, p) -> None:
-        """Follow the master again from position ``p`` (m: the command where following resumes; no drift), with
-        no credit from the time it did not follow."""
+    def resume(self, p) -> None:
+        """Follow the master again from position ``p`` (m: the command where following resumes; no drift), the
+        observer from W = 0 (:meth:`PortBooks.restart`)."""
         self.p_c = self._p_d = (p[0], p[1], p[2])
-        self.forget()
+        self.restart()
 
     def idle(self) -> None:
         """A period in which the channel commands nothing (hold, palpation, re-sync): no flow, W still booked."""
         self._p_d = self.p_c = None
-        self.book(0.0, self.dt)
+        self.open_loop()
+        self.book(0.0, self.dt, closed=False)
 
     def step(self, p_d, f) -> tuple[float, float, float]:
         """The command for this period (m) from the master's mapped position ``p_d`` (m) and the force sent
@@ -256,9 +308,10 @@ class SlavePassivity(PortBooks):
         if not math.isfinite(p_d[0] + p_d[1] + p_d[2] + f[0] + f[1] + f[2]):
             self.nonfinite += 1        # never into the books or the command's integral; follow again afterwards
             self._p_d = self.p_c = None
+            self.open_loop()
             return p_d
         if self.p_c is None or self._p_d is None:
-            self.restart(p_d)
+            self.resume(p_d)
         q0, q1, q2 = self._p_d
         self._p_d = (p_d[0], p_d[1], p_d[2])
         v = ((p_d[0] - q0) / dt, (p_d[1] - q1) / dt, (p_d[2] - q2) / dt)    # v_sd: what the master's motion asks
@@ -268,7 +321,7 @@ class SlavePassivity(PortBooks):
         if c.enabled:
             w0 = self.w
             w = w0 - max(0.0, p_v * u) * dt                              # W if v_sd were commanded as it is
-            v_pc, beta = admittance_pc(v, f, w / u, dt, c.beta_max)
+            v_pc, beta = admittance_pc(v, f, w / u, dt)
             if beta > 0.0:
                 self.active += 1
             elif c.drift_time > 0.0:

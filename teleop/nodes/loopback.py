@@ -9,7 +9,16 @@ the previous zone; teleoperation statistics (round trip from master publish
 to reflected-force arrival, p50/p99; messages sent, received, rejected;
 watchdog trips; loop overruns; CPU used by the master and the slave (cores,
 every thread); RMS error of the reflected force against the
-simulator's true contact force).
+simulator's true contact force); ``network`` (the link's configured
+impairment, the measured round trip, samples lost) and ``passivity`` (per
+port: energy dissipated by its controller, the fraction of periods it acted,
+the minimum observed energy; the slave tip's oscillation in contact).
+
+``--delay-ms D --jitter-ms J --loss P`` put a link (``palpate link``,
+docs/network.md) between master and slave: the master reaches the slave only
+through it.  Jitter spreads the samples' arrival by up to 2 J, so the slave's
+watchdog timeout and the master's force fade are lengthened by 2 J (the
+safe-hold then comes within 20 + 2 J ms of a real loss).
 """
 
 from __future__ import annotations
@@ -24,14 +33,18 @@ import time
 from pathlib import Path
 
 from device.errors import ConfigError
-from teleop.nodes.launcher import Supervisor, load_launch_file, secured, with_observers
+from teleop.nodes.launcher import LinkSpec, Supervisor, load_launch_file, secured, with_link, with_observers
 from teleop.nodes.process import warm_up_compiled_core
+
+#: the slave's watchdog timeout and the master's force fade without jitter, ms (launch/loopback.toml's and the
+#: master's defaults); a link with jitter J adds 2 J to each
+WATCHDOG_MS, FADE_MS = 14.0, (5.0, 15.0)
 
 
 def collect(run_dir: Path) -> dict:
     """Merge the processes' statistics files into the report."""
     out = {}
-    for role in ("master", "slave", "operator"):
+    for role in ("master", "slave", "operator", "link", "link-udp"):
         p = run_dir / f"{role}.json"
         if p.is_file():
             try:
@@ -41,7 +54,7 @@ def collect(run_dir: Path) -> dict:
     return out
 
 
-def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
+def build_report(parts: dict, seed: int, wall: float, status: int, network: dict | None = None) -> dict:
     op = parts.get("operator", {})
     master = parts.get("master", {})
     slave = parts.get("slave", {})
@@ -103,7 +116,52 @@ def build_report(parts: dict, seed: int, wall: float, status: int) -> dict:
     }
     return {"schema_version": 1, "seed": seed, "status": status, "wall_time_s": wall,
             "ended_by": op.get("ended_by"), "cut_short": op.get("cut_short"), "zones": zones, "teleop": teleop,
+            "network": network_report(parts, network), "passivity": passivity_report(master, slave),
             "processes": parts}
+
+
+def network_report(parts: dict, network: dict | None) -> dict:
+    """The link's configured impairment, the round trip measured by echo, and the samples lost each way."""
+    master, slave = parts.get("master", {}), parts.get("slave", {})
+    rtt = master.get("round_trip_us") or {}
+    links = {}
+    for role in ("link", "link-udp"):
+        st = parts.get(role)
+        if st:
+            links[role] = {d: {k: st.get(d, {}).get(k) for k in ("unit", "in", "out", "dropped", "reordered", "delay_ms")}
+                           for d in ("forward", "backward")}
+    return {
+        "configured": network,   # None: master and slave linked directly (loopback)
+        # master publish -> the estimate echoing it arrives, on the master's clock alone (valid across hosts)
+        "round_trip_ms": {k: (v / 1e3 if k != "n" else v) for k, v in rtt.items()},
+        "samples_lost": {"master_states_at_slave": (slave.get("master_inbox") or {}).get("gaps"),
+                         "estimates_at_master": (master.get("estimate_inbox") or {}).get("gaps")},
+        "link": links or None,
+    }
+
+
+def passivity_report(master: dict, slave: dict) -> dict:
+    """Per port: the controller on or off, the energy it dissipated, the fraction of periods it acted, the observed
+    energy (its minimum while the loop was closed: negative means the network created that much) and the energy
+    the network created (summed over the stretches of closed loop); the slave tip's oscillation in contact."""
+    ports = {}
+    for role, stats in (("master", master), ("slave", slave)):
+        p = stats.get("passivity")
+        if p:
+            ports[role] = {k: p.get(k) for k in ("controller", "dissipated_J", "active_fraction",
+                                                 "min_observed_energy_J", "network_created_J", "observed_energy_J",
+                                                 "energy_in_J", "energy_out_J")}
+            if role == "slave":
+                ports[role]["max_position_drift_m"] = p.get("max_position_drift_m")
+            else:
+                ports[role]["controller_force_rms_N"] = p.get("controller_force_rms_N")
+                ports[role]["controller_force_max_N"] = p.get("controller_force_max_N")
+    created = sum(p.get("network_created_J") or 0.0 for p in ports.values())
+    osc = slave.get("contact_oscillation") or {}
+    return {**ports, "network_created_energy_J": created if ports else None,
+            "contact_oscillation": {"rms_mm": None if osc.get("rms_m") is None else osc["rms_m"] * 1e3,
+                                    "peak_mm": None if osc.get("peak_m") is None else osc["peak_m"] * 1e3,
+                                    "samples": osc.get("samples")}}
 
 
 def cpu_report(master: dict, slave: dict) -> dict:
@@ -162,6 +220,21 @@ def print_summary(report: dict, stream=sys.stdout) -> None:
           f"{s_['other_threads']:.2f}); master + slave {cpu['master_plus_slave']:.2f} of {os.cpu_count()} cores"
           + (f"; CPU time stolen by the hypervisor {100 * cpu['machine_steal']:.1f} %" if cpu.get("machine_steal") else "")
           + "\n")
+    net, pas = report.get("network") or {}, report.get("passivity") or {}
+    if net.get("configured"):
+        c, lost = net["configured"], net["samples_lost"]
+        w(f"network: {c['delay_ms']:g} ms each way ± {c['jitter_ms']:g} ms, {c['loss_percent']:g} % lost "
+          f"({c['link']}); master states lost {lost['master_states_at_slave']}, estimates lost "
+          f"{lost['estimates_at_master']}\n")
+    if "master" in pas and "slave" in pas:
+        m_, s_ = pas["master"], pas["slave"]
+        osc = pas["contact_oscillation"]
+        on = "on" if m_["controller"] and s_["controller"] else "off" if not (m_["controller"] or s_["controller"]) else "partly on"
+        w(f"passivity control {on}: dissipated master {1e3 * m_['dissipated_J']:.1f} mJ / slave "
+          f"{1e3 * s_['dissipated_J']:.1f} mJ, acting {100 * m_['active_fraction']:.1f} % / "
+          f"{100 * s_['active_fraction']:.1f} % of periods; minimum observed energy {1e3 * m_['min_observed_energy_J']:.1f} / "
+          f"{1e3 * s_['min_observed_energy_J']:.1f} mJ; slave tip oscillation in contact "
+          + ("–" if osc["rms_mm"] is None else f"RMS {osc['rms_mm']:.3f} mm, peak {osc['peak_mm']:.2f} mm") + "\n")
     retries = sum(z.get("retries") or 0 for z in report["zones"])
     n_ok = sum(z["ok"] for z in report["zones"])
     n_right = sum(z["correct"] for z in report["zones"])
@@ -193,7 +266,8 @@ def fresh_keys(directory: Path) -> Path:
 def loopback(duration: float | None = None, report_path: str | None = None, seed: int = 0, view: bool = False,
              record: str | None = None, launch_file: str = "loopback", stream=sys.stdout,
              foxglove: int | None = None, ros2: str | None = None, run_dir: str | Path | None = None,
-             secure: bool = False) -> dict:
+             secure: bool = False, delay: float = 0.0, jitter: float = 0.0, loss: float = 0.0,
+             passivity: bool = True, operator: list[str] | None = None) -> dict:
     """Run the main job; returns its report (see :func:`build_report`).
 
     Parameters
@@ -201,6 +275,10 @@ def loopback(duration: float | None = None, report_path: str | None = None, seed
     run_dir : the folder for the session's files (statistics, ``endpoints.json``, ``keys/``); None: a temporary
         one, removed at the end
     secure : mutual TLS and the session's access rules, with fresh certificates in ``run_dir/keys``
+    delay, jitter, loss : a link between master and slave (module docstring): one-way delay and jitter each way,
+        s; the fraction of the 1 kHz stream samples lost each way (over UDP beside the TCP link); all 0: none
+    passivity : the passivity controllers of master and slave on (the observers run either way)
+    operator : more options for the scripted operator (``palpate operator``'s, e.g. ``["--touch-hold", "3"]``)
     duration : None: the operator visits each zone once and the session ends; a number S > 0: the operator
         goes through the zones again and again and the session ends S seconds after the operator started
         (``palpate operator --duration``: no visit starts that would not end by then; one still running is
@@ -209,6 +287,26 @@ def loopback(duration: float | None = None, report_path: str | None = None, seed
     if duration is not None and not (duration > 0 and math.isfinite(duration)):
         raise ConfigError(f"--duration must be a positive number of seconds, got {duration:g}")
     lf = with_observers(load_launch_file(launch_file), view, record, foxglove, ros2)
+    extra: dict[str, list[str]] = {"master": [], "slave": []}
+    network = None
+    for name, value, scale in (("--delay-ms", delay, 1e3), ("--jitter-ms", jitter, 1e3), ("--loss", loss, 100)):
+        if not (math.isfinite(value) and value >= 0):
+            raise ConfigError(f"{name} must be a finite number ≥ 0, got {value * scale:g}")
+    if loss > 1.0:
+        raise ConfigError(f"--loss is a percentage of the samples, 0-100, got {100 * loss:g}")
+    if delay or jitter or loss:
+        spec = LinkSpec(between=("master", "slave"), delay=(delay, delay), jitter=(jitter, jitter), loss=(loss, loss))
+        lf = with_link(lf, spec)
+        network = {"delay_ms": delay * 1e3, "jitter_ms": jitter * 1e3, "loss_percent": loss * 100,
+                   "link": "tcp + udp" if spec.uses_udp else "tcp", "impairments_after_s": spec.start_after}
+        if jitter:   # arrivals spread by up to 2 J: neither the watchdog nor the fade may take that for a loss
+            wd, fade = WATCHDOG_MS + 2e3 * jitter, [f"{x + 2e3 * jitter:g}" for x in FADE_MS]
+            extra["slave"] += ["--watchdog-ms", f"{wd:g}"]
+            extra["master"] += ["--fade-ms", *fade]
+            network.update(watchdog_ms=wd, fade_ms=[float(x) for x in fade])
+    if not passivity:
+        extra["master"].append("--no-passivity")
+        extra["slave"].append("--no-passivity")
     if run_dir is not None:
         Path(run_dir).mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as stack:
@@ -217,7 +315,7 @@ def loopback(duration: float | None = None, report_path: str | None = None, seed
         run_dir = Path(run_dir)
         if secure:
             lf = secured(lf, fresh_keys(run_dir / "keys"))
-        extra = {"operator": [] if duration is None else ["--duration", f"{duration:g}", "--repeat"]}
+        extra["operator"] = ([] if duration is None else ["--duration", f"{duration:g}", "--repeat"]) + list(operator or [])
         sup = Supervisor(lf, seed=seed, run_dir=run_dir, extra=extra, stream=stream)
         t_warm = warm_up_compiled_core()
         if t_warm > 2.0:
@@ -226,11 +324,18 @@ def loopback(duration: float | None = None, report_path: str | None = None, seed
         how = f"mutual TLS and access rules, certificates in {lf.keys}" if lf.keys else "plain TCP"
         stream.write(f"[loopback] session {sup.session!r}: master, slave and operator on loopback (seed {seed}; "
                      f"{how}); endpoints in {run_dir / 'endpoints.json'}\n")
+        if network is not None:
+            stream.write(f"[loopback] master -> slave through a link: {network['delay_ms']:g} ms each way, jitter ± "
+                         f"{network['jitter_ms']:g} ms, {network['loss_percent']:g} % lost ({network['link']}"
+                         + (f"; impairments from {network['impairments_after_s']:g} s on" if network['impairments_after_s']
+                            else "") + (f"; watchdog {network['watchdog_ms']:g} ms, force fade "
+                                        f"{network['fade_ms'][0]:g}-{network['fade_ms'][1]:g} ms" if jitter else "")
+                         + f"); passivity control {'on' if passivity else 'off'}\n")
         t0 = time.monotonic()
         sup.start()
         status = sup.wait(timeout=ONE_PASS_LIMIT if duration is None else duration + STARTUP_AND_STOP)
         wall = time.monotonic() - t0
-        report = build_report(collect(run_dir), seed, wall, status)
+        report = build_report(collect(run_dir), seed, wall, status, network)
     if report_path:
         Path(report_path).write_text(json.dumps(report, indent=2) + "\n")
     return report

@@ -54,8 +54,9 @@ from teleop.transport.timing import RateLoop, Samples, StageTimes
 
 log = logging.getLogger("palpate.master")
 
-#: estimates Zenoh keeps for the loop between two polls (the loop takes them every period)
-ESTIMATE_RING = 16
+#: estimates Zenoh keeps for the loop between two polls (it takes them every period; over a jittery link they
+#: arrive in bunches)
+ESTIMATE_RING = 64
 #: the report's cycle compute: a sum of the loop's stages (over the stage timer's newest cycles)
 STAGE_SUMS = {"cycle_compute_us": ("poll", "control", "encode")}
 
@@ -208,7 +209,9 @@ class Master:
         (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J
         w0, w1, w2 = qd.tolist()
         v = (j00 * w0 + j01 * w1 + j02 * w2, j10 * w0 + j11 * w1 + j12 * w2, j20 * w0 + j21 * w1 + j22 * w2)  # v_m = J q̇
-        return self.passivity.step(f, v, self.clamp), J
+        est, _ = self.est_in.latest()
+        closed = est is not None and bool(est.flags & P.SLAVE_FOLLOWS)   # the slave follows: the loop is closed
+        return self.passivity.step(f, v, self.clamp, closed), J
 
     def torque(self, q: np.ndarray, f, J=None) -> np.ndarray:
         """τ_m = g_m(q) + J_m(q)ᵀ F_m, N·m (3,), on floats (teleop.control.tracking)."""

@@ -244,7 +244,7 @@ class Operator:
 
 def run_script(op: Operator, visits: list[str] | None, duration: float | None = None, hover: float = 3e-3,
                touch: float = 2.5e-3, repeat: bool = False, log_: dict | None = None, keep_replies: int | None = None,
-               retries: int = 1, t_start: float | None = None) -> dict:
+               retries: int = 1, t_start: float | None = None, touch_hold: float = 0.6) -> dict:
     """Visit the zones (from the slave's scene) and identify each; returns the operator's log.
 
     Parameters
@@ -258,6 +258,7 @@ def run_script(op: Operator, visits: list[str] | None, duration: float | None = 
     log_ : the log to fill in (so that a caller still has the visits done when a stop or an error ends the script)
     keep_replies : keep the slave's full identification reply in only the newest this many visits (the
         others keep the class and the stiffnesses: the log of an hours-long session stays small); None: all
+    touch_hold : how long the stylus stays touched down at each zone (feeling the tissue through the master), s
     retries : palpate a zone again (after re-arming) this many times when a safe-hold stopped its palpation
 
     Raises
@@ -317,7 +318,7 @@ def run_script(op: Operator, visits: list[str] | None, duration: float | None = 
         op.dwell(0.4)
         with op.feeling_master():                # subscribed during the descent: in time for the dwell
             op.move(below, 0.6)                 # touch: feel the tissue through the master
-            felt = op.dwell(0.6, record_force=True)
+            felt = op.dwell(touch_hold, record_force=True)
         op.move(above, 0.6)
         op.dwell(0.5)
         op.ensure_teleop(10.0)
@@ -391,6 +392,14 @@ class OperatorConfig(Settings):
     report: str | None = setting(None, "write the operator's log (JSON) here", metavar="FILE")
     repeat: bool = setting(False, "visit the zones again and again, in order, until --duration or until stopped "
                            "(long sessions)")
+    touch_depth: float = setting(2.5e-3, "how deep below the surface the operator's hand aims at each zone", unit="mm",
+                                 scale=1e-3, bounds=(0.0, 8e-3))
+    touch_hold: float = setting(0.6, "how long the stylus stays touched down at each zone, feeling the tissue "
+                                "(a longer hold shows a delayed session's stability: docs/passivity.md)", unit="s",
+                                bounds=(0.0, 60.0))
+    hand_stiffness: float = setting(300.0, "the virtual hand's grip stiffness on the stylus (a relaxed grip is a few "
+                                    "hundred N/m)", unit="N/m", bounds=(0.0, 5000.0))
+    hand_damping: float = setting(5.0, "the virtual hand's damping", unit="N·s/m", bounds=(0.0, 200.0))
 
 
 @dataclass(frozen=True)
@@ -415,12 +424,13 @@ def main(process: OperatorProcess) -> int:
     result: dict = {"visits": []}
     status = 3
     with open_session(process.zenoh.config()) as session:
-        op = Operator(session, keys)
+        op = Operator(session, keys, config.hand_stiffness, config.hand_damping)
         with StopOnSignals(op.stop):   # never Python code in a signal handler (teleop.nodes.stop_signals)
             op.declare()
             try:
                 run_script(op, list(config.visits) if config.visits else None, config.duration, repeat=config.repeat,
-                           log_=result, keep_replies=KEEP_REPLIES if config.repeat else None, t_start=t_start)
+                           log_=result, keep_replies=KEEP_REPLIES if config.repeat else None, t_start=t_start,
+                           touch=config.touch_depth, touch_hold=config.touch_hold)
                 status = 0 if all(v["reply"].get("ok") for v in result["visits"]) else 3
             except TimeUp:
                 label = result.pop("in_progress", None)

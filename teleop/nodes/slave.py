@@ -87,6 +87,60 @@ class SlaveProcess(Settings):
     session: str = "default"
 
 
+class ContactOscillation:
+    """How much the slave's tip oscillates while teleoperated in contact: the measured tip position along the
+    tissue normal, high-passed (2nd-order Butterworth at ``cutoff``, which takes out the operator's slow
+    motion, a ramp included), sampled every ``every`` cycles.
+
+    This is the stability figure of a delayed session (docs/passivity.md): a stable one follows the operator's
+    slow motion, an unstable one shakes at a few hertz, bouncing on the tissue.  Contact is the estimate's
+    normal force above ``threshold`` (no ground truth), held ``hold`` s after it last was (a bounce off the
+    surface still counts).  The first ``settle`` s of each contact are skipped (the filter's start).
+    """
+
+    def __init__(self, dt: float, every: int = 10, cutoff: float = 1.5, threshold: float = 0.1, settle: float = 0.3,
+                 hold: float = 0.5):
+        from scipy.signal import butter
+
+        self.every, self.threshold = every, threshold
+        (b0, b1, b2, _, a1, a2), = butter(2, cutoff, "highpass", fs=1.0 / (every * dt), output="sos")
+        self._coef = (float(b0), float(b1), float(b2), float(a1), float(a2))
+        self.settle = int(settle / (every * dt))
+        self.hold = int(hold / (every * dt))
+        self.since = self.hold + 1                   # samples since the force was last above the threshold
+        self.run = 0
+        self._z = (0.0, 0.0)
+        self._x0 = 0.0
+        self.n = 0
+        self.sum_sq = 0.0
+        self.peak = 0.0
+
+    def add(self, x_n: float, teleop: bool, pressing: bool) -> None:
+        """One sample: the tip's position along the normal (m), whether the slave follows the master, and whether
+        the estimated normal force is above the threshold."""
+        self.since = 0 if pressing else self.since + 1
+        if not teleop or self.since > self.hold:
+            self.run = 0
+            return
+        if self.run == 0:                            # a new contact: the filter starts at rest at this position
+            self._z, self._x0 = (0.0, 0.0), x_n
+        b0, b1, b2, a1, a2 = self._coef
+        x = x_n - self._x0
+        z1, z2 = self._z
+        y = b0 * x + z1                              # direct form II transposed
+        self._z = (b1 * x - a1 * y + z2, b2 * x - a2 * y)
+        self.run += 1
+        if self.run > self.settle:
+            self.n += 1
+            self.sum_sq += y * y
+            if abs(y) > self.peak:
+                self.peak = abs(y)
+
+    def summary(self) -> dict:
+        return {"samples": self.n, "rms_m": math.sqrt(self.sum_sq / self.n) if self.n else None,
+                "peak_m": self.peak if self.n else None}
+
+
 class Slave:
     """The slave's loop and its Zenoh interface (module docstring).
 
@@ -131,6 +185,7 @@ class Slave:
         self.master_in.decode_timer = Samples()
         self.truth_err = [0, 0.0]  # count and Σ ((F̂_e − F_true)·n)², scoring only
         self.master_used: P.Message | None = None   # the master sample the last cycle's law used
+        self.oscillation = ContactOscillation(config.dt)
         self._stop = threading.Event()
 
     # the machine's state, read by the loop, the bench and the tests
@@ -385,13 +440,20 @@ class Slave:
             data_est, _, _ = self.pub_est.prepare([*est.f.tolist(), *est.v.tolist(), *est.tau_e.tolist(), *est.qd.tolist(),
                                                    last_echo[0], last_echo[1], *est.q.tolist(), *zeta,
                                                    *machine.passivity.energies()],
-                                                  flags=int(est.flags) & 0xFFFF)
+                                                  flags=(int(est.flags) & 0x7FFF)
+                                                  | (P.SLAVE_FOLLOWS if machine.following else 0))
             m5 = perf()
             self.pub_state.put(data_state)
             self.pub_est.put(data_est)
             m6 = perf()
             # FTO, control (with the decode, also timed alone in the inbox), encode: STAGE_SUMS["cycle_compute_us"]
             self.compute_by_mode[machine.mode].add((m3 - m1) + (m5 - m4))
+            if self.stats["cycles"] % self.oscillation.every == 0:
+                f0, f1, f2 = est.f.tolist()
+                n0, n1, n2 = self.n.tolist()
+                p0, p1, p2 = self.model.kinematics.fk_floats(st.q)
+                self.oscillation.add(n0 * p0 + n1 * p1 + n2 * p2, machine.mode is Mode.TELEOP,
+                                     n0 * f0 + n1 * f1 + n2 * f2 > self.oscillation.threshold)
             if self.sim is not None and self.stats["cycles"] % TRUTH_DECIMATION == 0:
                 truth = self.sim.ground_truth()   # scoring and viewers only; never reaches the control law
                 self.pub_truth.send([*truth.force_on_env.tolist(), *truth.p.tolist()])
@@ -440,6 +502,7 @@ class Slave:
             "estimate_vs_truth_in_contact_N": None if n_err == 0 else {"rms": math.sqrt(sq_err / n_err), "n": n_err},
             "zones": list(self.zone_entries),
             "passivity": {"controller": self.config.passivity, **self.machine.passivity.summary()},
+            "contact_oscillation": self.oscillation.summary(),
         }
 
 

@@ -78,6 +78,11 @@ MAX_ENERGY = 1e9
 #: sender started, J
 ENERGY_FIELDS = ("in", "out", "dissipated")
 
+#: ESTIMATE flags bit (protocol version 2; the low bits are the observer's Flags): the slave's command followed the
+#: master in the period of this estimate (TELEOP) — the delayed loop through the channel is closed.  While it is
+#: not (palpating, holding, re-syncing) the master's passivity controller keeps its books but does not act.
+SLAVE_FOLLOWS = 0x8000
+
 #: value count and the physical range of each value block, per type
 LAYOUT: dict[MsgType, tuple[tuple[str, int, float], ...]] = {
     MsgType.MASTER_STATE: (("q", 3, 10.0), ("qd", 3, 200.0), ("f_reflected", 3, 50.0), ("energy", 3, MAX_ENERGY)),
