@@ -65,18 +65,27 @@ def dot(a, b) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def _correct(x, y, w: float, dt: float) -> tuple[tuple[float, float, float], float]:
+    """(x − c y, c), c = min(−W/(dt|y|²), x·y/|y|²), or (x, 0) if W ≥ 0: the one law behind both controllers.
+
+    Taking c y off x changes the port power x·y by −c|y|²: by exactly −W/dt (the deficit over one period),
+    but never below zero (the cap).
+    """
+    y2 = dot(y, y)
+    p = dot(x, y)
+    if w >= 0.0 or y2 < EPS_SQ or p <= 0.0:
+        return (x[0], x[1], x[2]), 0.0
+    c = min(-w / (dt * y2), p / y2)
+    return (x[0] - c * y[0], x[1] - c * y[1], x[2] - c * y[2]), c
+
+
 def impedance_pc(f, v, w: float, dt: float) -> tuple[tuple[float, float, float], float]:
     """The master's passivity controller: (F − α v, α) with α = min(−W/(dt|v|²), F·v/|v|²), or (F, 0) if W ≥ 0.
 
     ``w`` is the observer's value with this period's output counted (J); F in N, v in m/s.  The cap: the
     damper at most cancels F's component along v (the power leaving goes to zero, never below).
     """
-    v2 = dot(v, v)
-    p = dot(f, v)
-    if w >= 0.0 or v2 < EPS_SQ or p <= 0.0:
-        return (f[0], f[1], f[2]), 0.0
-    alpha = min(-w / (dt * v2), p / v2)                          # α = −W / (dt |v|²), ≤ F·v / |v|²
-    return (f[0] - alpha * v[0], f[1] - alpha * v[1], f[2] - alpha * v[2]), alpha   # F' = F − α v
+    return _correct(f, v, w, dt)                                 # F' = F − α v, α = −W / (dt |v|²)
 
 
 def admittance_pc(v, f, w: float, dt: float) -> tuple[tuple[float, float, float], float]:
@@ -85,12 +94,7 @@ def admittance_pc(v, f, w: float, dt: float) -> tuple[tuple[float, float, float]
     ``w`` is the observer's value with this period's output counted (J); v in m/s, F in N.  The cap: the
     resistor at most stops the motion's component along F (the power leaving goes to zero, never below).
     """
-    f2 = dot(f, f)
-    p = dot(f, v)
-    if w >= 0.0 or f2 < EPS_SQ or p <= 0.0:
-        return (v[0], v[1], v[2]), 0.0
-    beta = min(-w / (dt * f2), p / f2)                           # β = −W / (dt |F|²), ≤ F·v / |F|²
-    return (v[0] - beta * f[0], v[1] - beta * f[1], v[2] - beta * f[2]), beta        # v' = v − β F
+    return _correct(v, f, w, dt)                                 # v' = v − β F, β = −W / (dt |F|²)
 
 
 @dataclass(frozen=True)

@@ -277,9 +277,13 @@ class Slave:
         log.info("mode %s -> %s %s", old.name, new.name, f"({why})" if why else "")
         self.stats["mode_changes"] += 1
         self.mode_changes.append({"t": P.now(), "from": old.name, "to": new.name, "why": why})
-        if new is Mode.SAFE_HOLD:   # the last master sample's sender time: the silence on the master's clock
+        if new is Mode.SAFE_HOLD:
+            # the silence on this slave's clock (valid across hosts), and the last master sample's sender time (the
+            # master's clock: comparable with master times only; docs/network.md, "Timing across hosts")
             last = self.master_used
-            details = {**details, "last_master_sample_t": None if last is None else last.t}
+            _, rx = self.master_in.latest()
+            details = {**details, "silence_s": time.monotonic() - rx if math.isfinite(rx) else None,
+                       "last_master_sample_t": None if last is None else last.t}
         self.event("mode", mode=new.name, why=why, **details)
 
     def _on_foreign_master(self, refused: str | None, followed: str | None, reason: str, count: int) -> None:
@@ -400,6 +404,11 @@ class Slave:
         self.announce()
         gc.collect()
         gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
+        if self.master_source is not None:
+            # master samples that came while this process started (the ring keeps the newest 64) are stale: taken
+            # now, they would only count as lost the ones the ring had already dropped
+            while self.master_source.try_recv() is not None:
+                pass
         loop = RateLoop(c.dt)
         tau_prev = np.zeros(3)
         next_status = 0.0

@@ -122,8 +122,9 @@ class Impairment:
         Hold the direction (nothing is delivered) for ``stall`` s every ``stall_every`` s: what a lost TCP segment
         does to a stream while it is retransmitted.  The first stall comes ``stall_every`` after ``after``.
     after : float
-        s after the proxy starts before any of the above applies (before that the direction is clean), so that a
-        session's handshake over UDP is not lost.
+        s after the proxy starts before loss, reordering and stalls apply, so that a session's handshake over UDP
+        is not lost; delay, jitter and the rate apply from the start (a delay that began later would cut the
+        stream for as long as the delay, which a watchdog takes for a lost peer).
     """
 
     delay: float = 0.0
@@ -220,11 +221,8 @@ class _Direction:
         self.n_in += 1
         self.bytes_in += size
         imp = self.imp
-        if now < self.t_on:
-            release = max(now, self.last_release) if stream else now
-            self.last_release = release
-            return release
-        if not stream and imp.loss > 0 and self.rng.random() < imp.loss:
+        on = now >= self.t_on             # loss, reordering and stalls only from ``after`` on
+        if on and not stream and imp.loss > 0 and self.rng.random() < imp.loss:
             self.dropped += 1
             return None
         t = now
@@ -236,7 +234,7 @@ class _Direction:
                 t = now - self.tokens / imp.rate
         lag = imp.delay + (self.rng.uniform(-imp.jitter, imp.jitter) if imp.jitter > 0 else 0.0)
         release = t + max(lag, 0.0)
-        if not stream and imp.reorder > 0 and self.rng.random() < imp.reorder:
+        if on and not stream and imp.reorder > 0 and self.rng.random() < imp.reorder:
             release += imp.reorder_hold
         if stream:
             release = max(release, self.last_release)
