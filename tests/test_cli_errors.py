@@ -121,6 +121,17 @@ def test_non_positive_durations_are_refused(capsys, argv):
     assert_one_line_error(*run(capsys, *argv), argv[0], "positive number of seconds")
 
 
+@pytest.mark.parametrize("argv,needles", [
+    (["loopback", "--delay-ms", "-3"], ("--delay-ms", "≥ 0", "-3")),
+    (["loopback", "--jitter-ms", "inf"], ("--jitter-ms", "finite")),
+    (["loopback", "--loss", "150"], ("--loss", "0-100", "150")),
+    (["loopback", "--hand-stiffness", "-5"], ("--hand-stiffness", "-5 N/m", "[0, 5000] N/m")),
+    (["loopback", "--touch-depth", "20"], ("--touch-depth", "20 mm", "[0, 8] mm")),
+])
+def test_network_and_operator_options_of_loopback_are_checked_before_anything_starts(capsys, argv, needles):
+    assert_one_line_error(*run(capsys, *argv), "loopback", *needles)
+
+
 # ---------------------------------------------------------------- observe: parameters and files
 def _joint_csv(path: Path, n: int = 50) -> Path:
     rng = np.random.default_rng(1)

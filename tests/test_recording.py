@@ -638,3 +638,18 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
         if d["indentation"] is not None and earlier:
             assert d["indentation"] == pytest.approx(d["x"] - earlier[-1], abs=1e-9)
     assert checked > 0
+
+
+def test_a_recording_of_another_protocol_version_is_refused_by_name(tmp_path, monkeypatch):
+    import teleop.record.writer as writer
+
+    path = tmp_path / "v1.mcap"
+    monkeypatch.setattr(writer.P, "VERSION", 1)     # as a version-1 palpate wrote it
+    with RecordingWriter(path, "old") as w:
+        w.add("palpate/old/slave/status", b"PL\x01\x04" + bytes(16 + 48), 1_000_000_000)
+    monkeypatch.undo()
+    with pytest.raises(DataFormatError, match=r"recorded with palpate's protocol version 1, and this palpate reads "
+                                              r"version 2"):
+        read_recording(path)
+    _synthetic(tmp_path / "v2.mcap")                 # this version's own recordings read as before
+    assert read_recording(tmp_path / "v2.mcap").stream("slave/estimate").values.shape[1] == P.COUNTS[P.MsgType.ESTIMATE]

@@ -47,3 +47,46 @@ def test_lost_samples_trip_and_trips_are_latched_until_rearm():
     wd.rearm(2.0, 25)
     assert wd.check(2.001, 2.001, 25) and not wd.tripped and wd.trips == 1 and wd.kind is TripKind.NONE and wd.reason == ""
     assert not math.isnan(wd.timeout)
+
+
+def jittered_arrivals(rng, seconds: float, delay: float, jitter: float, dt: float = 1e-3):
+    """Arrival times of a 1 kHz stream through a TCP link with ``delay`` ± ``jitter`` (uniform): a byte stream
+    keeps the order, so each sample arrives no earlier than the one before (teleop.transport.link)."""
+    import numpy as np
+
+    sent = np.arange(int(seconds / dt)) * dt
+    return np.maximum.accumulate(sent + delay + rng.uniform(-jitter, jitter, sent.size))
+
+
+def test_jitter_within_the_configured_bound_never_trips_and_a_cut_link_still_does():
+    """A timeout of 14 ms + 2 J (what ``palpate loopback --jitter-ms J`` sets) against a minute of a stream
+    jittered by ± J: no trip and no fade; then the link is cut and the trip comes within timeout + confirm + one
+    period of the last arrival."""
+    import bisect
+
+    import numpy as np
+
+    from teleop.nodes.master import fade_factor
+
+    rng = np.random.default_rng(7)
+    for jitter in (0.002, 0.010, 0.050):
+        arrivals = jittered_arrivals(rng, 60.0, 0.1, jitter)
+        if jitter >= 0.010:   # gaps the default 14 ms timeout would take for a lost master
+            assert np.diff(arrivals).max() > 0.014
+        timeout = 0.014 + 2 * jitter
+        wd = Watchdog(timeout=timeout)
+        fade = (0.005 + 2 * jitter, 0.015 + 2 * jitter)
+        t_cut = arrivals[-1]
+        dt = 1e-3
+        tripped = None
+        for k in range(int(0.2 / dt), int((t_cut + 1.0) / dt)):
+            now = k * dt
+            i = bisect.bisect_right(arrivals, now) - 1
+            rx = arrivals[i] if i >= 0 else -math.inf
+            if i >= 0 and now < t_cut:
+                assert fade_factor(now - rx, *fade) == 1.0, (jitter, now)
+            if not wd.check(now, rx, 0):
+                tripped = now
+                break
+        assert wd.armed and tripped is not None and tripped > t_cut, (jitter, tripped, t_cut)
+        assert tripped - t_cut <= timeout + wd.confirm + dt + 1e-9

@@ -36,7 +36,16 @@ def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
                         "watchdog and the force fade are lengthened by 2 × MS so that jitter never trips them")
     g.add_argument("--loss", type=float, default=0.0, metavar="PERCENT",
                    help="lose PERCENT of the 1 kHz stream samples each way (they cross a UDP link beside the TCP one; "
-                        "over UDP Zenoh also drops what jitter reorders); impairments start 5 s in")
+                        "over UDP Zenoh also drops what jitter reorders); losses start 5 s in, so that the session opens "
+                        "first")
+    o = p.add_argument_group("scripted operator", "how the virtual operator holds the stylus (palpate operator's "
+                                                  "options; a relaxed grip and a longer touch show a delayed "
+                                                  "session's stability: docs/passivity.md)")
+    for option, metavar, text in (("--hand-stiffness", "N/M", "grip stiffness, N/m (default 300)"),
+                                  ("--hand-damping", "N·S/M", "grip damping, N·s/m (default 5)"),
+                                  ("--touch-depth", "MM", "how deep below the surface it aims at each zone (default 2.5)"),
+                                  ("--touch-hold", "S", "how long it stays touched down at each zone (default 0.6)")):
+        o.add_argument(option, type=float, metavar=metavar, help=text)
     p.add_argument("--no-passivity", dest="passivity", action="store_false",
                    help="turn the passivity controllers of master and slave off (the energies are still observed and "
                         "reported; docs/passivity.md)")
@@ -45,13 +54,32 @@ def add_loopback_arguments(p: argparse.ArgumentParser) -> None:
                         "certificates in RUN_DIR/keys (palpate keys layout) that outside clients may use to join")
 
 
+def operator_options(args: argparse.Namespace) -> list[str]:
+    """The scripted operator's options given to ``palpate loopback``, checked by the operator's own settings now
+    (ConfigError naming the option), not when its process starts."""
+    from teleop.cli.operator import add_operator_arguments
+    from teleop.cli.options import settings_from_args
+    from teleop.nodes.operator import OperatorConfig
+
+    out = []
+    for name in ("hand_stiffness", "hand_damping", "touch_depth", "touch_hold"):
+        value = getattr(args, name)
+        if value is not None:
+            out += ["--" + name.replace("_", "-"), f"{value:g}"]
+    parser = argparse.ArgumentParser(prog="palpate operator")
+    add_operator_arguments(parser)
+    settings_from_args(OperatorConfig, parser.parse_args(out))
+    return out
+
+
 def run_loopback(args: argparse.Namespace) -> int:
     # --duration is checked by loopback(), before any process starts
     check_commands(load_launch_file(args.launch_file))
+    operator = operator_options(args)
     report = loopback(args.duration, args.report, args.seed, args.view, args.record, args.launch_file,
                       foxglove=args.foxglove, ros2=args.ros2, run_dir=args.run_dir, secure=args.secure,
                       delay=args.delay_ms * 1e-3, jitter=args.jitter_ms * 1e-3, loss=args.loss / 100,
-                      passivity=args.passivity)
+                      passivity=args.passivity, operator=operator)
     print_summary(report)
     if args.report:
         print(f"report written to {args.report}")

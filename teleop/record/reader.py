@@ -481,6 +481,11 @@ def read_recording(path) -> SessionRecording:
         raise DataFormatError(f"{path}: not a palpate recording (MCAP profile {prof!r}, channels "
                               f"{sorted(c.topic for c in channels.values())[:5]}); record one with 'palpate record'")
     session = meta.get("palpate", {}).get("session")
+    recorded = meta.get("palpate", {}).get("protocol_version")
+    if recorded is not None and recorded != str(P.VERSION):
+        raise DataFormatError(f"{path}: recorded with palpate's protocol version {recorded}, and this palpate reads "
+                              f"version {P.VERSION} (docs/protocol.md, 'Versions'): open it with the palpate that "
+                              "recorded it")
     for msgs in by_channel.values():
         msgs.sort(key=lambda m: m.log_time)  # stable: arrival order within equal times
     streams: dict[str, Stream] = {}
