@@ -417,11 +417,7 @@ def test_multilink_puts_best_effort_samples_on_the_udp_link():
     plain = ZenohOptions("peer", ("tcp/127.0.0.1:1",), ("tcp/127.0.0.1:2",))
     assert not plain.multilink and json.loads(plain.config().get_json("transport/unicast/max_links")) == 1
     # live: a slave-like peer listens on tcp and udp; the master-like one reaches both through links
-    tcp_ep, udp_port = f"tcp/127.0.0.1:{free_port()}", free_port()
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:   # a free UDP port
-        s.bind(("127.0.0.1", 0))
-        udp_ep = f"udp/127.0.0.1:{s.getsockname()[1]}"
-    del udp_port
+    tcp_ep, udp_ep = f"tcp/127.0.0.1:{free_port()}", f"udp/127.0.0.1:{free_port(kind=socket.SOCK_DGRAM)}"
     got = []
     with LinkProxy("tcp/127.0.0.1:0", tcp_ep) as tcp_link, LinkProxy("udp/127.0.0.1:0", udp_ep) as udp_link:
         b_opts = ZenohOptions("peer", (tcp_ep, udp_ep))

@@ -390,3 +390,38 @@ def test_the_slave_answers_every_request_with_a_versioned_document():
         assert bad.error and bad.reply_doc["ok"] is False and "zone-1" in bad.reply_doc["error"]
     finally:
         slave.zones.close()
+
+
+def test_the_slave_port_follows_only_in_teleop_and_restarts_its_books_each_time(over_zone):
+    """The passivity wiring of the mode machine: the channel carries flow (``following``) in TELEOP only; the
+    slave port books nothing it did not command while palpating or re-syncing, starts from W = 0 each time it
+    follows again, and with no energy from the master it holds the command back from pressing the tissue."""
+    rig, m = over_zone, over_zone.machine
+    seen = []
+    rig.run_until(lambda: m.mode is Mode.RESYNC, 2.0)
+    assert not m.following
+    rig.teleop()
+    rig.step()
+    assert m.following and m.passivity.w == 0.0
+    rig.step(200)
+    m.identify(rig.now, rig.q, "q", "A")
+    while m.mode is not Mode.TELEOP or not seen:
+        rig.step()
+        seen.append((m.mode, m.following))
+        assert rig.now < 20.0
+    assert all(mode is Mode.TELEOP for mode, following in seen if following)          # following: TELEOP only
+    assert sum(mode is Mode.TELEOP and not following for mode, following in seen) <= 1  # the re-sync's last period
+    books = m.passivity.energies()
+    assert m.passivity.summary()["open_loop_energy_in_J"] == 0.0   # the slave books nothing while not following
+    assert m.passivity.w == pytest.approx(0.0, abs=1e-15)          # W restarts when it follows again
+    # the master now asks the slave 6 mm into zone A (from 2 mm above it), and has sent no energy: free motion
+    # costs nothing, pressing does, so the command stops short, near the surface
+    for k in range(800):                                             # at 1 cm/s
+        rig.set_master_target(rig.p_start + 1e-5 * (k + 1) * m.n)
+        rig.step()
+    p_c = np.asarray(m.passivity.p_c)
+    assert 1.5e-3 < m.n @ (p_c - rig.p_start) < 4e-3 and m.passivity.w_min >= -1e-9
+    assert m.passivity.energies()[1] >= books[1]                     # booked what it did command
+    m.passivity.receive(1.0)                                         # a joule from the master: the command follows
+    rig.step(1500)                                                   # (drift compensation, τ = 0.2 s)
+    assert np.linalg.norm(np.asarray(m.passivity.p_c) - rig.p_master) < 1e-4

@@ -111,27 +111,71 @@ def test_drift_compensation_brings_the_command_back_to_the_master_in_free_motion
 
 
 def test_the_master_controller_force_changes_by_at_most_the_jump_limit_per_period():
+    """A hand yielding along a 2 N reflected force with no energy from the slave: the damper's force grows by at
+    most 0.02 N a period (the deficit this leaves stays within the tolerance), always damps, never exceeds the
+    reflected force's component along the motion, and W ≥ −tolerance throughout."""
     cfg = PassivityConfig(jump_limit=0.02, jump_tolerance=5e-3)
     port = MasterPassivity(cfg, DT)
     rng = np.random.default_rng(3)
     f = (0.0, 0.0, 2.0)
-    prev = np.zeros(3)
+    prev = 0.0
+    speed = 0.01
     limited = 0
-    vel = np.array([0.0, 0.0, 0.01])
     for _ in range(4000):
-        vel = 0.99 * vel + 0.01 * np.array([0.0, 0.0, 0.01]) + rng.normal(0.0, 5e-4, 3)   # a hand yielding, smooth
-        v = tuple(vel.tolist())
+        speed = max(1e-4, 0.99 * speed + 0.01 * 0.01 + float(rng.normal(0.0, 5e-4)))   # smooth, along the force
+        v = (0.0, 0.0, speed)
         out = np.array(port.step(f, v, lambda x: x))
         pc = out - np.array(f)
-        step = np.linalg.norm(pc - prev)
-        if step > 0.02 + 1e-12:   # a bigger step only when the deficit would pass the tolerance
-            assert port.w >= -5e-3 - 1e-9
-        else:
+        m = float(np.linalg.norm(pc))
+        assert dot(tuple(pc), v) <= 1e-12 and m <= 2.0 + 1e-12   # a damper, within the cap
+        if abs(m - prev) <= 0.02 + 1e-12:
             limited += 1
-        assert dot(tuple(pc), v) <= 1e-12                        # it only ever damps
-        assert port.w_min >= -5e-3 - 2.1 * 0.02 * 0.05 * DT      # W ≥ −tolerance (to one period's worth)
-        prev = pc
+        else:   # a bigger step only when the deficit would pass the tolerance
+            assert port.w >= -5e-3 - 1e-9
+        assert port.w_min >= -5e-3 - 2.0 * speed * DT       # W ≥ −tolerance (to one period's worth)
+        prev = m
     assert limited > 3000 and port.active > 1000
+
+
+def test_a_limited_damper_never_outlives_the_force_it_damps():
+    """The kick the jump limit must not cause: the hand yields to 2 N with no energy (the damper cancels it), then
+    the reflected force drops to zero — the applied force is zero at once, not a decaying push the other way."""
+    port = MasterPassivity(PassivityConfig(jump_limit=0.02, jump_tolerance=1e-3), DT)
+    v = (0.0, 0.0, 0.01)
+    for _ in range(500):
+        out = port.step((0.0, 0.0, 2.0), v, lambda x: x)
+    assert abs(out[2]) < 0.05                                   # cancelled: nothing to pay for it
+    for _ in range(5):
+        out = port.step((0.0, 0.0, 0.0), v, lambda x: x)
+        assert out == (0.0, 0.0, 0.0)
+    for _ in range(5):                                          # and a force against the motion is left alone
+        assert port.step((0.0, 0.0, -1.0), v, lambda x: x) == (0.0, 0.0, -1.0)
+
+
+def test_a_hand_held_almost_still_against_a_force_stays_passive():
+    """3 N with the stylus creeping at 30 µm/s (a held hand and a differentiator's noise): the controller still
+    acts, however small the velocity, and W stays within the tolerance."""
+    port = MasterPassivity(PassivityConfig(), DT)
+    for _ in range(30_000):
+        port.step((0.0, 0.0, 3.0), (0.0, 0.0, 3e-5), lambda x: x)
+    assert port.w_min >= -1e-3 - 1e-9 and port.active > 0
+
+
+def test_a_new_sender_s_energy_counts_from_zero():
+    """A restarted master (or another one followed after a re-arm) sends energy from zero again: after
+    new_remote the slave follows its energy instead of waiting for it to pass the old master's total."""
+    port = SlavePassivity(PassivityConfig(), DT)
+    port.receive(5.0)                                           # the old master's total
+    port.step((0.0, 0.0, 0.0), (0.0, 0.0, -1.0))
+    port.new_remote()
+    assert port.w == 0.0 and port.remote_in == 0.0
+    port.receive(0.01)                                          # the new master's first 10 mJ
+    assert port.w == pytest.approx(0.01)
+    p = 0.0
+    for _ in range(100):                                        # 1 cm/s into a 1 N force: 10 mW, paid by the credit
+        p -= 1e-5
+        c = port.step((0.0, 0.0, p), (0.0, 0.0, -1.0))
+    assert c[2] == pytest.approx(p, abs=1e-9) and port.active == 0
 
 
 def test_the_newest_energy_is_kept_and_non_finite_inputs_never_reach_the_books():
@@ -142,7 +186,7 @@ def test_the_newest_energy_is_kept_and_non_finite_inputs_never_reach_the_books()
     out = port.step((math.nan, 0.0, 0.0), (0.1, 0.0, 0.0), lambda f: f)
     assert math.isnan(out[0]) and port.e_out == 0.0 and port.nonfinite == 1 and port.periods == 0
     slave = SlavePassivity(PassivityConfig(), DT)
-    assert slave.step((math.nan, 0.0, 0.0), (0.0, 0.0, 1.0))[0] != 0.0   # returned as it came, for the law's guard
+    assert math.isnan(slave.step((math.nan, 0.0, 0.0), (0.0, 0.0, 1.0))[0])   # returned as it came, for the law's guard
     assert slave.e_out == 0.0 and slave.nonfinite == 1
     c = slave.step((0.1, 0.0, 0.0), (0.0, 0.0, 0.0))
     assert c == (0.1, 0.0, 0.0) and math.isfinite(slave.w)        # follows again from there
@@ -161,14 +205,16 @@ def test_with_the_controller_off_the_books_still_run_and_nothing_changes():
 
 
 def test_energy_exchanged_while_the_slave_does_not_follow_is_not_the_networks():
-    """The slave palpating: the reflected force works on the hand (W falls), but the loop through the channel is
-    open, so the controller does not act, that deficit is not counted as created, and W restarts at 0."""
+    """The slave palpating: the reflected force works on the hand, but the loop through the channel is open, so
+    the controller does not act, nothing of it is sent (it would be credit for the slave later) or observed,
+    and W restarts at 0 when the loop closes."""
     for enabled in (True, False):
         port = MasterPassivity(PassivityConfig(enabled=enabled), DT)
         f, v = (0.0, 0.0, 1.5), (0.0, 0.0, 0.01)                 # the hand yields to a 1.5 N palpation force
         for _ in range(500):
             assert port.step(f, v, lambda x: x, closed=False) == f
-        assert port.w == pytest.approx(-1.5 * 0.01 * 0.5) and port.active == 0
+        assert port.energies() == (0.0, 0.0, 0.0) and port.w == 0.0 and port.active == 0
+        assert port.summary()["open_loop_energy_out_J"] == pytest.approx(1.5 * 0.01 * 0.5)
         port.step((0.0, 0.0, 0.0), v, lambda x: x, closed=True)   # following again
         assert port.w == pytest.approx(0.0, abs=1e-15) and port.w_min == 0.0
         for _ in range(100):                                      # closed, with no energy from the slave

@@ -31,8 +31,9 @@ HELP = {
     "--stall-ms": "hold the direction (deliver nothing) for V ms every --stall-every-s seconds: what a lost TCP "
                   "segment does to a stream while it is retransmitted",
     "--stall-every-s": "how often a stall comes, s (the first one that long after --after-s)",
-    "--after-s": "apply nothing for the first V seconds (default 0), so that a session's handshake over UDP is "
-                 "not lost (a lost one costs Zenoh about 10 s)",
+    "--after-s": "loss, reordering and stalls only after the first V seconds (default 0), so that a session's "
+                 "handshake over UDP is not lost (a lost one costs Zenoh about 10 s); delay, jitter and the rate "
+                 "apply from the start",
 }
 
 
@@ -106,8 +107,8 @@ def _describe(imp: Impairment) -> str:
         parts.append(f"rate {imp.rate * 8 / 1e3:g} kbit/s (burst {imp.burst:g} B)")
     if imp.stall:
         parts.append(f"stall {imp.stall * 1e3:g} ms every {imp.stall_every:g} s")
-    if imp.after:
-        parts.append(f"from {imp.after:g} s on")
+    if imp.after and (imp.loss or imp.reorder or imp.stall):
+        parts.append(f"losses and stalls from {imp.after:g} s on")
     return ", ".join(parts)
 
 

@@ -51,9 +51,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-#: |v|² (m²/s²) or |F|² (N²) below which a controller does not act (nothing leaves the port through it anyway)
-EPS_SQ = 1e-9
-
 
 def split_power(p: float, dt: float) -> tuple[float, float]:
     """(energy in, energy out) of one period of port power ``p`` (W) over ``dt`` (s): dt·max(0, −p), dt·max(0, p)."""
@@ -71,10 +68,10 @@ def _correct(x, y, w: float, dt: float) -> tuple[tuple[float, float, float], flo
     Taking c y off x changes the port power x·y by −c|y|²: by exactly −W/dt (the deficit over one period),
     but never below zero (the cap).
     """
-    y2 = dot(y, y)
     p = dot(x, y)
-    if w >= 0.0 or y2 < EPS_SQ or p <= 0.0:
-        return (x[0], x[1], x[2]), 0.0
+    if w >= 0.0 or p <= 0.0:          # p > 0 implies |y|² > 0 (and c |y| ≤ |x| by the cap, whatever |y|)
+        return x, 0.0
+    y2 = dot(y, y)
     c = min(-w / (dt * y2), p / y2)
     return (x[0] - c * y[0], x[1] - c * y[1], x[2] - c * y[2]), c
 
@@ -141,30 +138,41 @@ class PortBooks:
         self.forgotten = 0.0
         self.w_min = 0.0
         self.created = 0.0
+        self.open_in = self.open_out = 0.0   # energy in and out while the loop was open (report only), J
         self.closed = True      # the loop through the channel is closed (the slave follows the master)
         self.active = 0
         self.periods = 0
         self.nonfinite = 0      # periods whose inputs were not finite (not booked; the port carried nothing)
-        self.remote_seen = False
 
     def receive(self, remote: float) -> None:
         """Take the other port's energy-in from a message: the largest seen is kept (it never decreases, so an
         older, smaller one — reordered or after a loss — changes nothing)."""
-        self.remote_seen = True
         if remote > self.remote_in:
             self.remote_in = remote
 
-    def book(self, p: float, dt: float, closed: bool = True) -> float:
-        """Account one period of port power ``p`` (W, after the controller); returns the observed W (J).
-        ``closed``: the loop through the channel is closed (only then does W count in :attr:`w_min`)."""
+    def new_remote(self) -> None:
+        """The other port is a new sender (restarted, or another master followed after a re-arm): its energy
+        counts from zero, and the observer starts from W = 0."""
+        self.remote_in = 0.0
+        self.restart()
+
+    def book(self, p: float, dt: float) -> None:
+        """Account one period of port power ``p`` (W, after the controller) while the loop is closed."""
         de_in, de_out = split_power(p, dt)
         self.e_in += de_in
         self.e_out += de_out
         self.periods += 1
         w = self.remote_in - self.e_out - self.forgotten              # W = E_in_remote − E_out
-        if closed and w < self.w_min:
+        if w < self.w_min:
             self.w_min = w
-        return w
+
+    def book_open(self, p: float, dt: float) -> None:
+        """Account one period of port power while the loop is open: in counters of its own, for the report only
+        (neither sent nor observed: energy exchanged while the slave does not follow is not the channel's)."""
+        de_in, de_out = split_power(p, dt)
+        self.open_in += de_in
+        self.open_out += de_out
+        self.periods += 1
 
     @property
     def w(self) -> float:
@@ -194,7 +202,8 @@ class PortBooks:
                 "remote_energy_in_J": self.remote_in, "set_aside_J": self.forgotten, "observed_energy_J": self.w,
                 "network_created_J": self.created + (max(0.0, -self.w) if self.closed else 0.0),
                 "min_observed_energy_J": self.w_min, "active_fraction": self.active / self.periods if self.periods else 0.0,
-                "periods": self.periods, "nonfinite_periods": self.nonfinite}
+                "periods": self.periods, "nonfinite_periods": self.nonfinite,
+                "open_loop_energy_in_J": self.open_in, "open_loop_energy_out_J": self.open_out}
 
 
 class MasterPassivity(PortBooks):
@@ -208,66 +217,67 @@ class MasterPassivity(PortBooks):
         super().__init__()
         self.config, self.dt = config, dt
         self.unit = 1.0 / force_gain if force_gain > 0 else 0.0   # channel units per watt at this port
-        self._f_pc = (0.0, 0.0, 0.0)                              # the controller's force last period, N
+        self._m_pc = 0.0                                          # the controller's force last period, |α v|, N
         self._pc_sq = 0.0                                         # Σ |F_pc|² over the periods, N²
         self.pc_max = 0.0                                         # the largest |F_pc|, N
         self.open_periods = 0                                     # periods the slave did not follow the master
 
-    def step(self, f, v, limit, closed: bool = True) -> tuple[float, float, float]:
+    def step(self, f, v, limit, closed: bool = True, dt: float | None = None) -> tuple[float, float, float]:
         """The force to apply (N): F_m passivated, then ``limit(F)`` (the clamp), booked with what is applied.
 
         ``f``: F_m as the reflection computed it, within the clamp (N); ``v``: the master tip's velocity (m/s);
         ``limit``: the clamp, a function of a force returning the force applied (it only shortens it, so it
         never adds energy), applied again when the controller acted; ``closed``: the slave follows the master
-        (the delayed loop is closed).  While it does not (the slave palpates or holds), the reflected force
-        is a bounded force on a passive hand, with no loop through the network to destabilise: the books
-        go on, the controller does not act, and when the loop closes again the observer starts from zero
-        (the energy exchanged meanwhile was not the channel's).
+        (the delayed loop is closed); ``dt``: the time this force will act, s (default the period; longer
+        after the loop skipped periods).  While the loop is open (the slave palpates or holds), the reflected
+        force is a bounded force on a passive hand, with no loop through the network to destabilise: the
+        controller does not act, the power goes to report-only counters (:meth:`PortBooks.book_open`), and
+        when the loop closes again the observer starts from zero.
         """
-        c, dt, u = self.config, self.dt, self.unit
+        c, u = self.config, self.unit
+        dt = self.dt if dt is None else dt
+        if not math.isfinite(f[0] + f[1] + f[2] + v[0] + v[1] + v[2]):
+            self.nonfinite += 1        # never into the books: a NaN there would stay for the rest of the session
+            self._m_pc = 0.0
+            return limit(f)
         if not closed:
             self.open_periods += 1
             self.open_loop()
-            self._f_pc = (0.0, 0.0, 0.0)
-        elif not self.closed:
+            self._m_pc = 0.0
+            self.book_open(dot(f, v) * u, dt)
+            return f
+        if not self.closed:
             self.restart()
-        if not math.isfinite(f[0] + f[1] + f[2] + v[0] + v[1] + v[2]):
-            self.nonfinite += 1        # never into the books: a NaN there would stay for the rest of the session
-            self._f_pc = (0.0, 0.0, 0.0)
-            return limit(f)
-        out = f
-        if c.enabled and closed:
-            w0 = self.w
-            w = w0 - max(0.0, dot(f, v) * u) * dt                        # W if F_m were applied as it is
-            g, alpha = impedance_pc(f, v, w / u if u > 0 else 0.0, dt)
-            pc = (g[0] - f[0], g[1] - f[1], g[2] - f[2])             # −α v, N
-            if c.jump_limit > 0.0:                                   # |ΔF_pc| ≤ jump_limit per period ...
-                p0, p1, p2 = self._f_pc
-                d0, d1, d2 = pc[0] - p0, pc[1] - p1, pc[2] - p2
-                dn = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-                if dn > c.jump_limit:
-                    s = c.jump_limit / dn
-                    soft = (p0 + s * d0, p1 + s * d1, p2 + s * d2)
-                    if dot(soft, v) > 0.0:   # a decaying damper force must never push along the motion
-                        soft = (0.0, 0.0, 0.0)
-                    g = (f[0] + soft[0], f[1] + soft[1], f[2] + soft[2])
-                    if w0 - max(0.0, dot(g, v) * u) * dt >= -c.jump_tolerance:   # ... while W ≥ −tolerance
-                        pc = soft
-            self._f_pc = pc
-            if alpha > 0.0:
-                self.active += 1
-            pc2 = dot(pc, pc)
-            self._pc_sq += pc2
-            if pc2 > self.pc_max * self.pc_max:
-                self.pc_max = math.sqrt(pc2)
-            if pc != (0.0, 0.0, 0.0):
-                out = limit((f[0] + pc[0], f[1] + pc[1], f[2] + pc[2]))
-        p = dot(out, v)
-        if out is not f:
-            self.dissipated += (dot(f, v) - p) * u * dt
-        self.book(p * u, dt, closed)
+        p = dot(f, v)
+        w0 = self.w
+        w = w0 - max(0.0, p * u) * dt                                    # W if F_m were applied as it is
+        if not c.enabled or (w >= 0.0 and self._m_pc == 0.0):   # nothing to do: the common case
+            self.book(p * u, dt)
+            return f
+        g, alpha = impedance_pc(f, v, w / u if u > 0 else 0.0, dt)
+        pc = (g[0] - f[0], g[1] - f[1], g[2] - f[2])                 # −α v, N
+        v2 = dot(v, v)
+        m = math.sqrt(alpha * alpha * v2)                            # |α v|, the damper's force, N
+        if c.jump_limit > 0.0 and abs(m - self._m_pc) > c.jump_limit and v2 > 0.0:
+            # the damper's force changes by at most jump_limit per period, always within this period's cap (at most
+            # cancelling F's component along v: a decaying damper must not outlive the force it damps) ...
+            soft_m = self._m_pc + math.copysign(c.jump_limit, m - self._m_pc)
+            a = min(soft_m / math.sqrt(v2), max(0.0, p) / v2)
+            soft = (-a * v[0], -a * v[1], -a * v[2])
+            if w0 - max(0.0, (p - a * v2) * u) * dt >= -c.jump_tolerance:   # ... while W ≥ −tolerance
+                pc, m = soft, a * math.sqrt(v2)
+        self._m_pc = m
+        if alpha > 0.0:
+            self.active += 1
+        pc2 = dot(pc, pc)
+        self._pc_sq += pc2
+        if pc2 > self.pc_max * self.pc_max:
+            self.pc_max = math.sqrt(pc2)
+        out = f if pc == (0.0, 0.0, 0.0) else limit((f[0] + pc[0], f[1] + pc[1], f[2] + pc[2]))
+        p_out = dot(out, v)
+        self.dissipated += (p - p_out) * u * dt
+        self.book(p_out * u, dt)
         return out
-
 
     def summary(self) -> dict:
         return {**super().summary(), "controller_force_rms_N": math.sqrt(self._pc_sq / self.periods) if self.periods else 0.0,
@@ -303,7 +313,7 @@ class SlavePassivity(PortBooks):
         """A period in which the channel commands nothing (hold, palpation, re-sync): no flow, W still booked."""
         self._p_d = self.p_c = None
         self.open_loop()
-        self.book(0.0, self.dt, closed=False)
+        self.book_open(0.0, self.dt)
 
     def step(self, p_d, f) -> tuple[float, float, float]:
         """The command for this period (m) from the master's mapped position ``p_d`` (m) and the force sent

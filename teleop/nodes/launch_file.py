@@ -22,7 +22,7 @@ A launch file names a session and lists processes::
     delay_ms = 25                 # one-way, ms; a number (both directions) or [forward, backward]
     jitter_ms = 2                 # ± ms; also loss_percent, reorder_percent, rate_kbps, stall_ms, stall_every_s
     udp = false                   # also a UDP link (best-effort traffic; default: when loss or reordering is set)
-    after_s = 0                   # impairments start this long after the link (default 0; 5 with udp)
+    after_s = 0                   # loss, reordering and stalls only after this (default 0; 5 with udp)
     seed = 0
 
 The schema is a pydantic model in strict mode: a key that is not in it is
@@ -111,7 +111,8 @@ class LinkSpec:
     udp : bool or None
         Also a UDP link, for best-effort traffic (Zenoh multilink); None: when any loss or reordering is set.
     after : float or None
-        s after the link starts before anything applies; None: 0, or :data:`UDP_AFTER` with a UDP side.
+        s after the link starts before loss, reordering and stalls apply (delay, jitter and the rate apply from
+        the start); None: 0, or :data:`UDP_AFTER` with a UDP side.
     seed : int
         Seeds the link's random draws.
 
@@ -427,6 +428,13 @@ def check_links(procs: list[ProcessSpec], links: list[LinkSpec], keys: str | Non
             raise ConfigError(f"{where}: the {role} process is at one end of a link, and its command gives "
                               "--zenoh-config: the launcher gives it a configuration of its own (gossip off, so "
                               "that it cannot go round the link)")
+        if by_role[role].connect:
+            raise ConfigError(f"{where}: the {role} process is at one end of a link and has connect = "
+                              f"{by_role[role].connect}: another way out of it could go round the link; remove them")
+    routers = [p.role for p in procs if p.role == "router" and p.role not in (a, b)]
+    if routers:
+        raise ConfigError(f"{where}: a router in the session would be joined to both {a} and {b} (the full mesh) and "
+                          "could carry their traffic round the link; run the link's session without one")
 
 
 #: roles that cannot join a secure session: a replay publishes a recording as its master and slave

@@ -40,6 +40,7 @@ import atexit
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -71,15 +72,6 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 #: the Zenoh configuration of the two roles at the ends of a link: gossip off, so that neither learns the other's
 #: real locators from a third peer and dials round the link (the launch file's full mesh needs no gossip)
 LINK_ZENOH_CONFIG = {"scouting": {"gossip": {"enabled": False}}}
-
-
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port that is free now on ``host``."""
-    import socket
-
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 class Supervisor:
@@ -143,7 +135,7 @@ class Supervisor:
                         "connect": f"{self.lf.scheme}/{host}:{port}", "forward": fwd, "backward": bwd,
                         "seed": spec.seed, "stats": str(self.run_dir / f"{name}.json")})
             if spec.uses_udp:
-                port, target = free_udp_port(host), free_udp_port(host)
+                port, target = free_port(host, socket.SOCK_DGRAM), free_port(host, socket.SOCK_DGRAM)
                 fwd, bwd = spec.impairments(udp=True)
                 out.append({"role": f"{name}-udp", "between": (first, second), "scheme": "udp",
                             "listen": f"udp/{host}:{port}", "to": f"udp/{host}:{target}",
@@ -371,7 +363,7 @@ class Supervisor:
                     break
                 if until and until <= set(done):
                     break
-                if not until and len(done) == len(self.procs):
+                if not until and set(done) >= {p.role for p in self.lf.processes}:   # the links never end alone
                     break
                 if any(r in done for r in self.procs if r not in until and r not in optional) and until:
                     role = next(r for r in done if r not in until and r not in optional)

@@ -36,9 +36,27 @@ from device.errors import ConfigError
 from teleop.nodes.launcher import LinkSpec, Supervisor, load_launch_file, secured, with_link, with_observers
 from teleop.nodes.process import warm_up_compiled_core
 
-#: the slave's watchdog timeout and the master's force fade without jitter, ms (launch/loopback.toml's and the
-#: master's defaults); a link with jitter J adds 2 J to each
-WATCHDOG_MS, FADE_MS = 14.0, (5.0, 15.0)
+
+def option_values(lf, role: str, option: str, n: int) -> list[float] | None:
+    """The ``n`` numbers after the last ``option`` in the launch file's command of ``role`` (None if absent)."""
+    for p in lf.processes:
+        if p.role == role:
+            words = p.command
+            at = [i for i, w in enumerate(words) if w == option]
+            if at and at[-1] + n < len(words):
+                return [float(w) for w in words[at[-1] + 1 : at[-1] + 1 + n]]
+    return None
+
+
+def jitter_settings(lf, jitter: float) -> tuple[float, list[float]]:
+    """The slave's watchdog timeout and the master's force fade for a link with ±``jitter`` (s): the launch file's
+    own values (or the defaults) plus 2 × the jitter, ms."""
+    from teleop.control.modes import SlaveConfig
+    from teleop.nodes.master import MasterConfig
+
+    wd = (option_values(lf, "slave", "--watchdog-ms", 1) or [SlaveConfig().watchdog_timeout * 1e3])[0]
+    fade = option_values(lf, "master", "--fade-ms", 2) or [x * 1e3 for x in MasterConfig().fade]
+    return wd + 2e3 * jitter, [x + 2e3 * jitter for x in fade]
 
 
 def collect(run_dir: Path) -> dict:
@@ -300,10 +318,10 @@ def loopback(duration: float | None = None, report_path: str | None = None, seed
         network = {"delay_ms": delay * 1e3, "jitter_ms": jitter * 1e3, "loss_percent": loss * 100,
                    "link": "tcp + udp" if spec.uses_udp else "tcp", "impairments_after_s": spec.start_after}
         if jitter:   # arrivals spread by up to 2 J: neither the watchdog nor the fade may take that for a loss
-            wd, fade = WATCHDOG_MS + 2e3 * jitter, [f"{x + 2e3 * jitter:g}" for x in FADE_MS]
+            wd, fade = jitter_settings(lf, jitter)
             extra["slave"] += ["--watchdog-ms", f"{wd:g}"]
-            extra["master"] += ["--fade-ms", *fade]
-            network.update(watchdog_ms=wd, fade_ms=[float(x) for x in fade])
+            extra["master"] += ["--fade-ms", *(f"{x:g}" for x in fade)]
+            network.update(watchdog_ms=wd, fade_ms=fade)
     if not passivity:
         extra["master"].append("--no-passivity")
         extra["slave"].append("--no-passivity")

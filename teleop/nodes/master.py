@@ -57,6 +57,8 @@ log = logging.getLogger("palpate.master")
 #: estimates Zenoh keeps for the loop between two polls (it takes them every period; over a jittery link they
 #: arrive in bunches)
 ESTIMATE_RING = 64
+#: where the slave's energy-in is in an ESTIMATE's values
+ESTIMATE_ENERGY = P.ENERGY_AT[P.MsgType.ESTIMATE]
 #: the report's cycle compute: a sum of the loop's stages (over the stage timer's newest cycles)
 STAGE_SUMS = {"cycle_compute_us": ("poll", "control", "encode")}
 
@@ -81,6 +83,10 @@ class MasterConfig(Settings):
 
     def __post_init__(self):
         super().__post_init__()
+        if self.force_gain == 0.0 and self.passivity:
+            raise ConfigError("--force-gain 0 reflects no force, so there is no loop through the network for passivity "
+                              "control to keep stable, and the slave's controller would get no energy to move with: "
+                              "give --no-passivity here and to the slave")
         if not self.fade[0] < self.fade[1]:
             raise ConfigError(f"--fade-ms: the fade must start before it ends, got {self.fade[0] * 1e3:g} "
                               f"and {self.fade[1] * 1e3:g} ms")
@@ -131,6 +137,7 @@ class Master:
         self._sources = []
         self._max_f2 = 0.0   # largest ‖F_m‖² reflected so far
         self.passivity = MasterPassivity(PassivityConfig(enabled=config.passivity), config.dt, config.force_gain)
+        self._est_restarts = 0
 
     def declare(self):
         s, k = self.session, self.keys
@@ -179,11 +186,8 @@ class Master:
             log.warning("ignored a hand goal: %s", exc)
 
     def clamp(self, f) -> tuple[float, float, float]:
-        """‖F_m‖ ≤ force_limit (three floats, N); counts the clamped cycles."""
-        f, clamped = clamp_force_floats(f, (0.0, 0.0, 0.0), math.inf, self.config.force_limit)
-        if clamped:
-            self.stats["clamped_cycles"] += 1
-        return f
+        """‖F‖ ≤ force_limit (three floats, N): the clamp again after the passivity controller (not counted)."""
+        return clamp_force_floats(f, (0.0, 0.0, 0.0), math.inf, self.config.force_limit)[0]
 
     def reflected_force(self, now: float) -> tuple[tuple[float, float, float], P.Message | None]:
         """F_m = clamp(−k_f F̂_e · fade(age), force_limit), three floats (N), and the estimate it came from
@@ -201,22 +205,30 @@ class Master:
         e0, e1, e2 = est.values[0:3].tolist()                 # F̂_e, the ESTIMATE's first field
         s = -c.force_gain * a
         f = (s * e0, s * e1, s * e2)                           # −k_f F̂_e · fade
-        return clamp_force_floats(f, (0.0, 0.0, 0.0), math.inf, c.force_limit)[0], est   # ‖F_m‖ ≤ limit
+        f, clamped = clamp_force_floats(f, (0.0, 0.0, 0.0), math.inf, c.force_limit)   # ‖F_m‖ ≤ limit
+        if clamped:
+            self.stats["clamped_cycles"] += 1
+        return f, est
 
-    def passivated_force(self, q: np.ndarray, qd: np.ndarray, f):
-        """The force to apply (N, after the passivity controller and the clamp) and J_m(q) (rows)."""
+    def passivated_force(self, q: np.ndarray, qd: np.ndarray, f, est: P.Message | None, dt: float | None = None):
+        """The force to apply (N, after the passivity controller and the clamp) and J_m(q) (rows), from F_m and
+        the estimate it came from (its energy-in and whether the slave follows); ``dt``: the time it acts, s."""
         _, J = self.model.kinematics.fk_and_J_floats(q)
         (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J
         w0, w1, w2 = qd.tolist()
         v = (j00 * w0 + j01 * w1 + j02 * w2, j10 * w0 + j11 * w1 + j12 * w2, j20 * w0 + j21 * w1 + j22 * w2)  # v_m = J q̇
-        est, _ = self.est_in.latest()
-        closed = est is not None and bool(est.flags & P.SLAVE_FOLLOWS)   # the slave follows: the loop is closed
-        return self.passivity.step(f, v, self.clamp, closed), J
+        closed = False
+        if est is not None:
+            restarts = self.est_in.stats.restarts
+            if restarts != self._est_restarts:            # a restarted slave: its energy counts from zero
+                self._est_restarts = restarts
+                self.passivity.new_remote()
+            self.passivity.receive(float(est.values[ESTIMATE_ENERGY]))       # the slave's E_in
+            closed = bool(est.flags & P.SLAVE_FOLLOWS)     # the slave follows: the loop through the network is closed
+        return self.passivity.step(f, v, self.clamp, closed, dt), J
 
-    def torque(self, q: np.ndarray, f, J=None) -> np.ndarray:
-        """τ_m = g_m(q) + J_m(q)ᵀ F_m, N·m (3,), on floats (teleop.control.tracking)."""
-        if J is None:
-            _, J = self.model.kinematics.fk_and_J_floats(q)
+    def torque(self, q: np.ndarray, f, J) -> np.ndarray:
+        """τ_m = g_m(q) + J_m(q)ᵀ F_m, N·m (3,), on floats (teleop.control.tracking); ``J``: J_m(q) as rows."""
         return jacobian_transpose_torque(J, f, self.model.g(q).tolist())
 
     def run(self, duration: float | None = None) -> None:
@@ -225,7 +237,7 @@ class Master:
         c = self.config
         # warm up every code path of the cycle once (lazy imports, first calls) before the loop's first deadline
         st = self.device.read()
-        self.torque(st.q, *self.passivated_force(st.q, np.zeros(3), self.reflected_force(time.monotonic())[0]))
+        self.torque(st.q, *self.passivated_force(st.q, np.zeros(3), *self.reflected_force(time.monotonic())))
         self.diff.update(st.q)
         self.diff.reset(st.q)
         self.pub.seq = 0
@@ -233,6 +245,7 @@ class Master:
         gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
         loop = RateLoop(c.dt)
         t_end = None if duration is None else time.monotonic() + duration
+        t_prev = time.monotonic()
         stages = self.stages
         perf = time.perf_counter
         while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
@@ -249,9 +262,9 @@ class Master:
             qd = self.diff.update(st.q)
             now = time.monotonic()
             f, est = self.reflected_force(now)
-            if est is not None:
-                self.passivity.receive(float(est.values[P.ENERGY_AT[P.MsgType.ESTIMATE]]))   # the slave's E_in
-            f, J = self.passivated_force(st.q, qd, f)
+            # booked over the time since the last cycle (more than a period after a late one; at most 50 ms)
+            f, J = self.passivated_force(st.q, qd, f, est, min(max(now - t_prev, c.dt), 0.05))
+            t_prev = now
             tau = self.torque(st.q, f, J)
             m3 = perf()
             try:

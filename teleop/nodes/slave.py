@@ -59,6 +59,8 @@ from teleop.transport.timing import SERVICE_PRIORITY, RateLoop, Samples, StageTi
 
 log = logging.getLogger("palpate.slave")
 
+#: where the master's energy-in is in a MASTER_STATE's values
+MASTER_ENERGY = P.ENERGY_AT[P.MsgType.MASTER_STATE]
 #: master samples Zenoh keeps for the loop (64 ms at 1 kHz; the watchdog trips on far less silence)
 MASTER_RING = 64
 #: mode changes kept for the report (the newest; all are counted and published as events)
@@ -186,6 +188,7 @@ class Slave:
         self.truth_err = [0, 0.0]  # count and Σ ((F̂_e − F_true)·n)², scoring only
         self.master_used: P.Message | None = None   # the master sample the last cycle's law used
         self.oscillation = ContactOscillation(config.dt)
+        self._master_restarts = self._master_changes = 0
         self._stop = threading.Event()
 
     # the machine's state, read by the loop, the bench and the tests
@@ -337,8 +340,13 @@ class Slave:
         self.master_used = msg
         if msg is None:
             return self.machine.step(now, st.t, st.q, est, None, rx, self.master_in.stats.gaps)
-        return self.machine.step(now, st.t, st.q, est, msg.values[:3], rx, self.master_in.stats.gaps,
-                                 float(msg.values[P.ENERGY_AT[P.MsgType.MASTER_STATE]]))   # the master's E_in
+        stats = self.master_in.stats
+        if stats.restarts != self._master_restarts or stats.source_changes != self._master_changes:
+            # a restarted master, or another one followed after a re-arm: its energy counts from zero
+            self._master_restarts, self._master_changes = stats.restarts, stats.source_changes
+            self.machine.passivity.new_remote()
+        return self.machine.step(now, st.t, st.q, est, msg.values[:3], rx, stats.gaps,
+                                 float(msg.values[MASTER_ENERGY]))   # the master's E_in
 
     @property
     def zone_entries(self) -> list[dict]:

@@ -97,14 +97,12 @@ class Stream:
         """A value block of a binary stream, shape (N, n) (n = 1 blocks as (N,))."""
         if self.msg_type is None:
             raise KeyError(f"{self.topic} is not a binary stream (encoding {self.encoding})")
-        i = 0
-        for fname, n, _ in P.LAYOUT[self.msg_type]:
-            if fname == name:
-                block = self.values[:, i : i + n]
-                return block[:, 0] if n == 1 else block
-            i += n
-        names = [f for f, _, _ in P.LAYOUT[self.msg_type]]
-        raise KeyError(f"{self.msg_type.name} has no field {name!r}; fields: {', '.join(names)}")
+        where = P.OFFSETS[self.msg_type].get(name)
+        if where is None:
+            raise KeyError(f"{self.msg_type.name} has no field {name!r}; fields: {', '.join(P.OFFSETS[self.msg_type])}")
+        i, n = where
+        block = self.values[:, i : i + n]
+        return block[:, 0] if n == 1 else block
 
     @property
     def fields(self) -> dict[str, np.ndarray]:

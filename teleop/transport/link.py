@@ -239,6 +239,10 @@ class _Direction:
         if stream:
             release = max(release, self.last_release)
         release = self._unstall(release)
+        if not stream and self.last_release - 1e-9 <= release <= self.last_release:
+            # a tie (datagrams held to one stall's end, say): the event loop does not keep the order of timers due
+            # at the same time, and Zenoh drops what comes out of order, so ties leave in arrival order
+            release = self.last_release + 1e-9
         self.last_release = max(release, self.last_release)
         return release
 

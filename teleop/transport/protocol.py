@@ -72,11 +72,9 @@ class MsgType(enum.IntEnum):
 
 #: J: the largest port energy carried (a 3.3 N device moving at 1 m/s without pause for a month is 8.6e6 J)
 MAX_ENERGY = 1e9
-#: the ``energy`` block of MASTER_STATE and ESTIMATE (protocol version 2): the sender's port energies in the
-#: channel's units (teleop.control.passivity): energy in (entered the channel at the sender's port), energy out
-#: (left it there) and the energy the sender's passivity controller dissipated, each accumulated since the
-#: sender started, J
-ENERGY_FIELDS = ("in", "out", "dissipated")
+#: (the ``energy`` block of MASTER_STATE and ESTIMATE, protocol version 2, is the sender's port energies in the
+#: channel's units, teleop.control.passivity: energy in, energy out and the energy its passivity controller
+#: dissipated, each accumulated since the sender started, J)
 
 #: ESTIMATE flags bit (protocol version 2; the low bits are the observer's Flags): the slave's command followed the
 #: master in the period of this estimate (TELEOP) — the delayed loop through the channel is closed.  While it is
@@ -97,17 +95,18 @@ LAYOUT: dict[MsgType, tuple[tuple[str, int, float], ...]] = {
 COUNTS = {t: sum(n for _, n, _ in blocks) for t, blocks in LAYOUT.items()}
 
 
-def _offset(msg_type: MsgType, name: str) -> int:
-    i = 0
-    for fname, n, _ in LAYOUT[msg_type]:
-        if fname == name:
-            return i
+def _offsets(msg_type: MsgType) -> dict[str, tuple[int, int]]:
+    out, i = {}, 0
+    for name, n, _ in LAYOUT[msg_type]:
+        out[name] = (i, n)
         i += n
-    raise KeyError(name)
+    return out
 
 
+#: per type, each value block's (offset, count) in the values
+OFFSETS = {t: _offsets(t) for t in LAYOUT}
 #: where the ``energy`` block starts in the values of the types that carry one (its first value: energy in)
-ENERGY_AT = {t: _offset(t, "energy") for t in (MsgType.MASTER_STATE, MsgType.ESTIMATE)}
+ENERGY_AT = {t: OFFSETS[t]["energy"][0] for t in (MsgType.MASTER_STATE, MsgType.ESTIMATE)}
 
 
 class Mode(enum.IntEnum):
@@ -229,12 +228,11 @@ class Message(NamedTuple):
 
     def field(self, name: str) -> np.ndarray:
         """The named block of values (e.g. ``msg.field("q")``)."""
-        i = 0
-        for fname, n, _ in LAYOUT[self.type]:
-            if fname == name:
-                return self.values[i : i + n]
-            i += n
-        raise KeyError(f"{self.type.name} has no field {name!r}")
+        try:
+            i, n = OFFSETS[self.type][name]
+        except KeyError:
+            raise KeyError(f"{self.type.name} has no field {name!r}") from None
+        return self.values[i : i + n]
 
 
 _PACKERS = {t: struct.Struct(f"<{n}d") for t, n in COUNTS.items()}

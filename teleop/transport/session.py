@@ -305,9 +305,9 @@ def zenoh_message(exc: BaseException) -> str:
     return text
 
 
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free now on ``host`` (for loopback sessions and tests)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+def free_port(host: str = "127.0.0.1", kind: int = socket.SOCK_STREAM) -> int:
+    """A TCP port (``kind`` SOCK_DGRAM: a UDP one) that is free now on ``host`` (for loopback sessions and tests)."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, kind) as s:
         s.bind((host, 0))
         return s.getsockname()[1]
 
