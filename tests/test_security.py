@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import threading
@@ -30,9 +29,9 @@ import time
 import uuid
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
+from netns import two_hosts  # noqa: F401  (the fixture, shared with test_two_hosts)
 
 from teleop.nodes.launcher import LaunchFile, ProcessSpec, Supervisor
 from teleop.security.keys import DEFAULT_HOSTS, init_keys
@@ -218,47 +217,13 @@ def test_attacks_on_a_live_secure_session(tmp_path):
 
 
 # ---------------------------------------------------------------- two network namespaces
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
-
-
-@pytest.fixture
-def two_hosts():
-    """Two network namespaces joined by a veth pair: (namespace, address) of each end, in 10.x test ranges."""
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("needs root and iproute2 to create network namespaces")
-    rng = np.random.default_rng(os.getpid())
-    tag = f"{os.getpid() % 10000}{uuid.uuid4().hex[:4]}"
-    a, b = f"palA{tag}", f"palB{tag}"
-    net = f"10.{int(rng.integers(64, 250))}.{int(rng.integers(0, 250))}"
-    try:
-        _ip("netns", "add", a)
-        _ip("netns", "add", b)
-        _ip("link", "add", f"va{tag}", "type", "veth", "peer", "name", f"vb{tag}")
-        _ip("link", "set", f"va{tag}", "netns", a)
-        _ip("link", "set", f"vb{tag}", "netns", b)
-        for ns, dev, addr in ((a, f"va{tag}", f"{net}.1"), (b, f"vb{tag}", f"{net}.2")):
-            _ip("-n", ns, "addr", "add", f"{addr}/30", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
-    except subprocess.CalledProcessError as exc:
-        for ns in (a, b):
-            subprocess.run(["ip", "netns", "del", ns], check=False, capture_output=True)
-        pytest.skip(f"cannot create network namespaces here: {exc.stderr.strip()}")
-    try:
-        yield (a, f"{net}.1"), (b, f"{net}.2")
-    finally:
-        for ns in (a, b):   # deleting a namespace deletes its end of the veth pair, and the pair with it
-            subprocess.run(["ip", "netns", "del", ns], check=False, capture_output=True)
-
-
 class _NsRelay:
     """The watcher for the namespaced session: it must run inside namespace B, so a small program there
     prints what it saw as JSON when its stdin closes."""
 
     SCRIPT = """
 import json, sys, time
-sys.path.insert(0, {root!r})
+sys.path[:0] = [{root!r}, {root!r} + "/tests"]   # tests.netns is imported as netns
 from tests.test_security import Watcher
 w = Watcher({session!r}, {keys!r}, {eps!r})
 w.wait_teleop(60.0)
@@ -289,7 +254,7 @@ w.close()
             self.proc.wait()
 
 
-def test_attacks_across_two_network_namespaces(tmp_path, two_hosts):
+def test_attacks_across_two_network_namespaces(tmp_path, two_hosts):  # noqa: F811  (the fixture)
     """The slave in namespace A, the master, the watcher and every intruder in namespace B: each link crosses
     the veth pair between two network stacks, with the certificates naming the two addresses."""
     (ns_a, addr_a), (ns_b, addr_b) = two_hosts
