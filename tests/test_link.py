@@ -162,7 +162,7 @@ def test_tcp_each_message_arrives_no_earlier_than_its_delay_in_order_and_intact(
     assert f["bytes_in"] == f["bytes_out"] == b["bytes_out"] == 40 * 64
     assert f["dropped"] == f["reordered"] == 0
     assert f["delay_ms"]["p50"] >= 25.0 and b["delay_ms"]["p50"] >= 10.0
-    assert stats["connections"] == {"accepted": 1, "open": 0}
+    assert stats["connections"] == {"accepted": 1, "open": 0, "refused": 0}
     assert stats["configured"]["forward"]["delay_ms"] == pytest.approx(30)
 
 
@@ -708,3 +708,19 @@ def test_the_link_is_the_only_way_from_the_master_to_the_slave(tmp_path, gossip_
         assert forwarded >= 300 * 120                  # and the samples crossed it
     else:
         assert set(to_slave) - {link["connect"]}       # gossip: a direct link (what the launcher prevents)
+
+
+def test_a_far_end_that_refuses_is_counted_and_the_client_closed(caplog):
+    """Nothing listens behind the link: each client connection is closed at once and counted as refused (the link
+    says so once), and the link goes on running."""
+    with LinkProxy("tcp/127.0.0.1:0", f"tcp/127.0.0.1:{free_port()}") as link:
+        host, port = link.endpoint.partition("/")[2].rsplit(":", 1)
+        for _ in range(3):
+            with socket.create_connection((host, int(port)), timeout=HANG) as c:
+                c.settimeout(HANG)
+                assert c.recv(1) == b""                      # closed by the link, not left hanging
+        t_end = time.monotonic() + HANG
+        while link.stats()["connections"]["refused"] < 3 and time.monotonic() < t_end:
+            time.sleep(0.02)
+        assert link.stats()["connections"] == {"accepted": 3, "open": 0, "refused": 3}
+    assert sum("refused the connection" in r.getMessage() for r in caplog.records) == 1

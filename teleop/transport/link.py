@@ -31,6 +31,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import logging
 import math
 import socket
 import threading
@@ -377,6 +378,7 @@ class LinkProxy:
         self._down: _Downstream | None = None
         self.accepted = 0                 # TCP connections accepted, and open now
         self.open = 0
+        self.refused = 0                  # TCP connections the far end refused (each closed on the client)
         self.endpoint: str | None = None  # the endpoint listened on, once started
         self._t_start = 0.0               # loop time when the proxy started
         self._t_started: float | None = None
@@ -480,7 +482,11 @@ class LinkProxy:
         try:
             try:
                 up_r, up_w = await asyncio.open_connection(*self._to_addr)
-            except OSError:
+            except OSError as exc:
+                self.refused += 1
+                if self.refused == 1:     # once: the client retries, and each retry would say it again
+                    logging.getLogger("palpate.link").warning(
+                        "link: %s refused the connection (%s): is it running? (counted as 'refused')", self.to, exc)
                 down_w.close()
                 return
             for w in (down_w, up_w):
@@ -568,7 +574,7 @@ class LinkProxy:
                "uptime_s": up if up is None else round(up, 3), "scheduling": self.scheduling,
                "configured": {"forward": self.forward.describe(), "backward": self.backward.describe()}}
         if self.scheme == "tcp":
-            out["connections"] = {"accepted": self.accepted, "open": self.open}
+            out["connections"] = {"accepted": self.accepted, "open": self.open, "refused": self.refused}
         else:
             out["connections"] = {"clients": len(self._down.ups) if self._down is not None else 0}
         for name, d in (("forward", self.fwd), ("backward", self.bwd)):

@@ -53,6 +53,10 @@ def selector(key_expr: str, **params: str | None) -> str:
     return f"{key_expr}?{';'.join(items)}" if items else key_expr
 
 
+#: s: after a query ends with no reply, how long ``check`` may still explain it (a stop, a peer that left)
+NO_REPLY_GRACE = 0.5
+
+
 def ask(session: zenoh.Session, sel: str, timeout: float, check=None, period: float = 0.02) -> dict:
     """The first reply to the selector ``sel``, ok or error, parsed as a JSON object.
 
@@ -96,6 +100,16 @@ def ask(session: zenoh.Session, sel: str, timeout: float, check=None, period: fl
                 check()
     finally:
         cancel.cancel()   # the first reply is enough; a stopped or abandoned query must not linger
+    if not replies and check is not None:
+        # the query ended without a reply: when that is because this process is being stopped, or the peer is
+        # leaving (its queryable went first), ``check`` says so better; give it a moment (the stop request and
+        # the peer's going come from other threads, and may lag the query's end)
+        t_grace = time.monotonic() + NO_REPLY_GRACE
+        while True:
+            check()
+            if time.monotonic() >= t_grace:
+                break
+            time.sleep(period)
     if not replies:
         raise TimeoutError(f"no reply to {sel} within {timeout:g} s: is the slave of this session running "
                            "and reachable (check --session and --connect)?")
