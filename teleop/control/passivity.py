@@ -302,18 +302,21 @@ class SlavePassivity(PortBooks):
         self.p_c: tuple[float, float, float] | None = None    # the passivated command, m
         self._p_d: tuple[float, float, float] | None = None   # the master's mapped position last period, m
         self.drift_max = 0.0                                   # the largest |p_d − p_c| seen, m
+        self._drifting = False                                 # p_c differs from p_d (the controller held it back)
 
     def resume(self, p) -> None:
         """Follow the master again from position ``p`` (m: the command where following resumes; no drift), the
         observer from W = 0 (:meth:`PortBooks.restart`)."""
         self.p_c = self._p_d = (p[0], p[1], p[2])
+        self._drifting = False
         self.restart()
 
     def idle(self) -> None:
-        """A period in which the channel commands nothing (hold, palpation, re-sync): no flow, W still booked."""
-        self._p_d = self.p_c = None
-        self.open_loop()
-        self.book_open(0.0, self.dt)
+        """A period in which the channel commands nothing (hold, palpation, re-sync): no flow (nothing to book)."""
+        if self.p_c is not None or self.closed:   # the first idle period: the loop opens
+            self._p_d = self.p_c = None
+            self.open_loop()
+        self.periods += 1
 
     def step(self, p_d, f) -> tuple[float, float, float]:
         """The command for this period (m) from the master's mapped position ``p_d`` (m) and the force sent
@@ -327,10 +330,16 @@ class SlavePassivity(PortBooks):
         if self.p_c is None or self._p_d is None:
             self.resume(p_d)
         q0, q1, q2 = self._p_d
-        self._p_d = (p_d[0], p_d[1], p_d[2])
+        p_d = (p_d[0], p_d[1], p_d[2])
+        self._p_d = p_d
         v = ((p_d[0] - q0) / dt, (p_d[1] - q1) / dt, (p_d[2] - q2) / dt)    # v_sd: what the master's motion asks
-        c0, c1, c2 = self.p_c
         p_v = dot(f, v)
+        if not self._drifting and (not c.enabled or self.w - max(0.0, p_v * u) * dt >= 0.0):
+            # the common case: the command is the master's position and the energy is there: nothing to do
+            self.p_c = p_d
+            self.book(p_v * u, dt)
+            return p_d
+        c0, c1, c2 = self.p_c
         v_pc, p = v, p_v
         if c.enabled:
             w0 = self.w
@@ -358,6 +367,9 @@ class SlavePassivity(PortBooks):
         drift = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         if drift > self.drift_max:
             self.drift_max = drift
+        self._drifting = drift > 1e-9        # ≤ 1 nm: the command is back on the master's position
+        if not self._drifting:
+            self.p_c = p_d
         self.book(p * u, dt)
         return self.p_c
 
