@@ -330,8 +330,16 @@ def test_palpate_calibrate_on_the_stand_in_fits_the_simulators_arm(tmp_path, cap
 
     from teleop.cli import main
 
-    assert main(["calibrate", "--device", "touch", "--hd-library", "standin", "--duration", "3", "--quiet",
-                 "--seed", str(seed), "--model", "rigid", "-o", str(tmp_path / "touch")]) == 0
+    argv = ["calibrate", "--device", "touch", "--hd-library", "standin", "--duration", "3", "--quiet",
+            "--seed", str(seed), "--model", "rigid", "-o", str(tmp_path / "touch")]
+    for _attempt in range(3):
+        # calibrate refuses a record that scheduling stalls have cut into (its own "too loaded" error, by design):
+        # that says nothing of the fit, so such a run is tried again; any other failure fails the test
+        code = main(argv)
+        err = capsys.readouterr().err
+        if code == 0 or "the machine was too loaded" not in err:
+            break
+    assert code == 0, err
     fit = json.loads((tmp_path / "touch-rigid.json").read_text())
     assert min(fit["fit"]["r2_per_joint"]) >= 0.999, fit["fit"]
     ref = np.array(list(fit["reference"].values()))
