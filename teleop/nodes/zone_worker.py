@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 
 from device.errors import IdentificationError, PalpateError
 from teleop.transport.query import error_doc, reply_doc
+from teleop.transport.timing import steady_allocator
 
 if TYPE_CHECKING:
     from classification.registry import ZoneRegistry
@@ -75,6 +76,7 @@ def serve_zones(conn, library_path: str | None) -> None:
     (EOF, or a broken pipe on a reply) ends the loop quietly.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # also inherited from ZoneWorker's start; set again here
+    steady_allocator()   # every palpation's record arrives here pickled: large blocks, mapped and returned
     try:  # started under SCHED_OTHER (ZoneWorker); also below any nice level the parent fell back to
         os.nice(10)
     except (AttributeError, OSError):

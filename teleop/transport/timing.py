@@ -106,10 +106,42 @@ def service_threads_priority(priority: int = SERVICE_PRIORITY) -> str:
     return f"{', '.join(sorted(got)) or 'default'} ({len(tids) - 1} threads)"
 
 
+#: glibc's mallopt parameter numbers (malloc.h)
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+#: bytes: allocations from this size up get their own mapping, returned to the system when freed
+MMAP_THRESHOLD = 128 * 1024
+
+
+def steady_allocator() -> bool:
+    """Best effort (glibc): keep a long-running process's heap from creeping up; True if set.
+
+    glibc raises its mmap threshold each time a large block is freed, up
+    to 32 MB, so that later large blocks (a palpation's record pickled for
+    the zone worker, 0.1–0.5 MB; an identification's JSON) come from the
+    heap of whichever thread's arena allocates them; the small blocks left
+    between them keep that memory from going back, and the process grew by
+    5–10 MB an hour at one identification every 9 s (docs/performance.md,
+    "Memory").  Fixing the threshold (128 kB, glibc's own starting value)
+    stops the adjustment: large blocks are mapped and unmapped as they come
+    and go, and free heap tops beyond 128 kB are trimmed.  The number of
+    arenas is left alone: fewer arenas would make the loop thread wait on a
+    lock held by a Zenoh thread.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(libc.mallopt(M_TRIM_THRESHOLD, MMAP_THRESHOLD))
+    except (OSError, AttributeError):   # not glibc (musl has no mallopt)
+        return False
+
+
 def prepare_realtime_process() -> None:
     """Call at process start: a 100 µs GIL switch interval (CPython's default is 5 ms),
-    so a callback thread holding the GIL delays the control loop by at most that much."""
+    so a callback thread holding the GIL delays the control loop by at most that much;
+    and a steady allocator (:func:`steady_allocator`)."""
     sys.setswitchinterval(1e-4)
+    steady_allocator()
 
 
 def _read_stat(path: str) -> tuple[str, list[str]]:
