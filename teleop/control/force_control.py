@@ -88,7 +88,8 @@ class ForceController:
     config : ForceControlConfig
     """
 
-    def __init__(self, model: RobotModel, n, dt: float, config: ForceControlConfig | None = None) -> None:
+    def __init__(self, model: RobotModel, n, dt: float, config: ForceControlConfig | None = None,
+                 compiled: bool = True) -> None:
         self.model = model
         n = np.asarray(n, dtype=float)
         if n.shape != (3,) or not math.isfinite(float(n @ n)) or np.linalg.norm(n) < 1e-9:
@@ -99,6 +100,19 @@ class ForceController:
         self.config = config or ForceControlConfig()
         self.integral = 0.0
         self.p_ref: np.ndarray | None = None
+        # eq 18 compiled (teleop.control.law_kernels) when the model has compiled terms; None: Python only
+        self._cfg = None
+        if compiled:
+            from teleop.control import law_kernels
+
+            self._cfg = law_kernels.make_force_config(model, self.config, self._n, self.dt)
+            self._kernel = law_kernels.force_torque
+            self._out = np.zeros(6)
+
+    @property
+    def compiled(self) -> bool:
+        """Eq 18 runs compiled (:mod:`teleop.control.law_kernels`)."""
+        return self._cfg is not None
 
     def reset(self, p_ref) -> None:
         """Zero the integrator and hold the lateral position p_ref (m)."""
@@ -110,8 +124,27 @@ class ForceController:
         """(τ, F_cmd): joint torque N·m and the commanded tip force N after clamping.
 
         ``f_hat``, ``v_hat``: the observer's F̂_e and v̂ (base frame, (3,)); ``f_desired``: F_d(t), N.
-        The arithmetic is on floats (three components; see docs/performance.md).
+        The arithmetic is on floats (three components; see docs/performance.md), compiled when the model has
+        compiled terms (:meth:`torque_python` is the reference).
         """
+        cfg = self._cfg
+        if cfg is None:
+            return self.torque_python(q, f_hat, v_hat, f_desired)
+        q0, q1, q2 = q.tolist()
+        if self.p_ref is None:
+            self.reset(self.model.kinematics.fk_floats(q))
+        f0, f1, f2 = f_hat.tolist()
+        v0, v1, v2 = v_hat.tolist()
+        r0, r1, r2 = self._p_ref
+        out = self._out
+        self.integral = self._kernel(cfg, q0, q1, q2, f0, f1, f2, v0, v1, v2, float(f_desired), r0, r1, r2,
+                                     self.integral, out)
+        r = out.tolist()
+        return np.array(r[:3]), np.array(r[3:])
+
+    def torque_python(self, q: np.ndarray, f_hat: np.ndarray, v_hat: np.ndarray,
+                      f_desired: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`torque` in Python (the model's own p, J, g): the compiled law's reference."""
         c = self.config
         n0, n1, n2 = n = self._n
         p, J = self.model.kinematics.fk_and_J_floats(q)

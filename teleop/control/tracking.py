@@ -132,11 +132,14 @@ class CartesianPD:
         Bound on |nᵀF|, N (with ``normal``).
     gravity : bool
         Add g(q) (default).
+    compiled : bool
+        Run the law compiled (:mod:`teleop.control.law_kernels`) when the model has compiled terms
+        (default); False, or a model without them: :meth:`step_python`, the reference.
     """
 
     def __init__(self, model: RobotModel, stiffness: float = 200.0, damping: float = 3.0,
                  absolute_limit: float | None = OMNI_FORCE_LIMIT, *, normal=None, normal_limit: float | None = None,
-                 gravity: bool = True):
+                 gravity: bool = True, compiled: bool = True):
         if not (stiffness >= 0 and damping >= 0):
             raise ConfigError(f"CartesianPD needs stiffness ≥ 0 and damping ≥ 0, got {stiffness!r}, {damping!r}")
         if absolute_limit is not None and not 0 < absolute_limit <= OMNI_FORCE_LIMIT:
@@ -157,9 +160,40 @@ class CartesianPD:
                 raise ConfigError(f"CartesianPD: normal_limit must be > 0 N, got {normal_limit!r}")
             self._n, self.normal_limit = tuple((n / norm).tolist()), float(normal_limit)
         self.gravity = bool(gravity)
+        # the compiled law (teleop.control.law_kernels) when the model has compiled terms; None: Python only
+        self._cfg = None
+        if compiled:
+            from teleop.control import law_kernels
+
+            self._cfg = law_kernels.make_config(model, self.k, self.d, self._n, self.normal_limit, self.limit,
+                                                    self.gravity)
+            self._kernel = law_kernels.pd_torque
+            self._out = np.zeros(6)
+
+    @property
+    def compiled(self) -> bool:
+        """The law runs compiled (:mod:`teleop.control.law_kernels`)."""
+        return self._cfg is not None
 
     def step(self, q, v_hat, p_desired, v_desired=None) -> tuple[np.ndarray, tuple[float, float, float], bool]:
         """(τ N·m (3,), F N three floats, whether a clamp acted) — the control loops' form."""
+        cfg = self._cfg
+        if cfg is not None:
+            ndarray = np.ndarray
+            q0, q1, q2 = q.tolist() if isinstance(q, ndarray) else q
+            v0, v1, v2 = v_hat.tolist() if isinstance(v_hat, ndarray) else v_hat
+            d0, d1, d2 = p_desired.tolist() if isinstance(p_desired, ndarray) else p_desired
+            w0 = w1 = w2 = 0.0
+            if v_desired is not None:
+                w0, w1, w2 = v_desired.tolist() if isinstance(v_desired, ndarray) else v_desired
+            out = self._out
+            clamped = self._kernel(cfg, q0, q1, q2, v0, v1, v2, d0, d1, d2, w0, w1, w2, out)
+            r = out.tolist()
+            return np.array(r[:3]), (r[3], r[4], r[5]), clamped
+        return self.step_python(q, v_hat, p_desired, v_desired)
+
+    def step_python(self, q, v_hat, p_desired, v_desired=None) -> tuple[np.ndarray, tuple[float, float, float], bool]:
+        """:meth:`step` in Python (:func:`cartesian_pd` on the model's own p, J, g): the compiled law's reference."""
         model = self.model
         p, J = model.kinematics.fk_and_J_floats(q)
         g = model.g(q).tolist() if self.gravity else None

@@ -95,7 +95,7 @@ def uses_standin(loop: LoopOptions) -> bool:
 
 def warm_up_compiled_core() -> float:
     """Compile (first run after an install, cold cache) or load (cached) the numba kernels the control
-    processes use: the simulated Omni's integrator and the FTO/ESO on both models.  Returns the seconds it took.
+    processes use: the simulated Omni's integrator, the FTO/ESO on both models and the tracking law.  Returns the seconds it took.
 
     Each control process warms its own kernels before its first deadline
     anyway; a launcher calls this first so that the processes it starts
@@ -108,6 +108,8 @@ def warm_up_compiled_core() -> float:
     from estimation.observers.interface import make_observer
 
     t0 = time.monotonic()
+    import teleop.control.law_kernels  # noqa: F401  (compiled at import: the tracking law)
+
     SimulatedOmni()
     for name in ("rigid", "paper"):
         make_observer("fto", make_model(name), 1e-3)
