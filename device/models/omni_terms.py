@@ -377,15 +377,20 @@ def fk_and_J(l1, l2, h, q0, q1, q2):
             (-s1 * r, c1 * dr2, c1 * dr3, c1 * r, s1 * dr2, s1 * dr3, 0.0, r, l2 * c23))
 
 
+@njit(cache=True, fastmath=False, error_model="numpy")
+def g3(kind, P, q0, q1, q2):
+    """g(q) of either model, N·m."""
+    if kind == RIGID:
+        return rigid_g3(P, q0, q1, q2)
+    return paper_g3(P, q0, q1, q2)
+
+
 # ---------------------------------------------------------------- array-level kernels (tests, offline callers)
 @njit(cache=True, fastmath=False, error_model="numpy")
 def _terms_into(kind, P, q, qd, out):
     H, Hi, pd = H_and_inv9(kind, P, q[0], q[1], q[2])
     n, tf = bias3(kind, P, q[0], q[1], q[2], qd[0], qd[1], qd[2])
-    if kind == RIGID:
-        g = rigid_g3(P, q[0], q[1], q[2])
-    else:
-        g = paper_g3(P, q[0], q[1], q[2])
+    g = g3(kind, P, q[0], q[1], q[2])
     for k in range(9):
         out[k] = H[k]
         out[9 + k] = Hi[k]

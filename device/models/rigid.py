@@ -150,11 +150,17 @@ class RigidOmniModel(RobotModel):
 
     def compiled_terms(self):
         """(omni_terms.RIGID, parameters) read from this Pinocchio model (its URDF or calibrated inertias,
-        placements, axes, damping and gravity), or None if the compiled chain cannot represent it."""
-        from device.models import omni_terms
+        placements, axes, damping and gravity), or None if the compiled chain cannot represent it.
 
-        P = omni_terms.rigid_params(self.pin_model)
-        return None if P is None else (omni_terms.RIGID, P)
+        Read once (it takes ~0.3 ms, and a palpation starting inside the slave's loop builds two compiled laws
+        on this model) and kept: the same array on every call, which callers copy and must not modify.
+        """
+        if not hasattr(self, "_compiled_terms"):
+            from device.models import omni_terms
+
+            P = omni_terms.rigid_params(self.pin_model)
+            self._compiled_terms = None if P is None else (omni_terms.RIGID, P)
+        return self._compiled_terms
 
     def fk_pinocchio(self, q) -> np.ndarray:
         """Tip position from Pinocchio's frame kinematics (checks the closed form)."""

@@ -12,8 +12,9 @@ without compiled terms.
 
 ``cfg`` layout (float64), both laws: kind (omni_terms.RIGID or PAPER), l1,
 l2, h (m), two gains (pd: K N/m, D N·s/m; force: k_Fi 1/s, k_Fp), n (3,
-unit, or zeros), the normal limit (N, inf: none), the absolute limit (N,
-≤ 0: no clamp at all), gravity (1/0), then, for eq 18, d_n (N·s/m), K_t
+unit, or zeros), the normal limit (N, inf: none), the absolute limit (N;
+for the tracking law ≤ 0 means no clamp at all, eq 18 always clamps),
+gravity (1/0), then, for eq 18, d_n (N·s/m), K_t
 (N/m), D_t (N·s/m) and dt (s) at ``FORCE_EXTRA``; the model's parameter
 vector from ``PARAMS``.  The signatures are explicit: the kernels are
 compiled (or loaded from numba's cache) at import, never at a first call
@@ -76,10 +77,7 @@ def make_force_config(model, config, n, dt: float) -> np.ndarray | None:
 def _gravity(cfg, q0, q1, q2):
     if cfg[GRAVITY] == 0.0:
         return 0.0, 0.0, 0.0
-    P = cfg[PARAMS:]
-    if int(cfg[KIND]) == T.RIGID:
-        return T.rigid_g3(P, q0, q1, q2)
-    return T.paper_g3(P, q0, q1, q2)
+    return T.g3(int(cfg[KIND]), cfg[PARAMS:], q0, q1, q2)
 
 
 @njit(cache=True, fastmath=False, error_model="numpy")
