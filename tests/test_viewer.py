@@ -462,6 +462,16 @@ def _node(dt: _DevTools, path: str):
     return dt.js(f"{NODE_JS}({json.dumps(['meshcat'] + path.split('/'))})")
 
 
+def _first_word(path: str) -> str | None:
+    """The file's first word, or None while it does not exist or is still empty (Chromium creates its
+    DevToolsActivePort file before it writes the port: a loaded machine reads it in between)."""
+    try:
+        words = Path(path).read_text().split()
+    except FileNotFoundError:
+        return None
+    return words[0] if words else None
+
+
 def _wait(pred, timeout: float, what: str):
     deadline = time.monotonic() + timeout
     last = None
@@ -515,7 +525,7 @@ def test_browser_shows_the_arm_and_the_force_arrow(tmp_path):
              "--window-size=800,600", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, start_new_session=True)
         port_file = os.path.join(profile, "DevToolsActivePort")
-        port = _wait(lambda: os.path.exists(port_file) and Path(port_file).read_text().split()[0], 15, "Chromium's DevTools port")
+        port = _wait(lambda: _first_word(port_file), 15, "Chromium's DevTools port")
         pages = _wait(lambda: [t for t in json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=2))
                                if t.get("type") == "page"], 10, "a page target")
         dt = _DevTools(pages[0]["webSocketDebuggerUrl"])
