@@ -185,3 +185,48 @@ def test_ask_ends_when_its_check_raises_and_cancels_the_query(session):
         ask(session, "asktest/silent", 60.0, check=check, period=0.01)
     assert len(calls) == 3                               # the wait ended at the check that raised
     assert silent.try_recv() is not None                 # the query was out: it was cancelled, not never sent
+
+
+def _fifo_allowed() -> bool:
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (AttributeError, PermissionError, OSError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread scheduling read from /proc (Linux)")
+@pytest.mark.parametrize("realtime", [True, False])
+def test_the_router_runs_zenohs_threads_at_the_service_priority(realtime):
+    # between master and slave the router carries the samples the slave's watchdog waits for: its Zenoh threads
+    # run at the priority they have in the control processes (SCHED_FIFO 5), its main thread (which only waits)
+    # under the normal scheduler; --no-realtime keeps every thread normal
+    import os
+
+    from teleop.transport.timing import SERVICE_PRIORITY
+
+    if realtime and not _fifo_allowed():
+        pytest.skip("SCHED_FIFO needs root or CAP_SYS_NICE here")
+    cmd = [sys.executable, "-m", "teleop.cli", "router", "--listen", f"tcp/127.0.0.1:{free_port()}"]
+    proc = subprocess.Popen(cmd + ([] if realtime else ["--no-realtime"]), stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = proc.stdout.readline()   # "zenoh router … listening on …": the session and its threads exist
+        assert "listening" in line, line
+        policies = {}
+        for tid in os.listdir(f"/proc/{proc.pid}/task"):
+            try:
+                policies[int(tid)] = (os.sched_getscheduler(int(tid)), os.sched_getparam(int(tid)).sched_priority)
+            except OSError:   # a thread that ended meanwhile
+                pass
+        main = policies.pop(proc.pid)
+        assert main[0] == os.SCHED_OTHER
+        assert len(policies) >= 2   # Zenoh's runtime threads
+        want = (os.SCHED_FIFO, SERVICE_PRIORITY) if realtime else (os.SCHED_OTHER, 0)
+        assert set(policies.values()) == {want}, policies
+    finally:
+        proc.terminate()
+        proc.wait(10)
