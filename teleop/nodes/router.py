@@ -22,10 +22,10 @@ def main(options: ZenohOptions, realtime: bool = True) -> int:
     with open_session(options.config()) as session, StopOnSignals(stop):
         links = LinkAudit(session, secure=options.keys is not None)
         got = service_threads_priority() if realtime else "default"   # every thread but this one (it only waits)
-        logging.getLogger("palpate.router").info("Zenoh's threads: %s", got)
         secure = f", secure session {options.session!r} (mutual TLS, access rules)" if options.keys else ""
         print(f"zenoh router {session.zid()} listening on {', '.join(options.listen) or 'the default endpoints'}"
-              f"{secure}", flush=True)
+              f"{secure}", flush=True)   # the first line: launchers and tests wait for it
+        logging.getLogger("palpate.router").info("Zenoh's threads: %s", got)
         stop.wait()
         links.close()
     return 0
