@@ -626,6 +626,7 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
     est_f = {round(float(t), 6): f for t, f in zip(est.t, est.field("f"))}
     n = np.array(next(e["normal"] for e in rec.events("config"))) if rec.events("config") else np.array([0.0, 0.0, -1.0])
     checked = 0
+    took_slaves_x0: set[float] = set()   # presses whose x0 (the slave's) the translator has taken
     for m in seen["msgs"]:
         if m.topic != "/slave/palpation":
             continue
@@ -636,8 +637,16 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
             checked += 1
         earlier = [x0 for t_press, x0 in presses if t_press <= t]
         if d["indentation"] is not None and earlier:
-            assert d["indentation"] == pytest.approx(d["x"] - earlier[-1], abs=1e-9)
+            # the slave's press event and its estimates travel on different keys: until the event reaches the
+            # translator, it serves the indentation from its own mirror of the contact rule; from then on,
+            # x − x0 with the slave's x0, for the rest of that press
+            x0 = earlier[-1]
+            if d["indentation"] == pytest.approx(d["x"] - x0, abs=1e-9):
+                took_slaves_x0.add(x0)
+            else:
+                assert x0 not in took_slaves_x0, (d, x0)
     assert checked > 0
+    assert took_slaves_x0, "the indentation never used the slave's contact point"
 
 
 def test_a_recording_of_another_protocol_version_is_refused_by_name(tmp_path, monkeypatch):
