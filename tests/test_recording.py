@@ -612,7 +612,9 @@ def test_a_recorded_loopback_session_round_trips(tmp_path):
                                                             "f_reflected")):
         by_seq = {int(s): v for s, v in zip(stream.seq, stream.field(field))}
         served = [m.data for m in seen["msgs"] if m.topic == topic and m.data["seq"] in by_seq]
-        assert len(served) > 100, topic   # 100 Hz (truth: as sent, 100 Hz) while the client watched
+        # 100 Hz (truth: as sent, 100 Hz) for the 10 s and more the client watched, ~1000 on two cores; the server
+        # drops what a slow client has not taken (73 of them reached it on one loaded core): enough to compare
+        assert len(served) > 20, topic
         # the forces served live are the session's (the recorded raw stream), within 1e-9 N (measured 0.0)
         assert max(float(np.max(np.abs([d[key][c] for c in "xyz"] - by_seq[d["seq"]]))) for d in served) <= 1e-9
     status = rec.stream("slave/status")

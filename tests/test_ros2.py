@@ -279,6 +279,19 @@ class _Session:
         self.z.close()
 
 
+def _discover(list_names, port: int, want: dict, deadline: float = 20.0) -> dict:
+    """``list_names`` (the SDK's get_topic_names_and_types or get_service_names_and_types) asked again until every
+    name in ``want`` is listed with its type, or ``deadline`` s have passed; the last answer.  Discovery is a
+    liveliness query whose replies are taken for a fixed time: on a loaded machine (all on one core) some come
+    after it, and the next query sees them."""
+    t_end = time.monotonic() + deadline
+    while True:
+        found = dict(list_names(router_port=port, timeout=2.0))
+        if all(found.get(n) == [t] for n, t in want.items()) or time.monotonic() > t_end:
+            return found
+        time.sleep(0.2)
+
+
 def _start_bridge(session: str, rate: float):
     pa, pb = free_port(), free_port()
     stop, out = threading.Event(), {}
@@ -349,8 +362,8 @@ def test_a_live_bridge_is_seen_and_decoded_by_the_sdk(sdk):
         # malformed samples last, one per stream: each ring keeps it until the bridge takes it
         fake.pub["slave_state"].put(b"junk")
         fake.pub["master_state"].put(P.encode(P.MsgType.MASTER_STATE, seq + 1, P.now(), [np.inf] + [0.0] * 11))
-        topics = dict(get_topic_names_and_types(router_port=pb))
-        services = dict(get_service_names_and_types(router_port=pb))
+        topics = _discover(get_topic_names_and_types, pb, {Ros2Config().name(n): t for n, t in TOPICS.items()})
+        services = _discover(get_service_names_and_types, pb, {IDENTIFY: M.TRIGGER})
         # the SDK cannot read an empty request from a .srv file: give it the request as rosidl has it, one uint8
         response = (INTERFACES / "std_srvs" / "srv" / "Trigger.srv").read_text().split("---")[1]
         client = ROS2ServiceClient(IDENTIFY, M.TRIGGER, router_port=pb, timeout=20.0,
@@ -440,7 +453,8 @@ def test_loopback_with_ros2_publishes_the_sessions_streams(tmp_path, sdk):
                                router_port=port)]
         while min(len(v) for v in got.values()) < 1000 and not ended.is_set():   # until enough, or the end
             time.sleep(0.2)
-        seen["topics"] = dict(get_topic_names_and_types(router_port=port))
+        seen["topics"] = _discover(get_topic_names_and_types, port,
+                                   {n if n.startswith("/") else f"{NS}/{n}": t for n, t in TOPICS.items()})
         for s in subs:
             s.close()
 

@@ -23,7 +23,7 @@ import zenoh
 from device.errors import ProtocolError
 from teleop.transport import protocol as P
 from teleop.nodes.launcher import LaunchFile, ProcessSpec, Supervisor
-from teleop.nodes.loopback import loopback, print_summary
+from teleop.nodes.loopback import build_report, loopback, print_summary
 from teleop.transport.session import ZenohOptions, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -228,6 +228,31 @@ def test_operator_time_up_is_a_stop_not_an_error():
     assert issubclass(TimeUp, Stopped)        # every wait and query ends on it, as on a stop request
     op.deadline = time.monotonic() + 60.0
     op.check("a reply")
+
+
+def test_a_trip_is_reported_with_the_loops_stalls_around_it():
+    from teleop.nodes.loopback import trip_context
+
+    why = "no sample for 16.6 ms (timeout 14 ms, confirmed after 2 ms)"
+    slave = {"recent_mode_changes": [{"t": 100.0, "from": "TELEOP", "to": "PALPATING", "why": ""},
+                                     {"t": 100.5, "from": "PALPATING", "to": "SAFE_HOLD", "why": why},
+                                     {"t": 200.0, "from": "TELEOP", "to": "SAFE_HOLD", "why": why}],
+             "worst_late_starts": [{"late_ms": 6.0, "t": 50.0}]}
+    # the master's loop woke 16.6 ms late 1 ms after the trip (its stall overlaps the silence), another stall
+    # ended 40 ms before it (outside the 30 ms window), one began after it, one long before
+    master = {"worst_late_starts": [{"late_ms": 16.6, "t": 100.501}, {"late_ms": 5.0, "t": 100.46},
+                                    {"late_ms": 2.0, "t": 100.503}, {"late_ms": 9.0, "t": 10.0}]}
+    ctx = trip_context(master, slave)
+    assert [c["t"] for c in ctx] == [100.5, 200.0] and ctx[0]["why"] == why
+    assert ctx[0]["master_stalls_ms"] == [16.6] and ctx[0]["slave_stalls_ms"] == []
+    assert ctx[1]["master_stalls_ms"] == [] and ctx[1]["slave_stalls_ms"] == []
+    assert trip_context({}, {}) == []   # a report without the slave's statistics (it crashed): nothing to say
+    summary = io.StringIO()
+    print_summary(build_report({"master": master, "slave": slave}, 0, 1.0, 0), summary)
+    lines = [ln for ln in summary.getvalue().splitlines() if ln.startswith("  trip: ")]
+    assert lines == [f"  trip: {why}; the master's loop stalled 16.6 ms then",
+                     (f"  trip: {why}; the master's loop did not stall then (it stopped or died, or its samples were "
+                      "held up on the way)")], summary.getvalue()
 
 
 @pytest.mark.parametrize("how", ["kill", "stop"])

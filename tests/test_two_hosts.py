@@ -96,7 +96,8 @@ def check_session(report: dict, visits: tuple[str, ...], log: Path) -> None:
         assert z["ok"], f"zone {z['label']} not identified: {z['error']} ({z['stopped_by']})"
         assert z["class"] == z["material_truth"], f"zone {z['label']}: {z['class']}, truly {z['material_truth']}"
     t = report["teleop"]
-    assert t["watchdog_trips"] == 0, f"the slave's watchdog tripped {t['watchdog_trips']} times; log: {log}"
+    assert t["watchdog_trips"] == 0, (f"the slave's watchdog tripped {t['watchdog_trips']} times "
+                                      f"({t['watchdog_trip_context']}); log: {log}")
     m = t["messages"]
     assert m["slave_received_master_states"] > 0 and m["slave_rejected"] == 0, m
     assert m["master_received_estimates"] > 0 and m["master_rejected"] == 0, m

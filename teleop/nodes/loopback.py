@@ -122,6 +122,7 @@ def build_report(parts: dict, seed: int, wall: float, status: int, network: dict
             "slave_lost_master_states": inbox_s.get("gaps"),
         },
         "watchdog_trips": slave.get("watchdog_trips"),
+        "watchdog_trip_context": trip_context(master, slave),
         "loop_overruns": {"master": master.get("overruns"), "slave": slave.get("overruns")},
         "loop_cycles": {"master": master.get("cycles"), "slave": slave.get("cycles")},
         "slave_cycle_compute_us": slave.get("cycle_compute_us"),
@@ -136,6 +137,33 @@ def build_report(parts: dict, seed: int, wall: float, status: int, network: dict
             "ended_by": op.get("ended_by"), "cut_short": op.get("cut_short"), "zones": zones, "teleop": teleop,
             "network": network_report(parts, network), "passivity": passivity_report(master, slave),
             "processes": parts}
+
+
+#: the stretch before a trip (s) in which a loop's stall is reported beside it (the silence is at most ~20 ms)
+TRIP_WINDOW = 0.030
+
+
+def trip_context(master: dict, slave: dict) -> list[dict]:
+    """Each safe-hold the slave's watchdog caused (its newest mode changes), with the master's and the slave's
+    worst late cycle starts (their five worst of the session, ``RateLoop``) whose stall overlaps the
+    ``TRIP_WINDOW`` before it.  A late start at time t_s, late by L, means the loop did not run from t_s − L to
+    t_s; a stall overlaps the window if t_s − L ≤ t_trip and t_s ≥ t_trip − TRIP_WINDOW.
+
+    A master stall about as long as the silence says the master's loop did not run (its CPU stalled:
+    docs/performance.md, "Who ran instead"); a slave stall too says the whole machine stopped; no master stall
+    says the master stopped or died, or its samples were held up on the way.  All times are CLOCK_MONOTONIC
+    (one machine); across hosts each process's are on its own clock and the comparison means nothing."""
+    out = []
+    for change in slave.get("recent_mode_changes") or []:
+        if change.get("to") != "SAFE_HOLD":   # entered on a watchdog trip only
+            continue
+        t = change["t"]
+        near = {role: [round(w["late_ms"], 1) for w in (stats.get("worst_late_starts") or [])
+                       if w["t"] - 1e-3 * w["late_ms"] <= t and w["t"] >= t - TRIP_WINDOW]
+                for role, stats in (("master", master), ("slave", slave))}
+        out.append({"t": t, "why": change["why"], "master_stalls_ms": near["master"],
+                    "slave_stalls_ms": near["slave"]})
+    return out
 
 
 def network_report(parts: dict, network: dict | None) -> dict:
@@ -230,6 +258,12 @@ def print_summary(report: dict, stream=sys.stdout) -> None:
     w(f"watchdog trips {t['watchdog_trips']}, loop overruns master {t['loop_overruns']['master']} / slave "
       f"{t['loop_overruns']['slave']} of {t['loop_cycles']['master']} / {t['loop_cycles']['slave']} cycles; "
       f"reflected vs true contact force RMS {'–' if rms is None else f'{rms:.3f} N'}\n")
+    for c in t.get("watchdog_trip_context") or []:
+        m_late, s_late = c["master_stalls_ms"], c["slave_stalls_ms"]
+        w(f"  trip: {c['why']}; " + (f"the master's loop stalled {max(m_late):.1f} ms then" if m_late else
+                                     "the master's loop did not stall then (it stopped or died, or its samples "
+                                     "were held up on the way)")
+          + (f", the slave's {max(s_late):.1f} ms" if s_late else "") + "\n")
     cpu = t.get("cpu_cores") or {}
     if "master_plus_slave" in cpu:
         m_, s_ = cpu["master"], cpu["slave"]
