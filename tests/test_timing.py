@@ -7,6 +7,7 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -230,3 +231,115 @@ def test_the_router_runs_zenohs_threads_at_the_service_priority(realtime):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+#: a child process: a thread started before pin_process, one after; prints each thread's allowed CPUs
+PIN_CHILD = """
+import os, sys, threading
+from teleop.transport.timing import pin_process
+stop = threading.Event()
+before = threading.Thread(target=stop.wait); before.start()
+got = pin_process([int(sys.argv[1])])
+after = threading.Thread(target=stop.wait); after.start()
+print(got, {int(t): sorted(os.sched_getaffinity(int(t))) for t in os.listdir("/proc/self/task")})
+stop.set()
+"""
+
+
+def _threads_cpus(pid: int) -> dict[int, list[int]]:
+    import os
+
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(tid)] = sorted(os.sched_getaffinity(int(tid)))
+        except OSError:   # a thread that ended meanwhile
+            pass
+    return out
+
+
+def _children_cpus(pid: int) -> dict[int, list[int]]:
+    """The allowed CPUs of each multiprocessing child (spawned) of ``pid`` (its main thread); multiprocessing's
+    resource tracker, idle, is not one of them."""
+    import os
+
+    out = {}
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return out
+    for c in map(int, children):
+        try:
+            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes():
+                out[c] = sorted(os.sched_getaffinity(c))
+        except OSError:
+            pass
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity (Linux)")
+def test_pin_process_pins_every_thread_before_and_after_and_names_the_cpus_it_may_use():
+    import ast
+    import os
+
+    from device.errors import ConfigError
+    from teleop.transport.timing import pin_process
+
+    cpu = max(os.sched_getaffinity(0))
+    out = subprocess.run([sys.executable, "-c", PIN_CHILD, str(cpu)], capture_output=True, text=True, timeout=60,
+                         check=True).stdout
+    got, threads = out.split(" ", 1)
+    assert ast.literal_eval(got) == (cpu,)
+    threads = ast.literal_eval(threads)
+    assert len(threads) >= 3 and set(map(tuple, threads.values())) == {(cpu,)}, threads   # main, before, after
+    unavailable = max(os.sched_getaffinity(0)) + 1
+    with pytest.raises(ConfigError, match=rf"CPU {unavailable} is not available to this process; it may use "):
+        pin_process([unavailable])
+    with pytest.raises(ConfigError, match="none given"):
+        pin_process([])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity read from /proc (Linux)")
+def test_the_router_pins_all_its_threads_with_cpus():
+    import os
+
+    cpu = min(os.sched_getaffinity(0))
+    cmd = [sys.executable, "-m", "teleop.cli", "router", "--listen", f"tcp/127.0.0.1:{free_port()}",
+           "--no-realtime", "--cpus", str(cpu)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = proc.stdout.readline()   # the session and its threads exist
+        assert "listening" in line, line
+        threads = _threads_cpus(proc.pid)
+        assert len(threads) >= 3 and set(map(tuple, threads.values())) == {(cpu,)}, threads
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity read from /proc (Linux)")
+def test_a_slave_with_cpus_runs_every_thread_there_and_reports_it(tmp_path):
+    import json
+    import os
+
+    cpu = max(os.sched_getaffinity(0))
+    stats = tmp_path / "slave.json"
+    cmd = [sys.executable, "-m", "teleop.cli", "slave", "--device", "sim", "--listen", f"tcp/127.0.0.1:{free_port()}",
+           "--no-realtime", "--duration", "4", "--cpus", str(cpu), "--stats", str(stats)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        seen: dict[int, list[int]] = {}
+        workers: dict[int, list[int]] = {}   # the zone worker (a child process): on the CPUs the slave had before
+        t_end = time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < t_end:
+            seen.update(_threads_cpus(proc.pid))   # every thread it has had, Zenoh's among them
+            workers.update(_children_cpus(proc.pid))
+            time.sleep(0.05)
+        assert proc.wait(60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert len(seen) >= 5 and set(map(tuple, seen.values())) == {(cpu,)}, seen
+    assert workers and set(map(tuple, workers.values())) == {tuple(sorted(os.sched_getaffinity(0)))}, workers
+    assert json.loads(stats.read_text())["cpus"] == [cpu]

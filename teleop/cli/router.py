@@ -19,8 +19,12 @@ def add_router_arguments(p: argparse.ArgumentParser) -> None:
                    help="run Zenoh's threads under the normal scheduler (by default they ask for SCHED_FIFO priority "
                         f"{SERVICE_PRIORITY}, as in the control processes, where allowed: the router carries the samples "
                         "the slave's watchdog waits for, and at normal priority any ordinary load delays them)")
+    p.add_argument("--cpus", type=int, nargs="+", metavar="CPU",
+                   help="pin the router (all its threads) to these CPUs, e.g. beside the slave it serves "
+                        "(docs/teleoperation.md, \"Scheduling\"); default: wherever the kernel puts it")
 
 
 def run_router(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return main(options_from_args(args, mode="router"), realtime=not args.no_realtime)
+    return main(options_from_args(args, mode="router"), realtime=not args.no_realtime,
+                cpus=None if args.cpus is None else tuple(args.cpus))

@@ -362,5 +362,5 @@ def main(config: MasterProcess) -> int:
     else:
         device = open_loop_device(loop, master.dt)
     serve(config.zenoh, lambda session: Master(session, keys, device, master, hand=hand), device, loop.duration,
-          loop.stats, loop.realtime)
+          loop.stats, loop.realtime, loop.cpus)
     return 0

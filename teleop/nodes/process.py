@@ -19,7 +19,13 @@ from device.backends.base import Device
 from device.settings import Settings, setting
 from teleop.nodes.stop_signals import StopOnSignals
 from teleop.transport.session import LinkAudit, ZenohOptions, open_session
-from teleop.transport.timing import CpuMeter, prepare_realtime_process, realtime_thread, service_threads_priority
+from teleop.transport.timing import (
+    CpuMeter,
+    pin_process,
+    prepare_realtime_process,
+    realtime_thread,
+    service_threads_priority,
+)
 
 
 @dataclass(frozen=True)
@@ -41,6 +47,9 @@ class LoopOptions(Settings):
     duration: float | None = setting(None, "stop after this many seconds", unit="s", bounds=(0.0, None), open_low=True)
     stats: str | None = setting(None, "write the process's statistics (JSON) here on exit", metavar="FILE")
     realtime: bool = setting(True, "ask for SCHED_FIFO priority for the control loop")
+    cpus: tuple[int, ...] | None = setting(None, "pin the process (its loop, Zenoh's and every other thread) to "
+                                           "these CPUs, e.g. --cpus 1 (docs/teleoperation.md, \"Scheduling\"); "
+                                           "default: wherever the kernel puts it", bounds=(0, None), metavar="CPU")
     log_level: str = setting("INFO", "logging level: DEBUG, INFO, WARNING or ERROR")
 
     def __post_init__(self) -> None:
@@ -117,13 +126,16 @@ def warm_up_compiled_core() -> float:
 
 
 def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], device: Device,
-          duration: float | None = None, stats_path: str | None = None, realtime: bool = True):
+          duration: float | None = None, stats_path: str | None = None, realtime: bool = True,
+          cpus: tuple[int, ...] | None = None):
     """Run ``make_node(session)``'s loop until a signal or ``duration``; returns the node.
 
     The node provides ``declare()``, ``run(duration)``, ``stop()``,
-    ``undeclare()``, ``report()`` and a ``stats`` dict.
+    ``undeclare()``, ``report()`` and a ``stats`` dict.  ``cpus``: pin the
+    whole process to these CPUs first (:func:`~teleop.transport.timing.pin_process`).
     """
     prepare_realtime_process()
+    pinned = pin_process(cpus) if cpus is not None else None   # before Zenoh's threads exist: they inherit it
     with open_session(options.config()) as session:
         # every peer that links to this process, with its certificate's role (logged; in the statistics)
         links = LinkAudit(session, secure=options.keys is not None,
@@ -135,6 +147,7 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
             # (teleop.transport.timing: realtime_thread, service_threads_priority)
             node.stats["scheduling"] = realtime_thread() if realtime else "default"
             node.stats["service_threads"] = service_threads_priority() if realtime else "default"
+            node.stats["cpus"] = list(pinned) if pinned is not None else None
             meter = CpuMeter()
             try:
                 with device:

@@ -7,17 +7,20 @@ import threading
 
 from teleop.nodes.stop_signals import StopOnSignals
 from teleop.transport.session import LinkAudit, ZenohOptions, open_session
-from teleop.transport.timing import prepare_realtime_process, service_threads_priority
+from teleop.transport.timing import pin_process, prepare_realtime_process, service_threads_priority
 
 
-def main(options: ZenohOptions, realtime: bool = True) -> int:
+def main(options: ZenohOptions, realtime: bool = True, cpus: tuple[int, ...] | None = None) -> int:
     """Route until SIGINT/SIGTERM.  With ``realtime`` (default), Zenoh's threads run at the priority they have
     in the master and the slave (SCHED_FIFO 5, teleop.transport.timing.service_threads_priority): between
     them, the router carries the samples the slave's watchdog waits for, and under the normal scheduler any
     ordinary program's load can delay them past the watchdog's timeout (a session through a router, pinned to
-    one core, tripped it once while the operator's process ended)."""
+    one core, tripped it once while the operator's process ended).  ``cpus``: the whole process pinned to
+    these CPUs (teleop.transport.timing.pin_process), e.g. beside the slave it serves."""
     stop = threading.Event()
     prepare_realtime_process()
+    if cpus is not None:
+        pin_process(cpus)   # before Zenoh's threads exist: they inherit it
     # the session first: a stop signal during a Zenoh open that blocks still ends the process (default action)
     with open_session(options.config()) as session, StopOnSignals(stop):
         links = LinkAudit(session, secure=options.keys is not None)

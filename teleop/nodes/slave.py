@@ -565,5 +565,5 @@ def main(config: SlaveProcess) -> int:
     else:
         device = open_loop_device(loop, slave_config.dt)
     slave = serve(config.zenoh, lambda session: Slave(session, keys, device, slave_config, sim=sim, scene=scene),
-                  device, loop.duration, loop.stats, loop.realtime)
+                  device, loop.duration, loop.stats, loop.realtime, loop.cpus)
     return 0 if not (slave.faults & Fault.DEVICE) else 1

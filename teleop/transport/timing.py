@@ -106,6 +106,54 @@ def service_threads_priority(priority: int = SERVICE_PRIORITY) -> str:
     return f"{', '.join(sorted(got)) or 'default'} ({len(tids) - 1} threads)"
 
 
+def pin_process(cpus) -> tuple[int, ...]:
+    """Pin this process to ``cpus`` (CPU numbers): every thread it has now, and every thread they start later
+    (a new thread inherits its creator's affinity), so call it before the Zenoh session opens.  Returns the
+    CPUs now allowed.
+
+    Where it helps (docs/teleoperation.md, "Scheduling"): a loop thread that stays on one CPU keeps its caches
+    warm between cycles, and its Zenoh threads waking it on the same CPU need no interrupt from the other one;
+    a lab PC can keep its control processes on CPUs isolated from ordinary programs (``isolcpus``).
+
+    Raises
+    ------
+    ConfigError
+        ``cpus`` empty, or naming a CPU this process may not use (the message lists the ones it may).
+    """
+    import os
+
+    from device.errors import ConfigError
+
+    wanted = {int(c) for c in cpus}
+    try:
+        available = os.sched_getaffinity(0)
+    except AttributeError as exc:   # not Linux
+        raise ConfigError("--cpus: this system cannot pin a process to CPUs (no sched_setaffinity)") from exc
+    if not wanted or not wanted <= available:
+        missing = ", ".join(str(c) for c in sorted(wanted - available)) or "none given"
+        raise ConfigError(f"--cpus: CPU {missing} is not available to this process; it may use "
+                          f"{', '.join(str(c) for c in sorted(available))} (give one or more of those)")
+    global _UNPINNED
+    if _UNPINNED is None:
+        _UNPINNED = tuple(sorted(available))
+    for tid in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else [0]:
+        try:
+            os.sched_setaffinity(int(tid), wanted)
+        except ProcessLookupError:   # a thread that ended meanwhile
+            pass
+    return tuple(sorted(os.sched_getaffinity(0)))
+
+
+#: the CPUs this process could use before :func:`pin_process` first narrowed them (None: never pinned)
+_UNPINNED: tuple[int, ...] | None = None
+
+
+def unpinned_cpus() -> tuple[int, ...] | None:
+    """The CPUs this process could use before :func:`pin_process` (None if it never pinned itself): where a
+    helper process it starts belongs, off the control loop's CPUs (the slave's zone worker)."""
+    return _UNPINNED
+
+
 #: glibc's mallopt parameter numbers (malloc.h)
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 #: bytes: allocations from this size up get their own mapping, returned to the system when freed
