@@ -343,3 +343,32 @@ def test_a_slave_with_cpus_runs_every_thread_there_and_reports_it(tmp_path):
     assert len(seen) >= 5 and set(map(tuple, seen.values())) == {(cpu,)}, seen
     assert workers and set(map(tuple, workers.values())) == {tuple(sorted(os.sched_getaffinity(0)))}, workers
     assert json.loads(stats.read_text())["cpus"] == [cpu]
+
+
+#: a child process set up as a control process pinned to one CPU: loop thread at FIFO 10, every other thread
+#: (the BLAS workers among them) at FIFO 5; then a QR large enough for OpenBLAS to split
+QR_CHILD = """
+import sys
+import numpy as np, scipy.linalg
+from threadpoolctl import threadpool_info
+from teleop.transport.timing import pin_process, prepare_realtime_process, realtime_thread, service_threads_priority
+prepare_realtime_process()
+pin_process([int(sys.argv[1])])
+realtime_thread(); service_threads_priority()
+scipy.linalg.qr(np.random.default_rng(0).standard_normal((600, 600)))
+print(sorted({p["num_threads"] for p in threadpool_info()}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity and SCHED_FIFO (Linux)")
+def test_linear_algebra_in_a_pinned_realtime_process_runs_on_one_thread():
+    # numpy's and scipy's OpenBLAS pools held to one thread: with two, a QR had the FIFO 10 loop thread spin for
+    # a FIFO 5 worker on the same CPU, and a slave pinned with --cpus hung at start-up for good
+    import os
+
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO needs root or CAP_SYS_NICE here")
+    out = subprocess.run([sys.executable, "-c", QR_CHILD, str(max(os.sched_getaffinity(0)))], capture_output=True,
+                         text=True, timeout=60)   # a hang is killed (SIGKILL) at 60 s and fails the test
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[1]", out.stdout   # every pool loaded (BLAS, OpenMP): one thread

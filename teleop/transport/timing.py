@@ -187,9 +187,28 @@ def steady_allocator() -> bool:
 def prepare_realtime_process() -> None:
     """Call at process start: a 100 µs GIL switch interval (CPython's default is 5 ms),
     so a callback thread holding the GIL delays the control loop by at most that much;
-    and a steady allocator (:func:`steady_allocator`)."""
+    a steady allocator (:func:`steady_allocator`); and single-threaded linear algebra
+    (:func:`single_threaded_math`)."""
     sys.setswitchinterval(1e-4)
     steady_allocator()
+    single_threaded_math()
+
+
+def single_threaded_math() -> list[dict]:
+    """Hold every BLAS and OpenMP thread pool loaded in this process to one thread (threadpoolctl); returns
+    the pools as they are now (threadpoolctl's ``threadpool_info``).
+
+    numpy's and scipy's OpenBLAS start a pool as large as the CPUs they saw at import, and
+    :func:`service_threads_priority` gives those workers SCHED_FIFO 5 like every thread but the loop.  A
+    matrix operation large enough for OpenBLAS to split (the model's QR at start-up) then has the loop thread,
+    at SCHED_FIFO 10, spin waiting for a worker that cannot run while it spins on the same CPU: a process
+    pinned to one CPU (``--cpus``) hung there for good, and on two busy CPUs it is a stall.  The loops' own
+    numerics are 3×3 and compiled; they lose nothing.
+    """
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    threadpool_limits(limits=1)   # not as a context: for the rest of the process
+    return threadpool_info()
 
 
 def _read_stat(path: str) -> tuple[str, list[str]]:
