@@ -132,6 +132,7 @@ class Master:
         self.refl_err = [0, 0.0]  # count and Σ |F_m − (−k_f F_true)|² (scoring, simulation): constant memory
         self.stats = {"cycles": 0, "fade_cycles": 0, "zero_force_cycles": 0, "clamped_cycles": 0, "max_reflected_N": 0.0}
         self._stop = threading.Event()
+        self._warm = False   # warm_up() done
         self.source_id: str | None = None   # this master's source id on master/state (its Zenoh session id), once declared
         self._last_est_seq = None
         self._sources = []
@@ -231,11 +232,13 @@ class Master:
         """τ_m = g_m(q) + J_m(q)ᵀ F_m, N·m (3,), on floats (teleop.control.tracking); ``J``: J_m(q) as rows."""
         return jacobian_transpose_torque(J, f, self.model.g(q).tolist())
 
-    def run(self, duration: float | None = None) -> None:
+    def warm_up(self) -> None:
+        """Run every code path of the cycle once (lazy imports, first calls) and freeze the garbage collector's
+        objects: before the first deadline, and before the loop thread takes its real-time priority (``serve``
+        calls it first), so that this work does not hold up another real-time loop on the same CPU.
+        :meth:`run` calls it if nobody has."""
         import gc
 
-        c = self.config
-        # warm up every code path of the cycle once (lazy imports, first calls) before the loop's first deadline
         st = self.device.read()
         self.torque(st.q, *self.passivated_force(st.q, np.zeros(3), *self.reflected_force(time.monotonic())))
         self.diff.update(st.q)
@@ -243,6 +246,12 @@ class Master:
         self.pub.seq = 0
         gc.collect()
         gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
+        self._warm = True
+
+    def run(self, duration: float | None = None) -> None:
+        c = self.config
+        if not self._warm:
+            self.warm_up()
         loop = RateLoop(c.dt)
         t_end = None if duration is None else time.monotonic() + duration
         t_prev = time.monotonic()

@@ -21,6 +21,7 @@ from teleop.nodes.stop_signals import StopOnSignals
 from teleop.transport.session import LinkAudit, ZenohOptions, open_session
 from teleop.transport.timing import (
     CpuMeter,
+    normal_thread,
     pin_process,
     prepare_realtime_process,
     realtime_thread,
@@ -130,8 +131,8 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
           cpus: tuple[int, ...] | None = None):
     """Run ``make_node(session)``'s loop until a signal or ``duration``; returns the node.
 
-    The node provides ``declare()``, ``run(duration)``, ``stop()``,
-    ``undeclare()``, ``report()`` and a ``stats`` dict.  ``cpus``: pin the
+    The node provides ``declare()``, ``warm_up()``, ``run(duration)``,
+    ``stop()``, ``undeclare()``, ``report()`` and a ``stats`` dict.  ``cpus``: pin the
     whole process to these CPUs first (:func:`~teleop.transport.timing.pin_process`).
     """
     prepare_realtime_process()
@@ -143,16 +144,22 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
         node = make_node(session)
         with StopOnSignals(node.stop):   # never Python code in a signal handler (teleop.nodes.stop_signals)
             node.declare()
-            # the loop thread at the top real-time priority; Zenoh's threads below it, above ordinary programs
-            # (teleop.transport.timing: realtime_thread, service_threads_priority)
-            node.stats["scheduling"] = realtime_thread() if realtime else "default"
-            node.stats["service_threads"] = service_threads_priority() if realtime else "default"
             node.stats["cpus"] = list(pinned) if pinned is not None else None
             meter = CpuMeter()
             try:
                 with device:
+                    # warmed at normal priority: its tens of ms (first calls, a garbage collection) under SCHED_FIFO
+                    # held another loop on the same CPU 50 ms late at every start
+                    node.warm_up()
+                    # then the loop thread at the top real-time priority; Zenoh's and the device's threads below
+                    # it, above ordinary programs (teleop.transport.timing: realtime_thread, service_threads_priority)
+                    node.stats["scheduling"] = realtime_thread() if realtime else "default"
+                    node.stats["service_threads"] = service_threads_priority() if realtime else "default"
                     node.run(duration)
             finally:
+                # the device is safe (torques zeroed, drives disabled): the rest (statistics, undeclaring, closing
+                # the session: tens of ms) at normal priority, not ahead of another loop on the same CPU
+                normal_thread()
                 node.stats["cpu"] = meter.summary()
                 node.stats["links"] = links.summary()
                 links.close()

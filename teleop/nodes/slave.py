@@ -190,6 +190,7 @@ class Slave:
         self.oscillation = ContactOscillation(config.dt)
         self._master_restarts = self._master_changes = 0
         self._stop = threading.Event()
+        self._warm = False   # warm_up() done
 
     # the machine's state, read by the loop, the bench and the tests
     @property
@@ -400,11 +401,13 @@ class Slave:
                 log.warning("could not reply to identify: %s", exc)
             self.machine.answered()
 
-    def run(self, duration: float | None = None) -> None:
+    def warm_up(self) -> None:
+        """Run the cycle's code paths once (lazy imports, first calls, the model's parameters), announce the
+        configuration and freeze the garbage collector's objects: before the first deadline, and before the
+        loop thread takes its real-time priority (``serve`` calls it first), so that this work (tens of ms)
+        does not hold up another real-time loop on the same CPU.  :meth:`run` calls it if nobody has."""
         import gc
 
-        c = self.config
-        # warm up the cycle's code paths (lazy imports, first calls) before the first deadline
         st = self.device.read()
         est = self.observer.update(st.q, np.zeros(3), st.t)
         self.machine.track(st.q, est, self.model.kinematics.fk_floats(st.q))
@@ -412,6 +415,12 @@ class Slave:
         self.announce()
         gc.collect()
         gc.freeze()   # everything allocated so far is permanent: collections in the loop stay short
+        self._warm = True
+
+    def run(self, duration: float | None = None) -> None:
+        c = self.config
+        if not self._warm:
+            self.warm_up()
         if self.master_source is not None:
             # master samples that came while this process started (the ring keeps the newest 64) are stale: taken
             # now, they would only count as lost the ones the ring had already dropped

@@ -63,6 +63,18 @@ def realtime_thread(priority: int = LOOP_PRIORITY, what: str = "loop thread") ->
         return "default"
 
 
+def normal_thread() -> None:
+    """Best effort: the calling thread back under the normal scheduler at nice 0 (the loop has ended: what
+    the process does next must not hold up a loop that still runs on the same CPU)."""
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.setpriority(os.PRIO_PROCESS, 0, 0)   # lowering the nice value needs the privilege: then it stays
+    except (AttributeError, PermissionError, OSError):
+        pass
+
+
 def service_threads_priority(priority: int = SERVICE_PRIORITY) -> str:
     """Best effort: put the process's other threads (Zenoh's) under SCHED_FIFO at ``priority``, below the loop.
 
