@@ -279,15 +279,16 @@ class _Session:
         self.z.close()
 
 
-def _discover(list_names, port: int, want: dict, deadline: float = 20.0) -> dict:
+def _discover(list_names, port: int, want: dict, deadline: float = 20.0, ended=None) -> dict:
     """``list_names`` (the SDK's get_topic_names_and_types or get_service_names_and_types) asked again until every
-    name in ``want`` is listed with its type, or ``deadline`` s have passed; the last answer.  Discovery is a
-    liveliness query whose replies are taken for a fixed time: on a loaded machine (all on one core) some come
-    after it, and the next query sees them."""
+    name in ``want`` is listed with its type, or ``deadline`` s have passed, or ``ended`` (an Event: the session
+    has gone) is set; the last answer.  Discovery is a liveliness query whose replies are taken for a fixed time:
+    on a loaded machine (all on one core) some come after it, and the next query sees them."""
     t_end = time.monotonic() + deadline
     while True:
         found = dict(list_names(router_port=port, timeout=2.0))
-        if all(found.get(n) == [t] for n, t in want.items()) or time.monotonic() > t_end:
+        if (all(found.get(n) == [t] for n, t in want.items()) or time.monotonic() > t_end
+                or (ended is not None and ended.is_set())):
             return found
         time.sleep(0.2)
 
@@ -454,7 +455,8 @@ def test_loopback_with_ros2_publishes_the_sessions_streams(tmp_path, sdk):
         while min(len(v) for v in got.values()) < 1000 and not ended.is_set():   # until enough, or the end
             time.sleep(0.2)
         seen["topics"] = _discover(get_topic_names_and_types, port,
-                                   {n if n.startswith("/") else f"{NS}/{n}": t for n, t in TOPICS.items()})
+                                   {n if n.startswith("/") else f"{NS}/{n}": t for n, t in TOPICS.items()},
+                                   ended=ended)
         for s in subs:
             s.close()
 

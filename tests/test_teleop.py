@@ -241,18 +241,25 @@ def test_a_trip_is_reported_with_the_loops_stalls_around_it():
     # the master's loop woke 16.6 ms late 1 ms after the trip (its stall overlaps the silence), another stall
     # ended 40 ms before it (outside the 30 ms window), one began after it, one long before
     master = {"worst_late_starts": [{"late_ms": 16.6, "t": 100.501}, {"late_ms": 5.0, "t": 100.46},
-                                    {"late_ms": 2.0, "t": 100.503}, {"late_ms": 9.0, "t": 10.0}]}
+                                    {"late_ms": 2.0, "t": 100.503}, {"late_ms": 9.0, "t": 10.0}],
+              # the newest stalls: the worst one again (counted once), and one before the second trip that is not
+              # among the session's five worst
+              "recent_stalls": [{"late_ms": 16.6, "t": 100.501}, {"late_ms": 3.1, "t": 199.99}]}
     ctx = trip_context(master, slave)
     assert [c["t"] for c in ctx] == [100.5, 200.0] and ctx[0]["why"] == why
     assert ctx[0]["master_stalls_ms"] == [16.6] and ctx[0]["slave_stalls_ms"] == []
-    assert ctx[1]["master_stalls_ms"] == [] and ctx[1]["slave_stalls_ms"] == []
+    assert ctx[1]["master_stalls_ms"] == [3.1] and ctx[1]["slave_stalls_ms"] == []
     assert trip_context({}, {}) == []   # a report without the slave's statistics (it crashed): nothing to say
     summary = io.StringIO()
     print_summary(build_report({"master": master, "slave": slave}, 0, 1.0, 0), summary)
     lines = [ln for ln in summary.getvalue().splitlines() if ln.startswith("  trip: ")]
     assert lines == [f"  trip: {why}; the master's loop stalled 16.6 ms then",
-                     (f"  trip: {why}; the master's loop did not stall then (it stopped or died, or its samples were "
-                      "held up on the way)")], summary.getvalue()
+                     f"  trip: {why}; the master's loop stalled 3.1 ms then"], summary.getvalue()
+    master.pop("recent_stalls")
+    summary = io.StringIO()
+    print_summary(build_report({"master": master, "slave": slave}, 0, 1.0, 0), summary)
+    assert (f"  trip: {why}; the master's loop did not stall then (it stopped or died, or its samples were held up "
+            "on the way)") in summary.getvalue()
 
 
 @pytest.mark.parametrize("how", ["kill", "stop"])

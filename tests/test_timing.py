@@ -65,6 +65,25 @@ def test_a_stall_skips_the_missed_periods_instead_of_running_them_back_to_back()
     assert s["overruns"] == 1 and s["skipped_periods"] == 9
     assert s["worst_late_starts"][0]["late_ms"] == pytest.approx(9.5, abs=1e-6)   # 10.5 ms stall − its own period
     assert s["worst_late_starts"][0]["t"] == pytest.approx(late, abs=1e-12)
+    assert [w["late_ms"] for w in s["recent_stalls"]] == [pytest.approx(9.5, abs=1e-6)]   # the on-time ones are not
+
+
+def test_the_newest_stalls_are_kept_beyond_the_sessions_worst():
+    from teleop.transport.timing import STALL_LOG
+
+    clock = FakeClock()
+    loop = RateLoop(1e-3, clock=clock, sleep=clock.sleep)
+    loop.wait()
+    for stall in [20e-3] * 5 + [3e-3 + 1e-5 * i for i in range(STALL_LOG + 3)]:   # five big stalls, then small ones
+        clock.t += stall
+        loop.wait()
+    s = loop.summary()
+    assert all(w["late_ms"] > 18.0 for w in s["worst_late_starts"])             # the five big ones: the worst
+    recent = [w["late_ms"] for w in s["recent_stalls"]]
+    # ms: only the newest (small) ones, 2-4 ms late depending on where on the grid each stall ended
+    assert len(recent) == STALL_LOG and min(recent) >= 2.0 and max(recent) < 5.0
+    times = [w["t"] for w in s["recent_stalls"]]
+    assert times == sorted(times) and times[-1] == pytest.approx(clock.t, abs=1e-9)   # oldest first, to the last
 
 
 def test_stage_times_split_each_cycle_and_keep_only_the_newest():
@@ -329,11 +348,12 @@ def test_a_slave_with_cpus_runs_every_thread_there_and_reports_it(tmp_path):
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         seen: dict[int, list[int]] = {}
-        workers: dict[int, list[int]] = {}   # the zone worker (a child process): on the CPUs the slave had before
+        workers: dict[int, set] = {}   # the zone worker (a child process): on the CPUs the slave had before
         t_end = time.monotonic() + 60
         while proc.poll() is None and time.monotonic() < t_end:
             seen.update(_threads_cpus(proc.pid))   # every thread it has had, Zenoh's among them
-            workers.update(_children_cpus(proc.pid))
+            for pid, cpus in _children_cpus(proc.pid).items():   # every mask a worker was seen with
+                workers.setdefault(pid, set()).add(tuple(cpus))
             time.sleep(0.05)
         assert proc.wait(60) == 0
     finally:
@@ -341,7 +361,9 @@ def test_a_slave_with_cpus_runs_every_thread_there_and_reports_it(tmp_path):
             proc.kill()
             proc.wait(10)
     assert len(seen) >= 5 and set(map(tuple, seen.values())) == {(cpu,)}, seen
-    assert workers and set(map(tuple, workers.values())) == {tuple(sorted(os.sched_getaffinity(0)))}, workers
+    # started on the CPUs the slave had before less its own (all of them if it had only that one), from its start
+    rest = tuple(sorted(os.sched_getaffinity(0) - {cpu})) or (cpu,)
+    assert workers and all(masks == {rest} for masks in workers.values()), workers
     assert json.loads(stats.read_text())["cpus"] == [cpu]
 
 
@@ -368,7 +390,47 @@ def test_linear_algebra_in_a_pinned_realtime_process_runs_on_one_thread():
 
     if not _fifo_allowed():
         pytest.skip("SCHED_FIFO needs root or CAP_SYS_NICE here")
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one CPU: OpenBLAS starts no workers (its pool is sized from the CPUs), so there is no pool to hold")
     out = subprocess.run([sys.executable, "-c", QR_CHILD, str(max(os.sched_getaffinity(0)))], capture_output=True,
-                         text=True, timeout=60)   # a hang is killed (SIGKILL) at 60 s and fails the test
+                         text=True, timeout=60, check=False)   # a hang is killed (SIGKILL) at 60 s: the test fails
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "[1]", out.stdout   # every pool loaded (BLAS, OpenMP): one thread
+
+
+#: a child process: a thread that made itself real-time (as a haptic device's servo thread does), one that did
+#: not; then the service priority given to "the other threads"; prints each one's policy and priority
+SERVICE_CHILD = """
+import os, threading
+from teleop.transport.timing import service_threads_priority
+ready, stop, tids = threading.Barrier(3), threading.Event(), {}
+def servo():
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20)); tids["servo"] = threading.get_native_id()
+    ready.wait(); stop.wait()
+def other():
+    tids["other"] = threading.get_native_id(); ready.wait(); stop.wait()
+ts = [threading.Thread(target=servo), threading.Thread(target=other)]
+[t.start() for t in ts]; ready.wait()
+got = service_threads_priority()
+print({k: (os.sched_getscheduler(v), os.sched_getparam(v).sched_priority) for k, v in tids.items()}, "|", got)
+stop.set()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread scheduling (Linux)")
+def test_the_service_priority_leaves_a_devices_own_realtime_thread_alone():
+    # the Touch's servo thread (OpenHaptics', the stand-in's) runs at SCHED_FIFO 80 from the device's connect; the
+    # service priority, given after the connect, must not bring it down to 5, below the loop
+    import ast
+    import os
+
+    from teleop.transport.timing import SERVICE_PRIORITY
+
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO needs root or CAP_SYS_NICE here")
+    out = subprocess.run([sys.executable, "-c", SERVICE_CHILD], capture_output=True, text=True, timeout=60, check=True)
+    policies, got = out.stdout.split(" | ")
+    policies = ast.literal_eval(policies)
+    assert policies["servo"] == (os.SCHED_FIFO, 20), policies
+    assert policies["other"] == (os.SCHED_FIFO, SERVICE_PRIORITY), policies
+    assert "own real-time priority" in got, got

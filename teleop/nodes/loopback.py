@@ -145,8 +145,8 @@ TRIP_WINDOW = 0.030
 
 def trip_context(master: dict, slave: dict) -> list[dict]:
     """Each safe-hold the slave's watchdog caused (its newest mode changes), with the master's and the slave's
-    worst late cycle starts (their five worst of the session, ``RateLoop``) whose stall overlaps the
-    ``TRIP_WINDOW`` before it.  A late start at time t_s, late by L, means the loop did not run from t_s − L to
+    late cycle starts (``RateLoop``: their five worst of the session and their newest 64 stalls of 2 ms or
+    more) whose stall overlaps the ``TRIP_WINDOW`` before it.  A late start at time t_s, late by L, means the loop did not run from t_s − L to
     t_s; a stall overlaps the window if t_s − L ≤ t_trip and t_s ≥ t_trip − TRIP_WINDOW.
 
     A master stall about as long as the silence says the master's loop did not run (its CPU stalled:
@@ -158,9 +158,12 @@ def trip_context(master: dict, slave: dict) -> list[dict]:
         if change.get("to") != "SAFE_HOLD":   # entered on a watchdog trip only
             continue
         t = change["t"]
-        near = {role: [round(w["late_ms"], 1) for w in (stats.get("worst_late_starts") or [])
-                       if w["t"] - 1e-3 * w["late_ms"] <= t and w["t"] >= t - TRIP_WINDOW]
-                for role, stats in (("master", master), ("slave", slave))}
+        near = {}
+        for role, stats in (("master", master), ("slave", slave)):
+            starts = {(w["late_ms"], w["t"]) for w in (stats.get("worst_late_starts") or []) +
+                      (stats.get("recent_stalls") or [])}   # the same start may be in both
+            near[role] = [round(late, 1) for late, ts in sorted(starts, reverse=True)
+                          if ts - 1e-3 * late <= t and ts >= t - TRIP_WINDOW]
         out.append({"t": t, "why": change["why"], "master_stalls_ms": near["master"],
                     "slave_stalls_ms": near["slave"]})
     return out

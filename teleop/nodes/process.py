@@ -21,6 +21,7 @@ from teleop.nodes.stop_signals import StopOnSignals
 from teleop.transport.session import LinkAudit, ZenohOptions, open_session
 from teleop.transport.timing import (
     CpuMeter,
+    check_cpus,
     normal_thread,
     pin_process,
     prepare_realtime_process,
@@ -55,6 +56,8 @@ class LoopOptions(Settings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.cpus is not None:
+            check_cpus(self.cpus)   # refused before any device or session exists (pinned in serve)
         if (self.device_name or self.hd_library) and self.device != "touch":
             from device.errors import ConfigError
 
@@ -159,7 +162,8 @@ def serve(options: ZenohOptions, make_node: Callable[[zenoh.Session], object], d
             finally:
                 # the device is safe (torques zeroed, drives disabled): the rest (statistics, undeclaring, closing
                 # the session: tens of ms) at normal priority, not ahead of another loop on the same CPU
-                normal_thread()
+                if realtime:
+                    normal_thread()
                 node.stats["cpu"] = meter.summary()
                 node.stats["links"] = links.summary()
                 links.close()

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 
 from device.errors import IdentificationError, PalpateError
 from teleop.transport.query import error_doc, reply_doc
-from teleop.transport.timing import steady_allocator, unpinned_cpus
+from teleop.transport.timing import helper_cpus, steady_allocator
 
 if TYPE_CHECKING:
     from classification.registry import ZoneRegistry
@@ -69,21 +69,13 @@ def _compare(registry: ZoneRegistry, a: str, b: str) -> dict:
     return reply_doc(**registry.compare(a, b))
 
 
-def serve_zones(conn, library_path: str | None, cpus: tuple[int, ...] | None = None) -> None:
+def serve_zones(conn, library_path: str | None) -> None:
     """The child process: answer (operation, arguments) requests on ``conn`` until "stop" or EOF.
 
     SIGINT is ignored (module docstring, "Shutdown"); a parent that has gone
-    (EOF, or a broken pipe on a reply) ends the loop quietly.  ``cpus``: the
-    CPUs to run on instead of the ones inherited (a slave pinned with
-    ``--cpus`` gives the ones it had before: the identification's work stays
-    off the loop's CPU).
+    (EOF, or a broken pipe on a reply) ends the loop quietly.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # also inherited from ZoneWorker's start; set again here
-    if cpus is not None:
-        try:
-            os.sched_setaffinity(0, cpus)
-        except (AttributeError, OSError):   # the CPUs are gone (a changed cpuset): stay where it was started
-            pass
     steady_allocator()   # every palpation's record arrives here pickled: large blocks, mapped and returned
     try:  # started under SCHED_OTHER (ZoneWorker); also below any nice level the parent fell back to
         os.nice(10)
@@ -130,6 +122,25 @@ def serve_zones(conn, library_path: str | None, cpus: tuple[int, ...] | None = N
 
 
 @contextlib.contextmanager
+def _on_cpus(cpus: tuple[int, ...] | None):
+    """Run the body (a child's start) with the calling thread on ``cpus``: a child inherits the affinity of the
+    thread that starts it.  None: as it is."""
+    if cpus is None:
+        yield
+        return
+    before = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError:   # the CPUs are gone (a changed cpuset): start it where this thread runs
+        yield
+        return
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+@contextlib.contextmanager
 def _sigint_ignored():
     """Start a child with SIGINT ignored: an ignored signal stays ignored across exec, so the spawned
     interpreter never installs its KeyboardInterrupt handler, even during its second of imports.
@@ -160,11 +171,11 @@ class ZoneWorker:
     def __init__(self, library_path: str | None = None) -> None:
         ctx = multiprocessing.get_context("spawn")   # never fork a process that runs Zenoh's threads
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=serve_zones, args=(child, library_path, unpinned_cpus()), name="palpate-zones",
-                                 daemon=True)
+        self._proc = ctx.Process(target=serve_zones, args=(child, library_path), name="palpate-zones", daemon=True)
         # the child must not die of a Ctrl-C (it runs at normal priority: the loops' real-time policy is
-        # SCHED_RESET_ON_FORK, teleop.nodes.process.realtime_thread)
-        with _sigint_ignored():
+        # SCHED_RESET_ON_FORK, teleop.nodes.process.realtime_thread); a slave pinned with --cpus starts it on the
+        # other CPUs, from its first instruction (its imports, its BLAS pool sized for them)
+        with _sigint_ignored(), _on_cpus(helper_cpus()):
             self._proc.start()
         child.close()
         self._lock = threading.Lock()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import sys
 import time
@@ -88,7 +89,10 @@ def service_threads_priority(priority: int = SERVICE_PRIORITY) -> str:
     runs on them in a control process (streams are polled by the loop,
     queries served by :class:`teleop.transport.query.QueryService`), so they
     never hold the GIL.  Without the privilege their nice level is raised
-    instead (−10), if allowed.  Returns what was obtained.
+    instead (−10), if allowed.  A thread that is already real-time (SCHED_FIFO
+    or SCHED_RR) keeps the priority it chose: a haptic device's servo thread
+    (OpenHaptics', and palpate's stand-in, run at FIFO 80) is started by the
+    device's connect, before this call.  Returns what was obtained.
     """
     import os
     import threading
@@ -105,6 +109,12 @@ def service_threads_priority(priority: int = SERVICE_PRIORITY) -> str:
         if tid == me:
             continue
         try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                got.add("own real-time priority")
+                continue
+        except (AttributeError, OSError):   # ended meanwhile, or no such call: try to set it below
+            pass
+        try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
             got.add(f"SCHED_FIFO {priority}")
             continue
@@ -116,6 +126,31 @@ def service_threads_priority(priority: int = SERVICE_PRIORITY) -> str:
         except (PermissionError, OSError):
             got.add("default")
     return f"{', '.join(sorted(got)) or 'default'} ({len(tids) - 1} threads)"
+
+
+def check_cpus(cpus) -> set[int]:
+    """``cpus`` as a set, if this process may run on every one of them (its affinity now).
+
+    Raises
+    ------
+    ConfigError
+        ``cpus`` empty, or naming a CPU this process may not use (the message lists the ones it may), or no
+        CPU affinity on this system.
+    """
+    import os
+
+    from device.errors import ConfigError
+
+    wanted = {int(c) for c in cpus}
+    try:
+        available = os.sched_getaffinity(0)
+    except AttributeError as exc:   # not Linux
+        raise ConfigError("--cpus: this system cannot pin a process to CPUs (no sched_setaffinity)") from exc
+    if not wanted or not wanted <= available:
+        missing = ", ".join(str(c) for c in sorted(wanted - available)) or "none given"
+        raise ConfigError(f"--cpus: CPU {missing} is not available to this process; it may use "
+                          f"{', '.join(str(c) for c in sorted(available))} (give one or more of those)")
+    return wanted
 
 
 def pin_process(cpus) -> tuple[int, ...]:
@@ -134,17 +169,8 @@ def pin_process(cpus) -> tuple[int, ...]:
     """
     import os
 
-    from device.errors import ConfigError
-
-    wanted = {int(c) for c in cpus}
-    try:
-        available = os.sched_getaffinity(0)
-    except AttributeError as exc:   # not Linux
-        raise ConfigError("--cpus: this system cannot pin a process to CPUs (no sched_setaffinity)") from exc
-    if not wanted or not wanted <= available:
-        missing = ", ".join(str(c) for c in sorted(wanted - available)) or "none given"
-        raise ConfigError(f"--cpus: CPU {missing} is not available to this process; it may use "
-                          f"{', '.join(str(c) for c in sorted(available))} (give one or more of those)")
+    wanted = check_cpus(cpus)
+    available = os.sched_getaffinity(0)
     global _UNPINNED
     if _UNPINNED is None:
         _UNPINNED = tuple(sorted(available))
@@ -160,10 +186,16 @@ def pin_process(cpus) -> tuple[int, ...]:
 _UNPINNED: tuple[int, ...] | None = None
 
 
-def unpinned_cpus() -> tuple[int, ...] | None:
-    """The CPUs this process could use before :func:`pin_process` (None if it never pinned itself): where a
-    helper process it starts belongs, off the control loop's CPUs (the slave's zone worker)."""
-    return _UNPINNED
+def helper_cpus() -> tuple[int, ...] | None:
+    """Where a helper process this one starts (the slave's zone worker) belongs: the CPUs it could use before
+    :func:`pin_process`, less the ones it is pinned to now when that leaves any; None if it never pinned
+    itself (the helper inherits the process's CPUs)."""
+    import os
+
+    if _UNPINNED is None:
+        return None
+    rest = set(_UNPINNED) - os.sched_getaffinity(0)
+    return tuple(sorted(rest or _UNPINNED))
 
 
 #: glibc's mallopt parameter numbers (malloc.h)
@@ -330,6 +362,11 @@ class CpuMeter:
                 "threads_cores": {k: v / wall for k, v in top if v > 0}}
 
 
+#: a cycle start this late (s) is a stall, kept among the newest ``STALL_LOG`` for a trip's diagnosis
+STALL_LOG_MIN = 0.002
+STALL_LOG = 64
+
+
 class RateLoop:
     """Absolute-deadline pacing on a fixed grid: cycle k starts at t0 + k·dt.
 
@@ -364,13 +401,15 @@ class RateLoop:
         self._wake = 0.0         # EMA of the sleep's overshoot, s
         self.lateness = Samples(50_000)
         self.worst: list[tuple[float, float]] = [(0.0, 0.0)] * 5   # (lateness s, monotonic time), worst first
+        self.stalls: collections.deque = collections.deque(maxlen=STALL_LOG)   # the newest starts ≥ STALL_LOG_MIN late
         self._yield = getattr(__import__("os"), "sched_yield", lambda: None)
 
     def summary(self) -> dict:
         """The loop's statistics for a node's report: overruns, skipped periods, start lateness (µs), worst starts."""
         return {"overruns": self.overruns, "skipped_periods": self.skipped,
                 "cycle_start_lateness_us": self.lateness.summary(),
-                "worst_late_starts": [{"late_ms": 1e3 * late, "t": t} for late, t in self.worst if late > 0]}
+                "worst_late_starts": [{"late_ms": 1e3 * late, "t": t} for late, t in self.worst if late > 0],
+                "recent_stalls": [{"late_ms": 1e3 * late, "t": t} for late, t in self.stalls]}
 
     def _note_late(self, late: float, t: float) -> None:
         """Count a cycle start ``late`` s after its deadline, at monotonic time ``t``, among the worst few if it is."""
@@ -378,6 +417,8 @@ class RateLoop:
         if late > self.worst[-1][0]:               # the worst few, with when they happened (for diagnosis)
             self.worst[-1] = (late, t)
             self.worst.sort(reverse=True)
+        if late >= STALL_LOG_MIN:                  # and the newest stalls, whatever the session's worst were
+            self.stalls.append((late, t))
 
     def wait(self) -> float:
         self.k += 1
