@@ -368,13 +368,15 @@ def test_a_slave_with_cpus_runs_every_thread_there_and_reports_it(tmp_path):
 
 
 #: a child process set up as a control process pinned to one CPU: loop thread at FIFO 10, every other thread
-#: (the BLAS workers among them) at FIFO 5; then a QR large enough for OpenBLAS to split
+#: (the BLAS workers among them) at FIFO 5; scipy's BLAS loaded only after the set-up (as a lazy import would);
+#: then a QR large enough for OpenBLAS to split
 QR_CHILD = """
 import sys
-import numpy as np, scipy.linalg
+import numpy as np
 from threadpoolctl import threadpool_info
 from teleop.transport.timing import pin_process, prepare_realtime_process, realtime_thread, service_threads_priority
 prepare_realtime_process()
+import scipy.linalg
 pin_process([int(sys.argv[1])])
 realtime_thread(); service_threads_priority()
 scipy.linalg.qr(np.random.default_rng(0).standard_normal((600, 600)))

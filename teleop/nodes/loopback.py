@@ -146,8 +146,9 @@ TRIP_WINDOW = 0.030
 def trip_context(master: dict, slave: dict) -> list[dict]:
     """Each safe-hold the slave's watchdog caused (its newest mode changes), with the master's and the slave's
     late cycle starts (``RateLoop``: their five worst of the session and their newest 64 stalls of 2 ms or
-    more) whose stall overlaps the ``TRIP_WINDOW`` before it.  A late start at time t_s, late by L, means the loop did not run from t_s − L to
-    t_s; a stall overlaps the window if t_s − L ≤ t_trip and t_s ≥ t_trip − TRIP_WINDOW.
+    more) whose stall overlaps the ``TRIP_WINDOW`` before it.  A late start at time t_s, late by L, means the
+    loop did not run from t_s − L to t_s; a stall overlaps the window if t_s − L ≤ t_trip and
+    t_s ≥ t_trip − TRIP_WINDOW.
 
     A master stall about as long as the silence says the master's loop did not run (its CPU stalled:
     docs/performance.md, "Who ran instead"); a slave stall too says the whole machine stopped; no master stall

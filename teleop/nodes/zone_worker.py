@@ -174,7 +174,7 @@ class ZoneWorker:
         self._proc = ctx.Process(target=serve_zones, args=(child, library_path), name="palpate-zones", daemon=True)
         # the child must not die of a Ctrl-C (it runs at normal priority: the loops' real-time policy is
         # SCHED_RESET_ON_FORK, teleop.nodes.process.realtime_thread); a slave pinned with --cpus starts it on the
-        # other CPUs, from its first instruction (its imports, its BLAS pool sized for them)
+        # other CPUs, from its first instruction (its imports included)
         with _sigint_ignored(), _on_cpus(helper_cpus()):
             self._proc.start()
         child.close()

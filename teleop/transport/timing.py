@@ -71,7 +71,7 @@ def normal_thread() -> None:
 
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        os.setpriority(os.PRIO_PROCESS, 0, 0)   # lowering the nice value needs the privilege: then it stays
+        os.setpriority(os.PRIO_PROCESS, 0, 0)   # undoes realtime_thread's fallback (nice −5)
     except (AttributeError, PermissionError, OSError):
         pass
 
@@ -247,10 +247,16 @@ def single_threaded_math() -> list[dict]:
     matrix operation large enough for OpenBLAS to split (the model's QR at start-up) then has the loop thread,
     at SCHED_FIFO 10, spin waiting for a worker that cannot run while it spins on the same CPU: a process
     pinned to one CPU (``--cpus``) hung there for good, and on two busy CPUs it is a stall.  The loops' own
-    numerics are 3×3 and compiled; they lose nothing.
+    numerics are 3×3 and compiled; they lose nothing.  threadpoolctl reaches the libraries loaded so far;
+    the environment variables they read when loaded hold those loaded later, and the process's children
+    (the zone worker: a least-squares fit of four parameters gains nothing from more threads).
     """
+    import os
+
     from threadpoolctl import threadpool_info, threadpool_limits
 
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
     threadpool_limits(limits=1)   # not as a context: for the rest of the process
     return threadpool_info()
 
