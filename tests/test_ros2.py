@@ -452,11 +452,14 @@ def test_loopback_with_ros2_publishes_the_sessions_streams(tmp_path, sdk):
                 ROS2Subscriber(f"{NS}/slave/joint_states", M.JOINT_STATE, got["slave"].append, router_port=port),
                 ROS2Subscriber(f"{NS}/slave/estimated_wrench", M.WRENCH_STAMPED, got["wrench"].append,
                                router_port=port)]
-        while min(len(v) for v in got.values()) < 1000 and not ended.is_set():   # until enough, or the end
-            time.sleep(0.2)
+        while min(len(v) for v in got.values()) < 1 and not ended.is_set():   # the bridge is publishing
+            time.sleep(0.05)
+        # discovery while the session runs (after its end only this listener's own subscriptions would be listed)
         seen["topics"] = _discover(get_topic_names_and_types, port,
                                    {n if n.startswith("/") else f"{NS}/{n}": t for n, t in TOPICS.items()},
                                    ended=ended)
+        while min(len(v) for v in got.values()) < 1000 and not ended.is_set():   # until enough, or the end
+            time.sleep(0.2)
         for s in subs:
             s.close()
 

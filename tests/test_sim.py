@@ -22,6 +22,7 @@ from device.tissue.laws import (
     Zone,
 )
 from device.tissue.materials import get_material
+from device.tissue.phantoms import get_phantom
 
 
 def _press(sim: SimulatedOmni, seconds: float, force=1.0):
@@ -118,13 +119,18 @@ def test_moving_surface_pushes_the_tip():
     assert max(t.contact.f_normal for t in truths) > 0.2
 
 
-def test_realtime_mode_follows_the_wall_clock():
-    sim = SimulatedOmni(SimConfig(mode="realtime"))
+def test_realtime_mode_follows_the_wall_clock_from_the_first_command():
+    sim = SimulatedOmni(SimConfig(mode="realtime"), environments=[get_phantom("three-zones").surface(0)])
     with sim:
+        first = sim.read()
+        time.sleep(0.1)
+        held = sim.read()   # no command yet: held where it was (drives not enabled), however long it waits
+        assert held.t == first.t == 0.0 and np.array_equal(held.q, first.q)
+        sim.write(np.zeros(3))
         t0 = sim.read().t
         time.sleep(0.1)
         t1 = sim.read().t
-    assert 0.09 <= t1 - t0 <= 0.2
+    assert 0.09 <= t1 - t0 <= 0.2   # s: the wall clock's 0.1 s (a loaded machine may read late)
 
 
 def test_config_and_start_errors():

@@ -32,9 +32,14 @@ so a run is reproducible.
 
 Modes: ``lockstep`` advances exactly one period per :meth:`write` (as fast as
 the CPU allows); ``realtime`` advances, at each :meth:`read`, by however
-many sub-steps the wall clock has moved since :meth:`connect`, with the last
-torque held (a stalled controller leaves the arm to its last command, as on
-hardware).
+many sub-steps the wall clock has moved since the first :meth:`write` after
+:meth:`connect`, with the last torque held (a stalled controller leaves the
+arm to its last command, as on hardware).  Until that first command the arm
+is held where it is, like drives that are not yet enabled: a control process
+reads the device while it warms up, for a second or more on a slow machine,
+and the unactuated arm falling onto a phantom for that long is more than
+this integrator resolves (it gains energy in repeated contact and blew up
+after 0.9 s).
 """
 
 from __future__ import annotations
@@ -300,13 +305,13 @@ class SimulatedOmni(Device):
 
     # ------------------------------------------------------------ backend hooks
     def _connect(self) -> None:
-        self._t0_wall = time.monotonic() - self._t
+        self._t0_wall = None   # realtime: the clock starts at the first command (module docstring)
 
     def _disconnect(self) -> None:
         self._tau = [0.0, 0.0, 0.0]
 
     def _read(self):
-        if self.config.mode == "realtime":
+        if self.config.mode == "realtime" and self._t0_wall is not None:
             target = int((time.monotonic() - self._t0_wall) / self._h)
             if target > self._steps:
                 self._advance(target - self._steps)
@@ -341,6 +346,8 @@ class SimulatedOmni(Device):
             self._tau = applied.tolist()
         if self.config.mode == "lockstep" and self._connected:
             self._advance(self.config.substeps)
+        elif self._t0_wall is None:   # realtime: the first command starts the clock
+            self._t0_wall = time.monotonic() - self._t
         return applied
 
     def step(self, n_periods: int = 1) -> None:
